@@ -1,0 +1,173 @@
+"""Channel specifications ``TOPIC:FIELD[@world]`` and reading a value out of a message.
+
+A channel names one scalar signal carried by a topic::
+
+    /robot_arm/joint_states:velocity[0]        sensor_msgs/JointState, first velocity
+    /robot_arm/motor_torque:wrench.torque.z    geometry_msgs/WrenchStamped
+    /uav/position:point.y                      geometry_msgs/PointStamped
+    /uav/imu:linear_acceleration.y@world       sensor_msgs/Imu, rotated body -> world
+    /cmd:data                                  std_msgs/Float64 (unstamped)
+
+The same code reads rosbags' deserialised messages and rclpy messages (both expose
+attributes by field name and sequences by index), and writes rclpy messages for the
+nodes' predicted/innovation topics. In a CSV file a channel is a column name.
+"""
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+_PART = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)$")
+_INDEX = re.compile(r"\[(\d+)\]")
+FRAMES = ("world",)
+
+
+class ChannelError(ValueError):
+    """A channel string that cannot be parsed or a field that a message does not have."""
+
+
+@dataclass(frozen=True)
+class Channel:
+    """One scalar signal: ``topic`` (absolute name), ``path`` of attribute names / indices,
+    and an optional ``frame`` (``"world"``: rotate a body-frame vector by the message's
+    orientation quaternion before taking the component)."""
+
+    topic: str
+    path: tuple[str | int, ...]
+    frame: str | None = None
+    text: str = ""
+
+    @property
+    def field(self) -> str:
+        """The field path as written, without the frame suffix (e.g. ``velocity[0]``)."""
+        out = ""
+        for part in self.path:
+            out += f"[{part}]" if isinstance(part, int) else (("." if out else "") + part)
+        return out
+
+    @property
+    def name(self) -> str:
+        """A short, topic-safe name: last topic component + field (``joint_states_velocity_0``)."""
+        base = self.topic.strip("/").split("/")[-1] if self.topic else ""
+        fieldname = re.sub(r"[^A-Za-z0-9]+", "_", self.field).strip("_")
+        return "_".join(x for x in (base, fieldname) if x)
+
+
+def parse_channel(text: str, *, need_topic: bool = True) -> Channel:
+    """Parse ``TOPIC:FIELD[@frame]``; raises ChannelError naming what is wrong."""
+    if not isinstance(text, str) or not text.strip():
+        raise ChannelError(f"channel: expected 'TOPIC:FIELD' (e.g. /robot_arm/joint_states:velocity[0]), found {text!r}")
+    raw = text.strip()
+    frame = None
+    if "@" in raw:
+        raw, frame = raw.rsplit("@", 1)
+        if frame not in FRAMES:
+            raise ChannelError(f"channel {text!r}: unknown frame '@{frame}' (supported: {', '.join('@' + f for f in FRAMES)})")
+    if ":" in raw:
+        topic, fieldpath = raw.rsplit(":", 1)
+    elif need_topic:
+        raise ChannelError(f"channel {text!r}: expected 'TOPIC:FIELD' with a ':' between topic and field")
+    else:
+        topic, fieldpath = "", raw
+    if need_topic and not re.fullmatch(r"/?[A-Za-z_~][A-Za-z0-9_/~]*", topic or ""):
+        raise ChannelError(f"channel {text!r}: '{topic}' is not a valid topic name")
+    if topic and not topic.startswith("/") and not topic.startswith("~"):
+        topic = "/" + topic
+    path: list[str | int] = []
+    for part in fieldpath.split("."):
+        match = _PART.match(part)
+        if not match:
+            raise ChannelError(f"channel {text!r}: field '{fieldpath}' is not a path like 'a.b[0].c'")
+        path.append(match.group(1))
+        path.extend(int(i) for i in _INDEX.findall(match.group(2)))
+    if frame == "world" and len(path) < 2:
+        raise ChannelError(f"channel {text!r}: '@world' needs a vector component such as linear_acceleration.y")
+    return Channel(topic=topic, path=tuple(path), frame=frame, text=text.strip())
+
+
+def field_names(msg: Any) -> list[str]:
+    """Field names of a message object (rclpy: get_fields_and_field_types; rosbags: dataclass)."""
+    if hasattr(msg, "get_fields_and_field_types"):
+        return list(msg.get_fields_and_field_types())
+    if hasattr(msg, "__dataclass_fields__"):
+        return [f for f in msg.__dataclass_fields__ if f != "__msgtype__"]
+    return [a for a in dir(msg) if not a.startswith("_")]
+
+
+def _walk(msg: Any, path: tuple[str | int, ...], channel: Channel) -> Any:
+    obj = msg
+    for i, part in enumerate(path):
+        if isinstance(part, int):
+            try:
+                obj = obj[part]
+            except (IndexError, TypeError, KeyError):
+                size = len(obj) if hasattr(obj, "__len__") else "no"
+                raise ChannelError(f"channel {channel.text!r}: index [{part}] out of range ({size} elements)") from None
+        else:
+            if part not in field_names(obj):
+                where = ".".join(map(str, path[:i])) or "message"
+                raise ChannelError(
+                    f"channel {channel.text!r}: {where} has no field '{part}' (fields: {', '.join(field_names(obj))})"
+                )
+            obj = getattr(obj, part)
+    return obj
+
+
+def quaternion_rotation(orientation: Any) -> Rotation:
+    """scipy Rotation from a geometry_msgs/Quaternion-like object (x, y, z, w); body -> world."""
+    q = [orientation.x, orientation.y, orientation.z, orientation.w]
+    if not all(math.isfinite(v) for v in q) or np.linalg.norm(q) < 1e-9:
+        raise ChannelError(f"orientation quaternion {q} is not a finite non-zero quaternion")
+    return Rotation.from_quat(q)
+
+
+def read_channel(msg: Any, channel: Channel) -> float:
+    """The float value of ``channel`` in ``msg``; raises ChannelError when absent.
+
+    With ``@world`` the vector at ``path[:-1]`` is rotated by ``msg.orientation`` (body ->
+    world) and the component ``path[-1]`` (x, y or z) of the rotated vector is returned.
+    """
+    if channel.frame == "world":
+        vec = _walk(msg, channel.path[:-1], channel)
+        comp = channel.path[-1]
+        if comp not in ("x", "y", "z"):
+            raise ChannelError(f"channel {channel.text!r}: '@world' needs a component x, y or z, found '{comp}'")
+        if "orientation" not in field_names(msg):
+            raise ChannelError(f"channel {channel.text!r}: '@world' needs a message with an 'orientation' quaternion")
+        world = quaternion_rotation(msg.orientation).apply([vec.x, vec.y, vec.z])
+        return float(world["xyz".index(comp)])
+    value = _walk(msg, channel.path, channel)
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        raise ChannelError(f"channel {channel.text!r}: field is not a number (found {type(value).__name__})") from None
+
+
+def write_channel(msg: Any, channel: Channel, value: float) -> None:
+    """Set the field of ``channel`` in an rclpy message (sequences are grown as needed).
+
+    ``@world`` channels are written in the world frame (identity orientation is left as is).
+    """
+    path = channel.path
+    obj = msg
+    for i, part in enumerate(path[:-1]):
+        nxt = path[i + 1]
+        if isinstance(part, int):
+            obj = obj[part]
+        else:
+            child = getattr(obj, part)
+            if isinstance(nxt, int) and len(child) <= nxt:
+                child = list(child) + [0.0] * (nxt + 1 - len(child))
+                setattr(obj, part, child)
+                child = getattr(obj, part)
+            obj = child
+    last = path[-1]
+    if isinstance(last, int):
+        obj[last] = float(value)
+    else:
+        setattr(obj, last, float(value))

@@ -1,0 +1,1 @@
+"""kf_estimator.identification.structures."""
