@@ -1,4 +1,15 @@
 """The estimator stage: online filters sharing one interface (no rclpy here)."""
 from .base import Estimator, HealthCounters, StepResult
+from .design import SteadyStateDesign, care_design, dare_design, model_design
+from .ekf import ExtendedKalmanFilter
+from .factory import ESTIMATORS, build_estimator, register_estimator
+from .kalman import KalmanFilter
+from .multirate import Trace, is_correction_step, run
+from .particle import ParticleFilter
+from .ukf import UnscentedKalmanFilter
 
-__all__ = ["Estimator", "HealthCounters", "StepResult"]
+__all__ = [
+    "ESTIMATORS", "Estimator", "ExtendedKalmanFilter", "HealthCounters", "KalmanFilter", "ParticleFilter",
+    "StepResult", "SteadyStateDesign", "Trace", "UnscentedKalmanFilter", "build_estimator", "care_design",
+    "dare_design", "is_correction_step", "model_design", "register_estimator", "run",
+]

@@ -18,6 +18,7 @@ Units are those of the model's signals; time is in seconds.
 """
 from __future__ import annotations
 
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 
@@ -115,6 +116,9 @@ class Estimator(ABC):
         if u is None:
             u = np.zeros(self.m) if self._u_last is None else self._u_last
         u = np.asarray(u, dtype=float).reshape(self.m)
+        if math.isfinite(float(u @ u)):  # fast path: all entries finite (u @ u overflows only past 1e154)
+            self._u_last = u
+            return u
         bad = ~np.isfinite(u)
         if bad.any():
             self.health.nonfinite_inputs += int(bad.sum())

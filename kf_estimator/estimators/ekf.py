@@ -1,0 +1,147 @@
+"""Extended Kalman filter with user state-transition and measurement functions.
+
+``f(x, u) -> x(k+1)`` (n,) and ``h(x, u) -> y(k)`` (p,), with additive noise
+``x+ = f(x, u) + G w``, ``y = h(x, u) + v`` and the (sampled) model's G, Q, R, N. The default
+functions are the discrete (sampled) linear model ``A x + B u`` / ``C x + D u`` with their exact
+Jacobians A, C, so the default EKF is the linear Kalman filter. Jacobians not given are taken
+by central differences (:func:`numerical_jacobian`). Correction and time update are the
+shared Joseph-form ones of :mod:`kf_estimator.estimators.gaussian` with F = df/dx at x(k|k)
+and H = dh/dx at x(k|k-1).
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from ..model.statespace import StateSpaceModel
+from .base import Estimator, StepResult
+from .common import discrete_system, forecast_inputs
+from .gaussian import joseph_correct, predict_covariance
+
+Function = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def numerical_jacobian(fun: Function, x: np.ndarray, u: np.ndarray, rows: int) -> np.ndarray:
+    """d fun / dx (rows, n) at (x, u) by central differences, step eps^(1/3) max(1, |x_i|)."""
+    n = x.size
+    J = np.empty((rows, n))
+    steps = np.cbrt(np.finfo(float).eps) * np.maximum(1.0, np.abs(x))
+    for i in range(n):
+        xp, xm = x.copy(), x.copy()
+        xp[i] += steps[i]
+        xm[i] -= steps[i]
+        J[:, i] = (np.asarray(fun(xp, u), dtype=float).reshape(rows)
+                   - np.asarray(fun(xm, u), dtype=float).reshape(rows)) / (xp[i] - xm[i])
+    return J
+
+
+class ExtendedKalmanFilter(Estimator):
+    """EKF (module docstring). ``f``, ``h`` default to the sampled linear model; ``F_jacobian(x, u)``
+    (n, n) and ``H_jacobian(x, u)`` (p, n) default to the exact A, C for the default functions and
+    to central differences otherwise. Q, R, N, x0, P0 override the model's."""
+
+    def __init__(self, model: StateSpaceModel, prediction_period: float | None = None,
+                 f: Function | None = None, h: Function | None = None,
+                 F_jacobian: Function | None = None, H_jacobian: Function | None = None,
+                 Q: object = None, R: object = None, N: object = None, x0: object = None, P0: object = None) -> None:
+        super().__init__()
+        sys = discrete_system(model, prediction_period, Q=Q, R=R, N=N, x0=x0, P0=P0)
+        self.system = sys
+        self.n, self.m, self.p, self.Ts = sys.n, sys.m, sys.p, sys.Ts
+        A, B, C, D = sys.A, sys.B, sys.C, sys.D
+        if f is None:
+            self.f: Function = lambda x, u: A @ x + B @ u
+            self.F_jacobian: Function = F_jacobian or (lambda x, u: A)
+        else:
+            self.f = f
+            self.F_jacobian = F_jacobian or (lambda x, u: numerical_jacobian(self.f, x, u, self.n))
+        if h is None:
+            self.h: Function = lambda x, u: C @ x + D @ u
+            self.H_jacobian: Function = H_jacobian or (lambda x, u: C)
+        else:
+            self.h = h
+            self.H_jacobian = H_jacobian or (lambda x, u: numerical_jacobian(self.h, x, u, self.p))
+        self._G, self._Q, self._R, self._N = sys.G, sys.Q, sys.R, sys.N
+        self._corr = sys.correlated
+        GQG = sys.G @ sys.Q @ sys.G.T
+        self._GQG = 0.5 * (GQG + GQG.T)
+        self._eye = np.eye(self.n)
+        self.reset()
+
+    def reset(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
+        self._x = (self.system.x0 if x0 is None else np.asarray(x0, dtype=float).reshape(self.n)).copy()
+        self._P = (self.system.P0 if P0 is None else np.asarray(P0, dtype=float).reshape(self.n, self.n)).copy()
+        self._pending = None
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._x
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._P
+
+    def _h(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return np.asarray(self.h(x, u), dtype=float).reshape(self.p)
+
+    def output(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        H = self.H_jacobian(self._x, u)
+        S = H @ self._P @ H.T + self._R
+        return self._h(self._x, u), 0.5 * (S + S.T)
+
+    def correct(self, y: np.ndarray, u: np.ndarray) -> StepResult:
+        y = np.asarray(y, dtype=float).reshape(self.p)
+        u = np.asarray(u, dtype=float).reshape(self.m)
+        mask = np.isfinite(y)
+        q = int(mask.sum())
+        self.health.nonfinite_measurements += self.p - q
+        H = self.H_jacobian(self._x, u)
+        y_pred = self._h(self._x, u)
+        S_full = H @ self._P @ H.T + self._R
+        S_full = 0.5 * (S_full + S_full.T)
+        self._pending = None
+        if q == 0:
+            return StepResult(y_pred=y_pred, innovation=np.full(self.p, np.nan), S=S_full, nis=float("nan"),
+                              n_measured=0, y_corr=y_pred, x=self._x, P=self._P, corrected=False)
+        full = q == self.p
+        e = (y - y_pred)[mask]
+        Rs = self._R if full else self._R[np.ix_(mask, mask)]
+        Ns = (self._N if full else self._N[:, mask]) if self._corr else None
+        corr = joseph_correct(self._x, self._P, e, H if full else H[mask], Rs, Ns, self._Q, self._eye)
+        self._pending = corr
+        self._x, self._P = corr.x, corr.P
+        innovation = np.full(self.p, np.nan)
+        innovation[mask] = e
+        return StepResult(y_pred=y_pred, innovation=innovation, S=S_full, nis=corr.nis, n_measured=q,
+                          y_corr=self._h(corr.x, u), x=corr.x, P=corr.P, corrected=True)
+
+    def predict(self, u: np.ndarray) -> None:
+        u = np.asarray(u, dtype=float).reshape(self.m)
+        corr, self._pending = self._pending, None
+        F = self.F_jacobian(self._x, u)
+        x_next = np.asarray(self.f(self._x, u), dtype=float).reshape(self.n)
+        if corr is not None and corr.w_hat is not None:
+            x_next = x_next + self._G @ corr.w_hat
+            P_next = predict_covariance(F, self._P, self._G, self._GQG, corr.X, corr.Qw)
+        else:
+            P_next = predict_covariance(F, self._P, self._G, self._GQG)
+        if not (np.all(np.isfinite(x_next)) and np.all(np.isfinite(P_next))):
+            self.health.resets += 1
+            self.reset()
+            return
+        self._x, self._P = x_next, P_next
+
+    def forecast(self, u: np.ndarray, horizon: int) -> np.ndarray:
+        """Outputs of the next ``horizon`` steps (horizon, p) (see KalmanFilter.forecast)."""
+        U = forecast_inputs(u, horizon, self.m)
+        x = self._x.copy()
+        if self._pending is not None:
+            x = np.asarray(self.f(x, U[0]), dtype=float).reshape(self.n)
+            if self._pending.w_hat is not None:
+                x = x + self._G @ self._pending.w_hat
+        out = np.empty((horizon, self.p))
+        for i in range(horizon):
+            out[i] = self._h(x, U[i])
+            x = np.asarray(self.f(x, U[i]), dtype=float).reshape(self.n)
+        return out

@@ -1,0 +1,370 @@
+"""Linear Kalman filter on a (sampled) state-space model: time-varying, steady-state, or model gain.
+
+Model (see :mod:`kf_estimator.estimators.common`) ``x+ = A x + B u + G w``,
+``y = C x + D u + v``, E[wv'] = N allowed. One step (``Estimator.step``):
+
+* correction with the measured entries of y (NaN/Inf entries skipped, counted):
+  time-varying — Joseph form, :func:`kf_estimator.estimators.gaussian.joseph_correct`;
+  ``steady_state`` — constant gains from the DARE (:mod:`kf_estimator.estimators.design`),
+  P fixed at the design's steady prior (P(k|k) = its filtered value after a full correction);
+  ``use_model_gain`` — the model's identified innovations gain K (discrete innovations
+  models only), like Simulink's "use the Kalman gain K from the model"::
+
+      x(k|k) = x(k|k-1)   (no filter correction),   x(k+1|k) = A x + B u + K e
+
+  with the exact covariance of that fixed-gain predictor
+  ``P+ = (A - K C) P (A - K C)' + G Q G' - G N K' - K N' G' + K R K'`` (zero for an
+  innovations model whose noise is ``G = K, Q = R = N = noise_variance``).
+* prediction ``x(k+1|k) = A x(k|k) + B u + G w(k|k)``, covariance with the cross terms.
+
+Speed: when the time-varying Riccati recursion has converged (a full correction every
+step and ``max|P(k+1|k) - P(k|k-1)| <= freeze_tol * scale`` for 20 steps in a row, scale =
+max(max|P|, max|G Q G'|)) the gains are frozen and
+:meth:`KalmanFilter.step` runs a few matrix-vector products per step; any skipped or
+partial correction, or a reset, thaws it again. ``freeze_tol=0`` disables freezing.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..model.statespace import StateSpaceModel
+from .base import Estimator, StepResult
+from .common import DiscreteSystem, discrete_system, forecast_inputs
+from .design import SteadyStateDesign, dare_design
+from .gaussian import inverse_spd, joseph_correct, predict_covariance
+
+
+#: consecutive converged steps before the time-varying gains are frozen
+FREEZE_STEPS = 20
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.flags.writeable = False
+    return a
+
+
+class _Constants:
+    """Precomputed constants of a frozen / steady correction of the rows ``idx`` (None = all).
+
+    ``W = [[C, D], [A, B]]`` ((p+n), (n+m)) gives [y_pred; A x + B u] from [x; u] in one product;
+    ``H = [M; Kp; C M]`` ((2n+p), q) gives [M e; Kp e; C M e] from the innovation e (q,).
+    """
+
+    __slots__ = ("idx", "M", "Kp", "W", "H", "S", "S_inv", "P_post", "P_prior", "sinv11")
+
+    def __init__(self, idx: np.ndarray | None, A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray,
+                 M: np.ndarray, Kp: np.ndarray, S: np.ndarray, S_inv: np.ndarray,
+                 P_post: np.ndarray, P_prior: np.ndarray) -> None:
+        self.idx = idx
+        self.M, self.Kp = M, Kp
+        self.W = np.ascontiguousarray(np.block([[C, D], [A, B]]))
+        self.H = np.ascontiguousarray(np.vstack([M, Kp, C @ M]))
+        self.S, self.S_inv = _readonly(S), S_inv
+        self.P_post, self.P_prior = _readonly(P_post), _readonly(P_prior)
+        self.sinv11 = float(S_inv[0, 0]) if S_inv.shape == (1, 1) else None
+
+
+class KalmanFilter(Estimator):
+    """Discrete Kalman filter (module docstring). Shapes: n states, m inputs, p outputs.
+
+    ``prediction_period`` in seconds (default: the model's Ts; required for continuous
+    models, which are sampled by ZOH + Van Loan). Q, R, N, x0, P0 override the model's
+    (see :func:`kf_estimator.estimators.common.with_overrides`).
+    """
+
+    def __init__(self, model: StateSpaceModel, prediction_period: float | None = None,
+                 steady_state: bool = False, use_model_gain: bool = False,
+                 Q: object = None, R: object = None, N: object = None, x0: object = None, P0: object = None,
+                 freeze_tol: float = 1e-11) -> None:
+        super().__init__()
+        sys = discrete_system(model, prediction_period, Q=Q, R=R, N=N, x0=x0, P0=P0)
+        if use_model_gain and sys.K is None:
+            raise ValueError(
+                f"option 'use_model_gain': model '{model.name}' has no discrete innovations gain K "
+                f"(it is {'continuous' if not model.is_discrete else 'given in Q/R form'}); "
+                "use the Riccati gain instead (steady_state=True or the time-varying filter)"
+            )
+        self.system: DiscreteSystem = sys
+        self.n, self.m, self.p, self.Ts = sys.n, sys.m, sys.p, sys.Ts
+        self.steady_state = bool(steady_state)
+        self.use_model_gain = bool(use_model_gain)
+        self.freeze_tol = float(freeze_tol)
+        self._A, self._B, self._C, self._D, self._G = sys.A, sys.B, sys.C, sys.D, sys.G
+        self._Q, self._R, self._N = sys.Q, sys.R, sys.N
+        self._has_D = bool(np.any(sys.D != 0.0))
+        self._corr = sys.correlated
+        GQG = sys.G @ sys.Q @ sys.G.T
+        self._GQG = 0.5 * (GQG + GQG.T)
+        self._noise_scale = float(np.max(np.abs(self._GQG))) if self._GQG.size else 0.0
+        self._eye = np.eye(self.n)
+        self._all = np.ones(self.p, dtype=bool)
+        self._nan_p = np.full(self.p, np.nan)
+        self.design: SteadyStateDesign | None = None
+        self._P_fixed: np.ndarray | None = None
+        if self.steady_state:
+            if self.use_model_gain:
+                self._P_fixed = self._model_gain_covariance()
+            else:
+                self.design = dare_design(sys.A, sys.C, sys.G, sys.Q, sys.R, sys.N)
+                self._P_fixed = self.design.P
+        self._cache: dict[bytes, _Constants] = {}
+        self.reset()
+
+    # -- set-up helpers ------------------------------------------------------------------
+    def _model_gain_covariance(self) -> np.ndarray:
+        """Steady covariance of the fixed-gain predictor (discrete Lyapunov, scipy)."""
+        from scipy.linalg import solve_discrete_lyapunov
+
+        F, Qp = self._fixed_gain_terms(self._all)
+        if np.max(np.abs(np.linalg.eigvals(F))) >= 1.0:
+            raise ValueError(
+                f"option 'use_model_gain': the model's predictor A - K C is unstable "
+                f"(spectral radius {np.max(np.abs(np.linalg.eigvals(F))):.4g}); no steady covariance exists"
+            )
+        P = solve_discrete_lyapunov(F, Qp)
+        return 0.5 * (P + P.T)
+
+    def _fixed_gain_terms(self, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(F = A - K_s C_s, Qp = GQG' - G N_s K_s' - K_s N_s' G' + K_s R_s K_s') for the measured rows."""
+        K = self.system.K[:, mask]
+        Cs, Rs, Ns = self._C[mask], self._R[np.ix_(mask, mask)], self._N[:, mask]
+        GNK = self._G @ Ns @ K.T
+        Qp = self._GQG - GNK - GNK.T + K @ Rs @ K.T
+        return self._A - K @ Cs, 0.5 * (Qp + Qp.T)
+
+    def _constants(self, mask: np.ndarray, P: np.ndarray) -> _Constants:
+        """Gains of a correction of the rows ``mask`` from the prior covariance P."""
+        full = bool(mask.all())
+        idx = None if full else np.flatnonzero(mask)
+        Cs = self._C if full else self._C[mask]
+        Ds = self._D if full else self._D[mask]
+        Rs = self._R if full else self._R[np.ix_(mask, mask)]
+        if self.use_model_gain:
+            K = self.system.K[:, mask]
+            S = Cs @ P @ Cs.T + Rs
+            S = 0.5 * (S + S.T)
+            M = np.zeros((self.n, int(mask.sum())))
+            return _Constants(idx, self._A, self._B, self._C, self._D, M, K, S, inverse_spd(S), P, P)
+        Ns = self._N[:, mask] if self._corr else None
+        c = joseph_correct(np.zeros(self.n), P, np.zeros(int(mask.sum())), Cs, Rs, Ns, self._Q, self._eye)
+        Kp = self._A @ c.M
+        if Ns is not None:
+            Kp = Kp + self._G @ (Ns @ c.S_inv)
+        return _Constants(idx, self._A, self._B, self._C, self._D, c.M, Kp, c.S, c.S_inv, c.P, P)
+
+    def _fast_constants(self, mask_key: bytes | None, mask: np.ndarray) -> _Constants | None:
+        """Constants for a fast step, or None when the covariance is still moving."""
+        if self._P_fixed is not None:
+            key = mask_key if mask_key is not None else b"all"
+            c = self._cache.get(key)
+            if c is None:
+                c = self._cache[key] = self._constants(mask, self._P_fixed)
+            return c
+        if mask_key is None and self._frozen is not None:
+            return self._frozen
+        return None
+
+    # -- interface -----------------------------------------------------------------------
+    def reset(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
+        """Back to x(0|-1) = x0, P(0|-1) = P0 (the model's unless given); counts nothing."""
+        self._x = (self.system.x0 if x0 is None else np.asarray(x0, dtype=float).reshape(self.n)).copy()
+        if self._P_fixed is not None:
+            self._P = self._P_fixed
+        else:
+            self._P = (self.system.P0 if P0 is None else np.asarray(P0, dtype=float).reshape(self.n, self.n)).copy()
+        self._pending: tuple | None = None
+        self._frozen: _Constants | None = None
+        self._P_last_prior: np.ndarray | None = None
+        self._still = 0
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._x
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._P
+
+    def output(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        y = self._C @ self._x
+        if self._has_D:
+            y = y + self._D @ u
+        S = self._C @ self._P @ self._C.T + self._R
+        return y, 0.5 * (S + S.T)
+
+    def _measure(self, y: np.ndarray) -> tuple[np.ndarray, bytes | None]:
+        """(finite mask (p,), cache key or None for all measured); counts non-finite entries."""
+        if math.isfinite(float(y @ y)):
+            return self._all, None
+        mask = np.isfinite(y)
+        if mask.all():
+            return self._all, None
+        self.health.nonfinite_measurements += int(self.p - mask.sum())
+        return mask, mask.tobytes()
+
+    def correct(self, y: np.ndarray, u: np.ndarray) -> StepResult:
+        y = np.asarray(y, dtype=float).reshape(self.p)
+        mask, key = self._measure(y)
+        return self._correct(y, u, mask, key)
+
+    def _correct(self, y: np.ndarray, u: np.ndarray, mask: np.ndarray, key: bytes | None) -> StepResult:
+        y_pred, S_full = self.output(u)
+        q = int(mask.sum())
+        if q == 0:
+            self._pending = None
+            return StepResult(y_pred=y_pred, innovation=self._nan_p.copy(), S=S_full, nis=float("nan"),
+                              n_measured=0, y_corr=y_pred, x=self._x, P=self._P, corrected=False)
+        e = (y - y_pred)[mask]
+        innovation = np.full(self.p, np.nan)
+        innovation[mask] = e
+        c = self._fast_constants(key, mask)
+        if c is not None or self.use_model_gain:
+            if c is None:
+                c = self._constants(mask, self._P)
+            x_c = self._x + c.M @ e
+            P_c = c.P_post
+            nis = float(e @ c.S_inv @ e)
+            if self.use_model_gain:
+                self._pending = ("gain", c.Kp @ e, mask)
+            else:
+                self._pending = ("fixed", (c.Kp - self._A @ c.M) @ e)
+        else:
+            Cs = self._C[mask] if key is not None else self._C
+            Rs = self._R[np.ix_(mask, mask)] if key is not None else self._R
+            Ns = (self._N[:, mask] if key is not None else self._N) if self._corr else None
+            corr = joseph_correct(self._x, self._P, e, Cs, Rs, Ns, self._Q, self._eye)
+            x_c, P_c, nis = corr.x, corr.P, corr.nis
+            self._pending = ("joseph", corr, key is None)
+        y_corr = self._C @ x_c
+        if self._has_D:
+            y_corr = y_corr + self._D @ u
+        self._x, self._P = x_c, P_c
+        return StepResult(y_pred=y_pred, innovation=innovation, S=S_full, nis=nis, n_measured=q,
+                          y_corr=y_corr, x=x_c, P=P_c, corrected=True)
+
+    def predict(self, u: np.ndarray) -> None:
+        u = np.asarray(u, dtype=float).reshape(self.m)
+        pend, self._pending = self._pending, None
+        x_next = self._A @ self._x + self._B @ u
+        full_correction = False
+        if pend is None:
+            P_next = None if self._P_fixed is not None else predict_covariance(self._A, self._P, self._G, self._GQG)
+        elif pend[0] == "fixed":
+            x_next += pend[1]
+            P_next = None if self._P_fixed is not None else self._frozen.P_prior
+            full_correction = True
+        elif pend[0] == "gain":
+            x_next += pend[1]
+            if self._P_fixed is None:
+                F, Qp = self._fixed_gain_terms(pend[2])
+                P_next = F @ self._P @ F.T + Qp
+                P_next = 0.5 * (P_next + P_next.T)
+                full_correction = bool(pend[2].all())
+            else:
+                P_next = None
+        else:
+            corr = pend[1]
+            if corr.w_hat is not None:
+                x_next += self._G @ corr.w_hat
+            P_next = predict_covariance(self._A, self._P, self._G, self._GQG, corr.X, corr.Qw)
+            full_correction = pend[2]
+        self._x = x_next
+        if P_next is None:
+            self._P = self._P_fixed
+        else:
+            self._update_freeze(P_next, full_correction)
+            self._P = P_next
+        self._guard()
+
+    def _update_freeze(self, P_next: np.ndarray, full_correction: bool) -> None:
+        """Freeze the gains once the prior covariance has stopped moving (``FREEZE_STEPS`` steps in a row
+        with ``max|P(k+1|k) - P(k|k-1)| <= freeze_tol * scale``) under full corrections."""
+        if not full_correction or self.freeze_tol <= 0.0:
+            self._frozen, self._P_last_prior, self._still = None, None, 0
+            return
+        last, self._P_last_prior = self._P_last_prior, P_next
+        if last is None or self._frozen is not None:
+            return
+        scale = max(float(np.max(np.abs(P_next))), self._noise_scale)
+        if float(np.max(np.abs(P_next - last))) <= self.freeze_tol * scale:
+            self._still += 1
+            if self._still >= FREEZE_STEPS:
+                self._frozen = self._constants(self._all, P_next)
+        else:
+            self._still = 0
+
+    def _guard(self) -> None:
+        """Divergence guard: a non-finite state or covariance resets the filter (counted)."""
+        s = float(self._x @ self._x)
+        if not math.isfinite(s) or (self._P is not self._P_fixed and not np.isfinite(self._P[0, 0] + self._P.sum())):
+            self.health.resets += 1
+            self.reset()
+
+    def step(self, u: np.ndarray | None, y: np.ndarray | None) -> StepResult:
+        """``Estimator.step`` with a fused fast path once the gains are constant (same numbers)."""
+        u = self.clean_input(u)
+        if y is None:
+            return self._step_no_measurement(u)
+        y = np.asarray(y, dtype=float).reshape(self.p)
+        mask, key = self._measure(y)
+        c = self._fast_constants(key, mask) if self._pending is None else None
+        if c is None or self.use_model_gain and self._P_fixed is None:
+            result = self._correct(y, u, mask, key)
+            self.predict(u)
+            return result
+        n, p = self.n, self.p
+        v = c.W @ np.concatenate((self._x, u))       # [y_pred; A x + B u]
+        y_pred = v[:p]
+        e = (y - y_pred) if c.idx is None else (y[c.idx] - y_pred[c.idx])
+        g = c.H @ e                                   # [M e; Kp e; C M e]
+        x_c = self._x + g[:n]
+        x_next = v[p:] + g[n:2 * n]
+        self._x = x_next
+        y_corr = y_pred + g[2 * n:]
+        if c.sinv11 is not None:
+            e0 = float(e[0])
+            nis = e0 * e0 * c.sinv11
+        else:
+            nis = float(e @ c.S_inv @ e)
+        if c.idx is None:
+            innovation, S = e, c.S
+        else:
+            innovation = np.full(p, np.nan)
+            innovation[c.idx] = e
+            S = self.output(u)[1]
+        if not math.isfinite(nis + float(x_next @ x_next)):
+            self._guard()
+        return StepResult(y_pred=y_pred, innovation=innovation, S=S, nis=nis, n_measured=len(e),
+                          y_corr=y_corr, x=x_c, P=c.P_post, corrected=True)
+
+    def _step_no_measurement(self, u: np.ndarray) -> StepResult:
+        y_pred, S = self.output(u)
+        result = StepResult(y_pred=y_pred, innovation=self._nan_p.copy(), S=S, nis=float("nan"), n_measured=0,
+                            y_corr=y_pred, x=self._x, P=self._P, corrected=False)
+        self.predict(u)
+        return result
+
+    def forecast(self, u: np.ndarray, horizon: int) -> np.ndarray:
+        """y for the next ``horizon`` steps (horizon, p) from the held state, ``u`` (m,) held or (horizon, m).
+
+        Between ``correct`` and ``predict`` the pending time update of the current step is applied
+        first (with the first input row), so the rows are always the outputs after the current step.
+        """
+        U = forecast_inputs(u, horizon, self.m)
+        x = self._x.copy()
+        if self._pending is not None:
+            kind = self._pending[0]
+            x = self._A @ x + self._B @ U[0]
+            if kind in ("fixed", "gain"):
+                x += self._pending[1]
+            elif self._pending[1].w_hat is not None:
+                x += self._G @ self._pending[1].w_hat
+        out = np.empty((horizon, self.p))
+        for i in range(horizon):
+            out[i] = self._C @ x + self._D @ U[i]
+            x = self._A @ x + self._B @ U[i]
+        return out
+

@@ -1,0 +1,248 @@
+"""Vectorised bootstrap particle filter with Gaussian noise, log-weights and systematic resampling.
+
+Particles X (Np, n) with log-weights; additive Gaussian noise as in the other filters
+(``x+ = f(x, u) + G w``, ``y = h(x, u) + v``, E[ww'] = Q, E[vv'] = R, E[wv'] = N):
+
+* correction: ``log w_i += -1/2 v_i' Rs^-1 v_i`` with ``v_i = y_s - h_s(x_i, u)`` over the measured
+  entries; estimate = weighted mean / covariance; systematic resampling when the effective sample
+  size ``1 / sum w_i^2`` falls below ``resample_threshold * Np`` (default 0.5);
+* prediction: ``x_i+ = f(x_i, u) + G w_i`` with ``w_i ~ N(Ns Rs^-1 v_i, Q - Ns Rs^-1 Ns')`` after a
+  correction (w given that particle's measurement noise v_i: exact for Gaussian noise) and
+  ``w_i ~ N(0, Q)`` otherwise. Only the non-zero directions of the noise covariance are drawn.
+
+Reproducible: every random number comes from ``numpy.random.default_rng(seed)``; ``reset``
+re-seeds. ``f``/``h`` (vectorised: X (Np, n), u (m,) -> (Np, n) / (Np, p)) default to the sampled
+linear model. Rs must be positive definite (a likelihood needs it).
+"""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+
+from ..model.statespace import StateSpaceModel
+from .base import Estimator, StepResult
+from .common import discrete_system, forecast_inputs
+from .design import psd_sqrt
+from .gaussian import inverse_spd
+
+Function = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def reduced_factor(M: np.ndarray, tol: float = 1e-12) -> np.ndarray:
+    """Factor L (k, r) with L L' = M keeping only the r eigen-directions above tol * max eigenvalue."""
+    lam, V = np.linalg.eigh(0.5 * (M + M.T))
+    top = float(lam.max()) if lam.size else 0.0
+    keep = lam > tol * top if top > 0 else np.zeros(lam.shape, dtype=bool)
+    return V[:, keep] * np.sqrt(lam[keep])
+
+
+def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Indices (Np,) of a systematic resample of normalised ``weights`` (Np,)."""
+    Np = weights.size
+    positions = (rng.random() + np.arange(Np)) / Np
+    cdf = np.cumsum(weights)
+    cdf[-1] = 1.0
+    return np.searchsorted(cdf, positions, side="right").clip(max=Np - 1)
+
+
+class ParticleFilter(Estimator):
+    """Particle filter (module docstring); ``particles`` >= 2, ``seed`` int or None."""
+
+    def __init__(self, model: StateSpaceModel, prediction_period: float | None = None,
+                 particles: int = 1000, seed: int | None = 0, resample_threshold: float = 0.5,
+                 f: Function | None = None, h: Function | None = None,
+                 Q: object = None, R: object = None, N: object = None, x0: object = None, P0: object = None) -> None:
+        super().__init__()
+        if isinstance(particles, bool) or not isinstance(particles, (int, np.integer)) or particles < 2:
+            raise ValueError(f"option 'particles': expected an integer >= 2, found {particles!r}")
+        if not (isinstance(resample_threshold, (int, float)) and 0.0 <= resample_threshold <= 1.0):
+            raise ValueError(f"option 'resample_threshold': expected a fraction in [0, 1], found {resample_threshold!r}")
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
+            raise ValueError(f"option 'seed': expected an integer or None, found {seed!r}")
+        sys = discrete_system(model, prediction_period, Q=Q, R=R, N=N, x0=x0, P0=P0)
+        if np.min(np.linalg.eigvalsh(sys.R)) <= 0.0:
+            raise ValueError(f"option 'R': the particle filter needs a positive definite measurement noise "
+                             f"covariance, found eigenvalues {np.linalg.eigvalsh(sys.R).tolist()}")
+        self.system = sys
+        self.n, self.m, self.p, self.Ts = sys.n, sys.m, sys.p, sys.Ts
+        self.particles = int(particles)
+        self.seed = seed
+        self.resample_threshold = float(resample_threshold)
+        A, B, C, D = sys.A, sys.B, sys.C, sys.D
+        self._AT, self._B, self._CT, self._D = np.ascontiguousarray(A.T), B, np.ascontiguousarray(C.T), D
+        self._f = f
+        self._h = h
+        self._G, self._Q, self._R, self._N = sys.G, sys.Q, sys.R, sys.N
+        self._corr = sys.correlated
+        self._noise0 = reduced_factor(sys.G @ sys.Q @ sys.G.T).T.copy()   # (r, n): w-draws @ this
+        self._cache: dict[bytes, tuple] = {}
+        self.resamples = 0
+        self.reset()
+
+    # -- model functions ---------------------------------------------------------------
+    def _fx(self, X: np.ndarray, u: np.ndarray) -> np.ndarray:
+        if self._f is None:
+            out = X @ self._AT
+            out += self._B @ u
+            return out
+        return np.asarray(self._f(X, u), dtype=float).reshape(X.shape[0], self.n)
+
+    def _hx(self, X: np.ndarray, u: np.ndarray) -> np.ndarray:
+        if self._h is None:
+            out = X @ self._CT
+            out += self._D @ u
+            return out
+        return np.asarray(self._h(X, u), dtype=float).reshape(X.shape[0], self.p)
+
+    def _mask_terms(self, mask: np.ndarray) -> tuple:
+        """(Rs^-1 (q, q), noise mean map (q, n) = (G Ns Rs^-1)', noise factor (r, n)) for a mask."""
+        key = mask.tobytes()
+        t = self._cache.get(key)
+        if t is None:
+            Rs = self._R[np.ix_(mask, mask)]
+            Ri = inverse_spd(Rs)
+            if self._corr:
+                Ns = self._N[:, mask]
+                J = Ns @ Ri                                   # (g, q)
+                Qw = self._Q - J @ Ns.T
+                mean_map = (self._G @ J).T.copy()             # (q, n)
+                factor = reduced_factor(self._G @ Qw @ self._G.T).T.copy()
+            else:
+                mean_map, factor = None, self._noise0
+            t = self._cache[key] = (Ri, mean_map, factor)
+        return t
+
+    # -- interface ---------------------------------------------------------------------
+    def reset(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
+        """Draw fresh particles from N(x0, P0) (the model's unless given) with the re-seeded generator."""
+        self._rng = np.random.default_rng(self.seed)
+        x0 = self.system.x0 if x0 is None else np.asarray(x0, dtype=float).reshape(self.n)
+        P0 = self.system.P0 if P0 is None else np.asarray(P0, dtype=float).reshape(self.n, self.n)
+        L = psd_sqrt(P0)
+        self._X = x0 + self._rng.standard_normal((self.particles, self.n)) @ L.T
+        self._w = np.full(self.particles, 1.0 / self.particles)
+        self._logw = np.log(self._w)
+        self._pending: tuple | None = None
+        self._stats: tuple | None = None
+
+    @property
+    def weights(self) -> np.ndarray:
+        """Normalised weights (Np,)."""
+        return self._w
+
+    @property
+    def log_weights(self) -> np.ndarray:
+        """Normalised log-weights (Np,)."""
+        return self._logw
+
+    @property
+    def ess(self) -> float:
+        """Effective sample size 1 / sum w^2."""
+        return 1.0 / float(self._w @ self._w)
+
+    def _moments(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._stats is None:
+            x = self._w @ self._X
+            dX = self._X - x
+            P = (dX.T * self._w) @ dX
+            self._stats = (x, 0.5 * (P + P.T))
+        return self._stats
+
+    @property
+    def x(self) -> np.ndarray:
+        return self._moments()[0]
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._moments()[1]
+
+    def _output_stats(self, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        y = self._w @ Y
+        dY = Y - y
+        S = (dY.T * self._w) @ dY + self._R
+        return y, 0.5 * (S + S.T)
+
+    def output(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self._output_stats(self._hx(self._X, np.asarray(u, dtype=float).reshape(self.m)))
+
+    def correct(self, y: np.ndarray, u: np.ndarray) -> StepResult:
+        y = np.asarray(y, dtype=float).reshape(self.p)
+        u = np.asarray(u, dtype=float).reshape(self.m)
+        finite = math.isfinite(float(y @ y))
+        mask = np.ones(self.p, dtype=bool) if finite else np.isfinite(y)
+        q = int(mask.sum())
+        self.health.nonfinite_measurements += self.p - q
+        Y = self._hx(self._X, u)
+        y_pred, S_full = self._output_stats(Y)
+        self._pending = None
+        if q == 0:
+            x, P = self._moments()
+            return StepResult(y_pred=y_pred, innovation=np.full(self.p, np.nan), S=S_full, nis=float("nan"),
+                              n_measured=0, y_corr=y_pred, x=x, P=P, corrected=False)
+        Ri, mean_map, factor = self._mask_terms(mask)
+        V = y[mask] - (Y if q == self.p else Y[:, mask])         # (Np, q) per-particle residuals
+        if q == 1:
+            loglik = (-0.5 * Ri[0, 0]) * (V[:, 0] * V[:, 0])
+        else:
+            loglik = -0.5 * np.einsum("ij,jk,ik->i", V, Ri, V)
+        logw = self._logw + loglik
+        logw -= logw.max()
+        w = np.exp(logw)
+        total = w.sum()
+        w /= total
+        self._w = w
+        self._logw = logw - math.log(total)
+        self._stats = None
+        x, P = self._moments()
+        y_corr = w @ Y
+        e = y[mask] - y_pred[mask]
+        S = S_full[np.ix_(mask, mask)] if q < self.p else S_full
+        nis = float(e @ inverse_spd(S) @ e)
+        if 1.0 / float(w @ w) < self.resample_threshold * self.particles:
+            idx = systematic_resample(w, self._rng)
+            self._X = self._X[idx]
+            V = V[idx]
+            self._w = np.full(self.particles, 1.0 / self.particles)
+            self._logw = np.log(self._w)
+            self.resamples += 1
+            self._stats = (x, P)   # the estimate is the pre-resampling (lower variance) one
+        self._pending = (V, mean_map, factor)
+        innovation = np.full(self.p, np.nan)
+        innovation[mask] = e
+        return StepResult(y_pred=y_pred, innovation=innovation, S=S_full, nis=nis, n_measured=q,
+                          y_corr=y_corr, x=x, P=P, corrected=True)
+
+    def predict(self, u: np.ndarray) -> None:
+        u = np.asarray(u, dtype=float).reshape(self.m)
+        pend, self._pending = self._pending, None
+        X = self._fx(self._X, u)
+        if pend is None:
+            factor = self._noise0
+        else:
+            V, mean_map, factor = pend
+            if mean_map is not None:
+                X += V @ mean_map
+        if factor.shape[0]:
+            X += self._rng.standard_normal((self.particles, factor.shape[0])) @ factor
+        self._stats = None
+        if not math.isfinite(float(np.sum(X))):
+            self.health.resets += 1
+            self.reset()
+            return
+        self._X = X
+
+    def forecast(self, u: np.ndarray, horizon: int) -> np.ndarray:
+        """Weighted-mean outputs of the next ``horizon`` steps (horizon, p), noise-free particle propagation."""
+        U = forecast_inputs(u, horizon, self.m)
+        X = self._X
+        if self._pending is not None:
+            X = self._fx(X, U[0])
+            if self._pending[1] is not None:
+                X = X + self._pending[0] @ self._pending[1]
+        out = np.empty((horizon, self.p))
+        for i in range(horizon):
+            out[i] = self._w @ self._hx(X, U[i])
+            X = self._fx(X, U[i])
+        return out

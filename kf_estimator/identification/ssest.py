@@ -1,0 +1,261 @@
+"""``ssest``: black-box state-space identification with order selection (MATLAB ``ssest`` workflow).
+
+1. checks the record (finite values, enough samples for every order, persistently exciting input);
+2. CVA subspace estimate (:mod:`.subspace`) for every order in ``orders``; each is scored on the
+   estimation data by its one-step prediction errors: loss det(E'E/N), FPE, AIC with
+   d = n (m + 2 p) [+ p m with feedthrough] [+ n estimated initial states] free parameters;
+3. order choice (non-interactive): the minimum AIC over the stable candidates, then the smallest
+   order whose AIC is within one order's worth of AIC penalty (2 (m + 2 p)) of that minimum
+   (parsimony rule against the flat AIC tail of over-fitted orders);
+4. PEM refinement of the chosen order (:mod:`.pem_ss`), in discrete time or, for
+   ``domain="continuous"``, in continuous time after an inverse-ZOH conversion; the refined
+   model is kept only if it predicts better than the subspace start.
+
+The returned model is in innovations form: K (n, p) and noise_variance = innovation covariance
+(discrete) or innovation spectral density = discrete innovation covariance x Ts (continuous,
+consistent with :func:`kf_estimator.model.discretise.discretise`'s R_d = R / Ts).
+"""
+from __future__ import annotations
+
+import time
+import warnings
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..data.dataset import IOData
+from ..model.statespace import Signal, StateSpaceModel
+from . import metrics
+from .errors import IdentificationError
+from .pem_ss import unpacker, d2c, theta_names
+from .pem_ss import pem as pem_refine
+from .result import IdentResult
+from .simulate import free_response, predictor_matrices, residuals
+from .subspace import Subspace, SubspaceModel, hankel_rows
+
+#: at least this many samples per free parameter (times the number of outputs)
+MIN_SAMPLES_PER_PARAMETER = 2
+
+
+def n_parameters(n: int, m: int, p: int, feedthrough: bool, estimate_x0: bool) -> int:
+    """Identifiable parameter count of a free innovations model: n (m + 2p) [+ p m] [+ n]."""
+    return n * (m + 2 * p) + (p * m if feedthrough else 0) + (n if estimate_x0 else 0)
+
+
+def _check_data(data: IOData, orders: list[int], feedthrough: bool, estimate_x0: bool) -> None:
+    bad = ~np.all(np.isfinite(np.hstack([data.u, data.y])), axis=1)
+    if bad.any():
+        rows = np.flatnonzero(bad)
+        raise IdentificationError(
+            f"data '{data.name}': {len(rows)} sample(s) with NaN/Inf values (first at index {rows[0]}); "
+            "identification needs a gap-free record: remove or interpolate them, or use a clean segment")
+    if data.p == 0:
+        raise IdentificationError(f"data '{data.name}' has no output channel")
+    if any(n < 1 for n in orders):
+        raise IdentificationError(f"model orders must be >= 1, found {orders}")
+    n_max = max(orders)
+    d = n_parameters(n_max, data.m, data.p, feedthrough, estimate_x0)
+    need = MIN_SAMPLES_PER_PARAMETER * d // data.p + 1
+    if data.N < need:
+        raise IdentificationError(
+            f"order {n_max} is too high for data '{data.name}': {d} free parameters need at least "
+            f"{need} samples, the record has {data.N}; lower the order or use more data")
+    if data.m:
+        # persistent excitation of order 2 n_max: rank of the input block Hankel matrix
+        depth = 2 * n_max
+        M = data.N - depth + 1
+        if M < depth * data.m:
+            raise IdentificationError(
+                f"order {n_max} is too high for data '{data.name}': {data.N} samples cannot show the "
+                f"input is persistently exciting of order {depth}")
+        us = data.u - data.u.mean(axis=0)
+        scale = np.where(us.std(axis=0) > 0, us.std(axis=0), 1.0)
+        H = hankel_rows(data.u / scale, 0, depth, M, 1)
+        s = np.linalg.svd(H / np.sqrt(M), compute_uv=False)
+        rank = int(np.sum(s > 1e-8 * s[0])) if s[0] > 0 else 0
+        if rank < depth * data.m:
+            pe = rank // max(data.m, 1)
+            raise IdentificationError(
+                f"inputs of data '{data.name}' are not persistently exciting enough for order {n_max}: "
+                f"the input Hankel matrix of depth {depth} has rank {rank} < {depth * data.m} "
+                f"(excitation order about {pe}); use a richer input or orders <= {max(pe // 2, 0)}")
+
+
+def default_horizons(N: int, m: int, p: int, n_max: int) -> tuple[int, int, int]:
+    """(r, sy, su): r = max(15, n_max + 1), past = round(2.6 r) (the seed's 15 39 39), shrunk to fit N."""
+    r = max(15, n_max + 1)
+    past = int(round(2.6 * r))
+
+    def fits(rr: int, pp: int) -> bool:
+        return N - pp - rr + 1 >= 4 * (rr + pp) * (m + p)
+
+    while not fits(r, past) and past > max(r, 2):
+        past -= 1
+    while not fits(r, past) and r > n_max + 1:
+        r -= 1
+        past = min(past, int(round(2.6 * r)))
+    return r, past, past
+
+
+def _model(A, B, C, D, K, Lam, Ts, data: IOData, name: str) -> StateSpaceModel:
+    return StateSpaceModel(
+        A=A, B=B, C=C, D=D, Ts=Ts, K=K, noise_variance=0.5 * (Lam + Lam.T),
+        inputs=[Signal(nm, un) for nm, un in zip(data.input_names, data.input_units)],
+        outputs=[Signal(nm, un) for nm, un in zip(data.output_names, data.output_units)],
+        name=name)
+
+
+def _stable(A: np.ndarray, continuous: bool) -> bool:
+    lam = np.linalg.eigvals(A)
+    return bool(np.all(lam.real < 0)) if continuous else bool(np.all(np.abs(lam) < 1))
+
+
+def _score(model: StateSpaceModel, data: IOData, d: int, estimate_x0: bool, Ts: float | None):
+    """(residuals, x0) of one-step prediction on data, x0 by least squares when asked."""
+    x0 = np.zeros(model.n)
+    if estimate_x0:
+        A, B, C, D, K = predictor_matrices(model, Ts)
+        E = residuals(model, data.u, data.y, x0=x0, Ts=Ts)
+        Phi = free_response(A - K @ C, C, data.N).reshape(-1, model.n)
+        x0 = np.linalg.lstsq(Phi, E.ravel(), rcond=None)[0]
+    return residuals(model, data.u, data.y, x0=x0, Ts=Ts), x0
+
+
+def ssest(data: IOData, orders: int | Sequence[int], domain: str = "discrete",
+          horizons: tuple[int, int, int] | None = None, feedthrough: bool = False,
+          initial_state: str = "zero", pem: bool = True,
+          progress: Callable[[str], None] | None = None) -> IdentResult:
+    """Identify an innovations state-space model of the best order in ``orders`` from ``data``.
+
+    domain "discrete" (model Ts = data.Ts) or "continuous"; horizons (r, sy, su) as MATLAB's
+    N4Horizon (default :func:`default_horizons`); initial_state "zero" or "estimate".
+    Returns an :class:`IdentResult` whose ``criteria["orders"]`` has one row per order tried.
+    """
+    t_start = time.perf_counter()
+    say = progress or (lambda _msg: None)
+    if domain not in ("discrete", "continuous"):
+        raise IdentificationError(f"domain must be 'discrete' or 'continuous', found {domain!r}")
+    if initial_state not in ("zero", "estimate"):
+        raise IdentificationError(f"initial_state must be 'zero' or 'estimate', found {initial_state!r}")
+    order_list = sorted({int(orders)} if np.isscalar(orders) else {int(o) for o in orders})
+    if not order_list:
+        raise IdentificationError("orders is empty: give one order or a range such as 1:10")
+    estimate_x0 = initial_state == "estimate"
+    _check_data(data, order_list, feedthrough, estimate_x0)
+    m, p, Ts = data.m, data.p, data.Ts
+    hz = tuple(int(h) for h in horizons) if horizons is not None else default_horizons(
+        data.N, m, p, max(order_list))
+    if len(hz) != 3:
+        raise IdentificationError(f"horizons must be (r, sy, su), found {horizons!r}")
+    sub = Subspace(data.u, data.y, hz)
+    if max(order_list) > sub.max_order:
+        raise IdentificationError(
+            f"order {max(order_list)} needs a future horizon r > {max(order_list) // p}; "
+            f"horizons are {hz} (raise r)")
+    say(f"subspace (CVA) with horizons r, sy, su = {hz}; canonical correlations "
+        + " ".join(f"{s:.3f}" for s in sub.singular_values[: max(order_list) + 1]))
+
+    rows: list[dict] = []
+    cands: dict[int, tuple[SubspaceModel, np.ndarray, np.ndarray]] = {}
+    for n in order_list:
+        sm = sub.model(n, feedthrough)
+        mod = _model(sm.A, sm.B, sm.C, sm.D, sm.K, sm.noise_variance, Ts, data, f"n4sid{n}")
+        d = n_parameters(n, m, p, feedthrough, estimate_x0)
+        E, x0 = _score(mod, data, d, estimate_x0, None)
+        row = {
+            "order": n, "hankel_sv": float(sub.singular_values[n - 1]),
+            "loss": metrics.loss_function(E), "aic": metrics.aic(E, d), "fpe": metrics.fpe(E, d),
+            "n_parameters": d, "fit_prediction": [float(f) for f in metrics.fit_percent(data.y, data.y - E)],
+            "stable": _stable(sm.A, False), "stabilised": sm.stabilised,
+        }
+        rows.append(row)
+        cands[n] = (sm, E, x0)
+        say(f"order {n}: AIC {row['aic']:.1f}, FPE {row['fpe']:.4g}, loss {row['loss']:.4g}"
+            + (" (stabilised)" if sm.stabilised else ""))
+    chosen, rule = _choose(rows, m, p)
+    for r in rows:
+        r["chosen"] = r["order"] == chosen
+    say(f"chosen order {chosen} ({rule})")
+
+    sm, E_sub, x0_sub = cands[chosen]
+    notes = list(sm.notes)
+    theta = cov = rebuild = None
+    names: list[str] = []
+    pem_info: dict = {}
+    cont = domain == "continuous"
+    if cont:
+        Ac, Bc, Kc, dnotes = d2c(sm.A, sm.B, sm.K, Ts)
+        notes += dnotes
+        start = (Ac, Bc, sm.C, sm.D, Kc, sm.noise_variance * Ts)
+        model_ts = None
+    else:
+        start = (sm.A, sm.B, sm.C, sm.D, sm.K, sm.noise_variance)
+        model_ts = Ts
+    model = _model(*start, model_ts, data, "ssest")
+    E, x0 = _score(model, data, 0, estimate_x0, Ts) if cont else (E_sub, x0_sub)
+    method = "CVA subspace"
+    if pem:
+        t0 = time.perf_counter()
+        fit = pem_refine(*start[:5], data.u, data.y, Ts, domain=domain, feedthrough=feedthrough,
+                         initial_state=initial_state, noise_variance=start[5])
+        pem_info = {"nfev": fit.nfev, "message": fit.message, "seconds": time.perf_counter() - t0}
+        cand = _model(fit.A, fit.B, fit.C, fit.D, fit.K, fit.noise_variance, model_ts, data, "ssest")
+        keep = metrics.loss_function(fit.residuals) <= metrics.loss_function(E) * (1 + 1e-9)
+        if keep and not _stable(fit.A, cont) and _stable(model.A, cont):
+            keep = False
+            notes.append("PEM optimum unstable: the stable subspace estimate is kept")
+        if keep:
+            model, E, x0, method = cand, fit.residuals, fit.x0, "CVA subspace + PEM"
+            notes += fit.notes
+            theta, cov, names = fit.theta, fit.covariance, fit.theta_names
+        else:
+            notes.append("PEM did not improve the prediction error: subspace estimate kept")
+        say(f"PEM: {fit.nfev} evaluations, {pem_info['seconds']:.2f} s, kept={keep}")
+    base = model
+    unpack = unpacker(base.n, m, p, feedthrough)
+    if theta is None:
+        theta = np.concatenate([base.A.ravel(), base.B.ravel(), base.C.ravel(), base.K.ravel()]
+                               + ([base.D.ravel()] if feedthrough else []))
+        names = theta_names(base.n, m, p, feedthrough)
+
+    def rebuild(th: np.ndarray, base=base, unpack=unpack) -> StateSpaceModel:
+        A, B, C, D, K = unpack(np.asarray(th, dtype=float))
+        return base.with_changes(A=A, B=B, C=C, D=D, K=K, provenance=dict(base.provenance))
+
+    stable = _stable(model.A, cont)
+    if not stable:
+        msg = (f"ssest: the identified order-{chosen} model is unstable "
+               f"(poles {np.round(np.linalg.eigvals(model.A), 4).tolist()})")
+        notes.append(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=2)
+    d = n_parameters(chosen, m, p, feedthrough, estimate_x0)
+    yhat = data.y - E
+    model.provenance = {
+        "method": f"ssest ({method})", "domain": domain, "data": data.name,
+        "chosen_order": chosen, "order_rule": rule, "horizons": list(hz),
+        "fit_estimation_percent": [float(f) for f in metrics.fit_percent(data.y, yhat)],
+        "fit_focus": "prediction", "fpe": metrics.fpe(E, d), "mse": [float(v) for v in metrics.mse(data.y, yhat)],
+        "loss": metrics.loss_function(E), "aic": metrics.aic(E, d), "n_parameters": d,
+        "initial_state": initial_state, "feedthrough": feedthrough, "stable": stable,
+        "warnings": notes, "seconds": time.perf_counter() - t_start,
+    }
+    if estimate_x0:
+        model.provenance["x0_estimation"] = [float(v) for v in x0]
+    return IdentResult(
+        model=model, theta=theta, theta_names=names, covariance=cov, rebuild=rebuild, residuals=E,
+        criteria={"orders": rows, "chosen_order": chosen, "order_rule": rule,
+                  "canonical_correlations": [float(s) for s in sub.singular_values],
+                  "horizons": list(hz), "x0": [float(v) for v in x0], "pem": pem_info})
+
+
+def _choose(rows: list[dict], m: int, p: int) -> tuple[int, str]:
+    """Chosen order and the rule text (see module docstring, step 3)."""
+    pool = [r for r in rows if r["stable"] and np.isfinite(r["aic"])] or rows
+    best = min(pool, key=lambda r: r["aic"])
+    margin = 2.0 * (m + 2 * p)
+    near = [r for r in pool if r["aic"] <= best["aic"] + margin and r["order"] <= best["order"]]
+    chosen = min(near, key=lambda r: r["order"])
+    rule = (f"minimum AIC at order {best['order']}; smallest stable order within {margin:g} "
+            f"(one order's AIC penalty) of it")
+    return int(chosen["order"]), rule
+

@@ -1,0 +1,572 @@
+"""The shared base of every estimator node: parameters, topics, time ordering, publishing.
+
+A node is an :class:`EstimatorNode` subclass that says which estimator it builds and
+declares that estimator's own parameters. Extension point (a complete node)::
+
+    from kf_estimator.nodes.base import EstimatorNode, run_node
+    from kf_estimator.nodes.params import ParamSpec
+
+    class UKFNode(EstimatorNode):
+        NODE_NAME = "ukf_node"              # default node name
+        ESTIMATOR = "ukf"                   # kind passed to build_estimator
+        PARAMETERS = (                      # the estimator's own parameters (validated)
+            ParamSpec("alpha", "float", 1e-3, "sigma-point spread", minimum=0, strict=True),
+        )
+
+        def estimator_options(self, values):        # own parameter values -> factory options
+            return {"alpha": values["alpha"]}
+
+    def main(argv=None):
+        return run_node(UKFNode, argv)
+
+Override :meth:`EstimatorNode.load_model` (model file -> model) or
+:meth:`EstimatorNode.build_estimator` (model -> Estimator) when the default
+``build_estimator(ESTIMATOR, model, prediction_period, Q=, R=, x0=, P0=, **options)`` does
+not fit (e.g. an ARMAX estimator built from the model's polynomial).
+
+Common parameters (:data:`COMMON`): model_file, inputs, outputs, topic_types,
+prediction_period, correction_every, horizon, reorder_window, sensor_timeout,
+time_jump_threshold, flush_timeout, Q, R, x0, P0, qos, qos_depth, frame_id, mode,
+diagnostics_period (plus ROS's use_sim_time).
+
+Topics (``<name>`` = :attr:`kf_estimator.data.channels.Channel.name` of an output channel,
+e.g. ``joint_states_velocity_0``), all published per grid step k with header stamp t_k:
+
+    ~/predicted/<name>       measurement type   y(k|k-1) (the N-step one between corrections)
+    ~/innovation/<name>      measurement type   y(k) - y(k|j), on corrected steps only
+    ~/innovation_std/<name>  measurement type   sqrt(S_ii) of y(k|j) (for +-3 sigma bounds), every step
+    ~/forecast/<name>        measurement type   y(k+horizon|k), stamp t_{k+horizon} (horizon > 0)
+    ~/state                  std_msgs/Float64MultiArray   x(k|k) (n,), every step
+    ~/nis                    std_msgs/Float64   NIS of the correction (corrected steps; same step
+                                                as the ~/innovation messages published with it)
+    /diagnostics             diagnostic_msgs/DiagnosticArray, every diagnostics_period seconds
+    ~/reset                  std_srvs/Trigger service
+
+Time (``mode: data``, the default): see :mod:`kf_estimator.nodes.scheduler`; a measurement is
+used on the grid step nearest to its stamp; inputs are held from their step on; corrections
+on steps where ``is_correction_step(k, correction_every)`` and a measurement fell on the step.
+``mode: timer``: one step every prediction_period on the node clock (sim time with
+use_sim_time), with the inputs last received and the measurements received since the last
+correction. Unstamped messages (std_msgs/Float64) take the node clock's time on arrival.
+"""
+from __future__ import annotations
+
+import math
+import os
+import signal
+import sys
+import threading
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Sequence
+
+import numpy as np
+
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.signals import SignalHandlerOptions
+from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
+from std_srvs.srv import Trigger
+
+from ..data.channels import Channel, ChannelError, parse_channel, read_channel
+from ..estimators.base import Estimator, StepResult
+from ..estimators.factory import build_estimator
+from ..estimators.multirate import is_correction_step
+from ..model.model_file import ModelFileError, load_model
+from ..model.statespace import StateSpaceModel
+from ..share import share_path
+from . import messages
+from .diagnostics import Counters, NISWindow, RateMeter, StepTimer
+from .params import ParameterError, ParamSpec, declare, matrix_param, unknown_names, validate_all
+from .scheduler import INPUT, MEASUREMENT, InputHold, ReorderBuffer, SensorWatch, Step, Verdict, seconds_to_ns
+
+DEFAULT_MODEL = "config/models/seed000_linsys2.yaml"
+DEFAULT_INPUTS = ["/robot_arm/motor_torque:wrench.torque.z"]
+DEFAULT_OUTPUTS = ["/robot_arm/joint_states:velocity[0]"]
+
+COMMON: tuple[ParamSpec, ...] = (
+    ParamSpec("model_file", "string", DEFAULT_MODEL,
+              "model file (kf_estimator/model/v1), absolute or relative to the package share folder"),
+    ParamSpec("inputs", "string_list", DEFAULT_INPUTS, "input channels TOPIC:FIELD, one per model input"),
+    ParamSpec("outputs", "string_list", DEFAULT_OUTPUTS, "measured output channels TOPIC:FIELD, one per model output"),
+    ParamSpec("topic_types", "string_list", None, "explicit topic types TOPIC:pkg/msg/Type", optional=True),
+    ParamSpec("prediction_period", "float", None, "prediction period in s (default: the model's Ts)",
+              optional=True, minimum=0.0, strict=True),
+    ParamSpec("correction_every", "int", 1, "correct on every N-th prediction step", minimum=1),
+    ParamSpec("horizon", "int", 0, "steps of the extra forecast on ~/forecast (0: none)", minimum=0),
+    ParamSpec("reorder_window", "float", 0.05, "reorder buffer length in s (data mode)", minimum=0.0),
+    ParamSpec("sensor_timeout", "float", 0.5, "s without a measurement before a sensor counts as timed out",
+              minimum=0.0, strict=True),
+    ParamSpec("time_jump_threshold", "float", 1.0, "backward/forward stamp jump in s that resets the estimator",
+              minimum=0.0, strict=True),
+    ParamSpec("flush_timeout", "float", 0.5,
+              "s of silence (steady clock) after which the reorder buffer is processed (0: never)", minimum=0.0),
+    ParamSpec("Q", "float_list", None, "process noise covariance override (diagonal or row-major full)",
+              optional=True),
+    ParamSpec("R", "float_list", None, "measurement noise covariance override (diagonal or row-major full)",
+              optional=True),
+    ParamSpec("x0", "float_list", None, "initial state override (n numbers)", optional=True),
+    ParamSpec("P0", "float_list", None, "initial covariance override (diagonal or row-major full)", optional=True),
+    ParamSpec("qos", "string", "sensor_data", "subscription QoS", choices=("sensor_data", "reliable")),
+    ParamSpec("qos_depth", "int", 100, "history depth of reliable subscriptions and of publishers (0: keep all)",
+              minimum=0),
+    ParamSpec("frame_id", "string", "", "frame_id of published messages (empty: the measurement's)"),
+    ParamSpec("mode", "string", "data", "scheduling mode", choices=("data", "timer")),
+    ParamSpec("diagnostics_period", "float", 1.0, "s between /diagnostics messages", minimum=0.0, strict=True),
+)
+
+
+class StartupError(RuntimeError):
+    """The node cannot start; the message is one line a user can act on."""
+
+
+STARTUP_ERRORS = (StartupError, ParameterError, ModelFileError, ChannelError, messages.MessageTypeError)
+
+
+@dataclass
+class TopicGroup:
+    """One subscribed topic: its type and the input / output channels it carries (model indices)."""
+
+    topic: str
+    type_name: str
+    cls: type
+    inputs: list[tuple[int, Channel]] = field(default_factory=list)
+    outputs: list[tuple[int, Channel]] = field(default_factory=list)
+    stamped: bool = True
+    frame_id: str = ""
+
+
+@dataclass
+class Payload:
+    """What one accepted message contributes: (model index, value) for inputs and outputs."""
+
+    group: TopicGroup
+    inputs: list[tuple[int, float]]
+    outputs: list[tuple[int, float]]
+
+
+class EstimatorNode(Node):
+    """ROS 2 node running one :class:`~kf_estimator.estimators.base.Estimator` (module docstring)."""
+
+    NODE_NAME: ClassVar[str] = "estimator_node"
+    ESTIMATOR: ClassVar[str] = "kalman"
+    PARAMETERS: ClassVar[tuple[ParamSpec, ...]] = ()
+
+    # -- extension points --------------------------------------------------------------
+    def estimator_options(self, values: dict[str, Any]) -> dict[str, Any]:
+        """The factory options from this node's own (validated) PARAMETERS values."""
+        return {}
+
+    def load_model(self, path: str) -> StateSpaceModel:
+        """Load the model file at ``path`` (raises ModelFileError)."""
+        return load_model(path)
+
+    def build_estimator(self, model: StateSpaceModel, period: float | None, options: dict[str, Any]) -> Estimator:
+        """The estimator for ``model`` at ``period`` s (None: the model's Ts) with ``options``."""
+        return build_estimator(self.ESTIMATOR, model, prediction_period=period, **options)
+
+    # -- set-up --------------------------------------------------------------------------
+    def __init__(self, *, context: Any = None, parameter_overrides: list | None = None,
+                 node_name: str | None = None, namespace: str | None = None) -> None:
+        super().__init__(node_name or self.NODE_NAME, context=context, namespace=namespace,
+                         parameter_overrides=parameter_overrides)
+        specs = COMMON + tuple(self.PARAMETERS)
+        raw = declare(self, specs)
+        unknown = unknown_names(specs, self._parameter_overrides)
+        if unknown:
+            raise StartupError(
+                f"unknown parameter{'s' if len(unknown) > 1 else ''} {', '.join(repr(u) for u in unknown)} "
+                f"(known: {', '.join(s.name for s in specs)})")
+        self.values = validate_all(specs, raw)
+        v = self.values
+        if v["time_jump_threshold"] <= v["reorder_window"]:
+            raise ParameterError("time_jump_threshold", f"a number > reorder_window ({v['reorder_window']:g})",
+                                 v["time_jump_threshold"])
+        self.model = self.load_model(self._model_path(v["model_file"]))
+        self.input_channels = self._channels("inputs", v["inputs"], self.model.m, "inputs")
+        self.output_channels = self._channels("outputs", v["outputs"], self.model.p, "outputs")
+        self.estimator = self._make_estimator()
+        self.period_ns = seconds_to_ns(self.estimator.Ts)
+        self.every = int(v["correction_every"])
+        self.horizon = int(v["horizon"])
+        self.groups = self._groups(v["topic_types"] or [])
+
+        self.counters = Counters()
+        self.timer = StepTimer()
+        self.rate = RateMeter()
+        self.nis = NISWindow()
+        self.hold = InputHold(self.model.m)
+        self.buffer = ReorderBuffer(self.period_ns, seconds_to_ns(v["reorder_window"]),
+                                    seconds_to_ns(v["time_jump_threshold"]))
+        self.watch = SensorWatch([g.topic for g in self.groups.values() if g.outputs],
+                                 seconds_to_ns(v["sensor_timeout"]))
+        self.timed_out: list[str] = []
+        self.last_step: int | None = None
+        self.last_arrival = self._steady()
+        self._tick_k = 0
+        self._tick_last: int | None = None
+        self._pending_y = np.full(self.model.p, np.nan)
+        self._lock = threading.RLock()
+
+        self._make_publishers()
+        self._subscriptions = [self._subscribe(g) for g in self.groups.values()]
+        self.create_service(Trigger, "~/reset", self._on_reset)
+        self.create_timer(v["diagnostics_period"], self.publish_diagnostics)
+        if v["mode"] == "timer":
+            self.create_timer(self.estimator.Ts, self._on_tick)
+        elif v["flush_timeout"] > 0:
+            self.create_timer(min(0.05, v["flush_timeout"] / 2), self._on_idle_check)
+        self.get_logger().info(
+            f"{self.ESTIMATOR} on model '{self.model.name}' (n={self.model.n}, m={self.model.m}, "
+            f"p={self.model.p}), period {self.estimator.Ts:g} s, correction every {self.every}, "
+            f"mode {v['mode']}; inputs {[c.text for c in self.input_channels]}, "
+            f"outputs {[c.text for c in self.output_channels]}")
+
+    def _model_path(self, name: str) -> str:
+        if os.path.isabs(name):
+            return name
+        return os.fspath(share_path(*name.split("/")))
+
+    def _channels(self, key: str, texts: Sequence[str], count: int, what: str) -> list[Channel]:
+        if len(texts) != count:
+            raise ParameterError(key, f"{count} channel{'s' if count != 1 else ''} (model '{self.model.name}' "
+                                 f"has {count} {what}: {[s.name for s in getattr(self.model, what)]})", texts)
+        out = []
+        for i, text in enumerate(texts):
+            try:
+                out.append(parse_channel(text))
+            except ChannelError as exc:
+                raise StartupError(f"parameter '{key}[{i}]': {exc}") from None
+        return out
+
+    def _make_estimator(self) -> Estimator:
+        v, model = self.values, self.model
+        g = model.noise().G.shape[1] if (v["Q"] is not None) else model.n
+        overrides = {
+            "Q": matrix_param("Q", v["Q"], sorted({g, model.n})),
+            "R": matrix_param("R", v["R"], [model.p]),
+            "P0": matrix_param("P0", v["P0"], [model.n]),
+            "x0": v["x0"],
+        }
+        options = {k: val for k, val in overrides.items() if val is not None}
+        options.update(self.estimator_options(v))
+        try:
+            return self.build_estimator(model, v["prediction_period"], options)
+        except ValueError as exc:
+            text = str(exc).replace("option '", "parameter '", 1)
+            raise StartupError(f"{self.ESTIMATOR} on model '{model.name}': {text}") from None
+
+    def _groups(self, topic_types: Sequence[str]) -> dict[str, TopicGroup]:
+        try:
+            overrides = messages.parse_topic_types(topic_types)
+            types = messages.resolve_types(self.input_channels + self.output_channels, overrides)
+        except (messages.MessageTypeError, ChannelError) as exc:
+            raise StartupError(f"parameter 'inputs'/'outputs': {exc}") from None
+        groups: dict[str, TopicGroup] = {}
+        for role, channels in (("inputs", self.input_channels), ("outputs", self.output_channels)):
+            for i, ch in enumerate(channels):
+                if ch.topic not in groups:
+                    cls = messages.message_class(types[ch.topic])
+                    groups[ch.topic] = TopicGroup(ch.topic, types[ch.topic], cls, stamped=messages.has_header(cls))
+                getattr(groups[ch.topic], role).append((i, ch))
+        return groups
+
+    def _qos_out(self) -> QoSProfile:
+        depth = self.values["qos_depth"]
+        if depth == 0:
+            return QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+        return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
+
+    def _qos_in(self) -> QoSProfile:
+        if self.values["qos"] == "sensor_data":
+            return qos_profile_sensor_data
+        return self._qos_out()
+
+    def _make_publishers(self) -> None:
+        qos = self._qos_out()
+        self.pub_predicted, self.pub_innovation, self.pub_std, self.pub_forecast = [], [], [], []
+        for ch in self.output_channels:
+            cls = self.groups[ch.topic].cls
+            self.pub_predicted.append(self.create_publisher(cls, f"~/predicted/{ch.name}", qos))
+            self.pub_innovation.append(self.create_publisher(cls, f"~/innovation/{ch.name}", qos))
+            self.pub_std.append(self.create_publisher(cls, f"~/innovation_std/{ch.name}", qos))
+            if self.horizon > 0:
+                self.pub_forecast.append(self.create_publisher(cls, f"~/forecast/{ch.name}", qos))
+        self.pub_state = self.create_publisher(Float64MultiArray, "~/state", qos)
+        self.pub_nis = self.create_publisher(Float64, "~/nis", qos)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+
+    def _subscribe(self, group: TopicGroup) -> Any:
+        return self.create_subscription(group.cls, group.topic, lambda msg, g=group: self.on_message(g, msg),
+                                        self._qos_in())
+
+    # -- message intake --------------------------------------------------------------------
+    @staticmethod
+    def _steady() -> float:
+        import time
+
+        return time.monotonic()
+
+    def _warn(self, text: str) -> None:
+        self.get_logger().warning(text, throttle_duration_sec=5.0)
+
+    def on_message(self, group: TopicGroup, msg: Any) -> None:
+        """Subscription callback: read, check, and buffer (data mode) or hold (timer mode)."""
+        with self._lock:
+            self.counters.received += 1
+            self.last_arrival = self._steady()
+            try:
+                ins = [(i, read_channel(msg, ch)) for i, ch in group.inputs]
+                outs = [(i, read_channel(msg, ch)) for i, ch in group.outputs]
+            except ChannelError as exc:
+                self.counters.reject("missing_field")
+                self._warn(f"{group.topic}: message rejected: {exc}")
+                return
+            values = [x for _, x in ins + outs]
+            finite = [math.isfinite(x) for x in values]
+            if not any(finite):
+                self.counters.reject("non_finite")
+                self._warn(f"{group.topic}: message rejected: no finite value in {values}")
+                return
+            self.counters.non_finite_values += finite.count(False)
+            ins = [(i, x) for i, x in ins if math.isfinite(x)]
+            outs = [(i, x) for i, x in outs if math.isfinite(x)]
+            stamp = messages.stamp_ns(msg) if group.stamped else self.get_clock().now().nanoseconds
+            if stamp is None or stamp <= 0:
+                self.counters.reject("bad_stamp")
+                self._warn(f"{group.topic}: message rejected: header stamp {stamp} ns is not set")
+                return
+            if group.stamped and not group.frame_id:
+                group.frame_id = msg.header.frame_id
+            payload = Payload(group, ins, outs)
+            if self.values["mode"] == "timer":
+                self._hold_now(payload)
+            else:
+                self._buffer(stamp, payload)
+
+    def _buffer(self, stamp: int, payload: Payload) -> None:
+        rank = INPUT if payload.inputs else MEASUREMENT
+        verdict = self.buffer.push(stamp, rank, payload)
+        if verdict in (Verdict.JUMP_BACK, Verdict.JUMP_FORWARD):
+            newest = self.buffer.newest
+            self.get_logger().warning(
+                f"time jump {'backward' if verdict is Verdict.JUMP_BACK else 'forward'}: "
+                f"{payload.group.topic} stamp {stamp * 1e-9:.6f} s after {newest * 1e-9:.6f} s; "
+                "resetting the estimator")
+            self.counters.time_jumps += 1
+            self.restart()
+            verdict = self.buffer.push(stamp, rank, payload)
+        if verdict is Verdict.LATE:
+            self.counters.late += 1
+            self._warn(f"{payload.group.topic}: late message (stamp {stamp * 1e-9:.6f} s, already processed "
+                       f"up to {self.buffer.last_time * 1e-9:.6f} s); increase reorder_window")
+            return
+        self._run(self.buffer.release())
+
+    def _on_idle_check(self) -> None:
+        with self._lock:
+            if len(self.buffer) and self._steady() - self.last_arrival >= self.values["flush_timeout"]:
+                self._run(self.buffer.release(flush=True))
+
+    def flush(self) -> None:
+        """Process everything in the reorder buffer now (data mode)."""
+        with self._lock:
+            self._run(self.buffer.release(flush=True))
+
+    def restart(self) -> None:
+        """Flush, then reset the estimator, the input hold, the sensor watch and the grid (counted)."""
+        with self._lock:
+            self._run(self.buffer.release(flush=True))
+            self.buffer.restart()
+            self.estimator.reset()
+            self.hold.reset()
+            self.watch.reset()
+            self.nis.clear()
+            self.last_step = None
+            self._tick_k, self._tick_last = 0, None
+            self._pending_y[:] = np.nan
+            self.counters.resets += 1
+
+    def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
+        self.restart()
+        response.success = True
+        response.message = f"estimator reset ({self.counters.resets} resets so far)"
+        return response
+
+    # -- stepping --------------------------------------------------------------------------
+    def _run(self, steps: list[Step]) -> None:
+        for step in steps:
+            y = np.full(self.model.p, np.nan)
+            measured = False
+            for item in step.items:
+                payload: Payload = item.payload
+                for i, x in payload.inputs:
+                    self.hold.update(i, x)
+                for i, x in payload.outputs:
+                    if not math.isnan(y[i]):
+                        self.counters.superseded += 1
+                    y[i] = x
+                    measured = True
+                if payload.outputs:
+                    self.watch.seen(payload.group.topic, step.t)
+                self.counters.processed += 1
+            due = is_correction_step(step.k, self.every)
+            if measured and not due:
+                self.counters.unused_measurements += 1
+            self.advance(step.k, step.t, y if (measured and due) else None)
+
+    def _hold_now(self, payload: Payload) -> None:
+        for i, x in payload.inputs:
+            self.hold.update(i, x)
+        for i, x in payload.outputs:
+            if not math.isnan(self._pending_y[i]):
+                self.counters.superseded += 1
+            self._pending_y[i] = x
+        if payload.outputs:
+            self.watch.seen(payload.group.topic, self.get_clock().now().nanoseconds)
+        self.counters.processed += 1
+
+    def _on_tick(self) -> None:
+        with self._lock:
+            now = self.get_clock().now().nanoseconds
+            if self._tick_last is not None and abs(now - self._tick_last) > self.buffer.jump:
+                self.get_logger().warning(f"clock jump from {self._tick_last * 1e-9:.6f} s to {now * 1e-9:.6f} s; "
+                                          "resetting the estimator")
+                self.counters.time_jumps += 1
+                self.restart()
+            self._tick_last = now
+            k = self._tick_k
+            self._tick_k += 1
+            y = None
+            if is_correction_step(k, self.every) and np.isfinite(self._pending_y).any():
+                y = self._pending_y.copy()
+                self._pending_y[:] = np.nan
+            self.advance(k, now, y)
+
+    def advance(self, k: int, t: int, y: np.ndarray | None) -> StepResult:
+        """One estimator step k at grid time ``t`` ns with the held inputs and ``y`` (p,) or None; publishes."""
+        u = np.asarray(self.hold.values, dtype=float)
+        with self.timer.measure():
+            result = self.estimator.step(u, y)
+            forecast = self.estimator.forecast(u, self.horizon)[-1] if self.horizon > 0 else None
+        self.rate.tick()
+        self.counters.steps += 1
+        self.last_step = k
+        self.timed_out = self.watch.timed_out(t)
+        if result.corrected:
+            self.counters.corrections += 1
+            self.nis.add(result.nis, result.n_measured)
+        self.publish_step(t, result, forecast)
+        return result
+
+    def publish_step(self, t: int, result: StepResult, forecast: np.ndarray | None) -> None:
+        """Publish the messages of one step (module docstring)."""
+        std = np.sqrt(np.clip(np.diag(result.S), 0.0, None))
+        for j, ch in enumerate(self.output_channels):
+            group = self.groups[ch.topic]
+            frame = self.values["frame_id"] or group.frame_id
+            self.pub_predicted[j].publish(messages.build_message(group.cls, ch, result.y_pred[j], t, frame))
+            self.pub_std[j].publish(messages.build_message(group.cls, ch, std[j], t, frame))
+            if result.corrected and math.isfinite(result.innovation[j]):
+                self.pub_innovation[j].publish(messages.build_message(group.cls, ch, result.innovation[j], t, frame))
+            if forecast is not None:
+                t_f = t + self.horizon * self.period_ns
+                self.pub_forecast[j].publish(messages.build_message(group.cls, ch, forecast[j], t_f, frame))
+        state = Float64MultiArray()
+        state.layout.dim = [MultiArrayDimension(label="x", size=self.model.n, stride=self.model.n)]
+        state.data = [float(x) for x in result.x]
+        self.pub_state.publish(state)
+        if result.corrected:
+            self.pub_nis.publish(Float64(data=float(result.nis)))
+
+    # -- diagnostics ---------------------------------------------------------------------------
+    def diagnostic_values(self) -> dict[str, str]:
+        """The key/values of the /diagnostics status (also used by tests and the exit summary)."""
+        c = self.counters
+        mean_us, max_us = self.timer.summary()
+        nis_mean, low, high, m = self.nis.summary()
+        health = self.estimator.health
+        out = {
+            "received": c.received, "processed": c.processed, "late": c.late,
+            "rejected": c.rejected_total, **{f"rejected_{k}": n for k, n in c.rejected.items()},
+            "buffered": len(self.buffer), "non_finite_values": c.non_finite_values,
+            "non_finite_measurements": health.nonfinite_measurements, "non_finite_inputs": health.nonfinite_inputs,
+            "superseded": c.superseded, "unused_measurements": c.unused_measurements,
+            "time_jumps": c.time_jumps, "resets": c.resets + health.resets, "steps": c.steps,
+            "corrections": c.corrections, "achieved_rate_hz": f"{self.rate.rate():.3f}",
+            "prediction_rate_hz": f"{1e9 / self.period_ns:.3f}",
+            "compute_time_mean_us": f"{mean_us:.1f}", "compute_time_max_us": f"{max_us:.1f}",
+            "nis_mean": f"{nis_mean:.4g}", "nis_band_low": f"{low:.4g}", "nis_band_high": f"{high:.4g}",
+            "nis_window": m, "sensor_timeout": ",".join(self.timed_out) or "none",
+        }
+        return {k: str(val) for k, val in out.items()}
+
+    def publish_diagnostics(self) -> None:
+        """Publish one DiagnosticArray on /diagnostics."""
+        with self._lock:
+            values = self.diagnostic_values()
+            nis_mean, low, high, m = self.nis.summary()
+        problems = []
+        if self.timed_out:
+            problems.append(f"sensor timeout: {', '.join(self.timed_out)} (predicting only)")
+        if m >= 20 and not (low <= nis_mean <= high):
+            problems.append(f"NIS mean {nis_mean:.3g} outside the 95% chi-square band [{low:.3g}, {high:.3g}]")
+        status = DiagnosticStatus(
+            level=DiagnosticStatus.WARN if problems else DiagnosticStatus.OK,
+            name=f"{self.get_fully_qualified_name()}: estimator",
+            message="; ".join(problems) or "ok",
+            hardware_id=self.model.name,
+            values=[KeyValue(key=k, value=val) for k, val in values.items()],
+        )
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self.pub_diag.publish(array)
+
+    def summary(self) -> str:
+        """One line of message accounting for the log at exit."""
+        v = self.diagnostic_values()
+        keys = ("received", "processed", "late", "rejected", "rejected_non_finite", "rejected_missing_field",
+                "rejected_bad_stamp", "buffered", "steps", "corrections", "time_jumps", "resets")
+        return " ".join(f"{k}={v[k]}" for k in keys)
+
+
+def run_node(cls: type[EstimatorNode], argv: Sequence[str] | None = None) -> int:
+    """Console-script main: start ROS, build the node, spin until SIGINT/SIGTERM; exit code.
+
+    Start-up errors (bad parameter, params file, model file) print one line and return 2.
+    """
+    args = list(sys.argv if argv is None else argv)
+    prog = cls.NODE_NAME
+    try:
+        rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    except Exception as exc:  # rclpy reports a bad params file / ROS argument here
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        print(f"{prog}: error: cannot start ROS with these arguments: {first}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    node = None
+    try:
+        try:
+            node = cls()
+        except STARTUP_ERRORS as exc:
+            print(f"{prog}: error: {exc}", file=sys.stderr)
+            return 2
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        while not stop.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=0.1)
+        node.flush()
+        node.publish_diagnostics()
+        for _ in range(5):
+            executor.spin_once(timeout_sec=0.0)
+        print(f"{prog}: {node.summary()}", file=sys.stderr, flush=True)
+        return 0
+    finally:
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()

@@ -1,0 +1,129 @@
+"""Accounting and health figures of an estimator node (no rclpy).
+
+Every received message ends in exactly one bucket::
+
+    received == processed + late + sum(rejected.values()) + buffered
+
+``rejected`` is keyed by reason: ``non_finite`` (every channel value of the message NaN/Inf),
+``missing_field`` (a field absent or a sequence too short), ``bad_stamp`` (zero stamp).
+"""
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.stats import chi2
+
+REJECT_REASONS = ("non_finite", "missing_field", "bad_stamp")
+
+
+@dataclass
+class Counters:
+    """Message and event counts (see module docstring)."""
+
+    received: int = 0
+    processed: int = 0
+    late: int = 0
+    rejected: dict[str, int] = field(default_factory=lambda: {r: 0 for r in REJECT_REASONS})
+    non_finite_values: int = 0     # single channel values that were NaN/Inf (message still used)
+    superseded: int = 0            # measurements replaced by a newer one on the same step
+    unused_measurements: int = 0   # measurements on steps where no correction was due
+    time_jumps: int = 0
+    resets: int = 0                # estimator resets (time jumps + ~/reset calls)
+    steps: int = 0
+    corrections: int = 0
+
+    def reject(self, reason: str) -> None:
+        """Count one rejected message."""
+        self.rejected[reason] += 1
+
+    @property
+    def rejected_total(self) -> int:
+        """All rejected messages."""
+        return sum(self.rejected.values())
+
+
+class StepTimer:
+    """Compute time per step on the steady clock (``time.perf_counter_ns``), last ``size`` steps."""
+
+    def __init__(self, size: int = 1000) -> None:
+        self.samples: deque[float] = deque(maxlen=size)
+
+    def measure(self) -> "_Span":
+        """Context manager timing one step."""
+        return _Span(self)
+
+    def summary(self) -> tuple[float, float]:
+        """(mean, max) compute time per step in microseconds (NaN if none)."""
+        if not self.samples:
+            return float("nan"), float("nan")
+        return float(np.mean(self.samples)), float(np.max(self.samples))
+
+
+class _Span:
+    def __init__(self, timer: StepTimer) -> None:
+        self.timer = timer
+
+    def __enter__(self) -> None:
+        self.t = time.perf_counter_ns()
+
+    def __exit__(self, *exc: object) -> None:
+        self.timer.samples.append((time.perf_counter_ns() - self.t) / 1e3)
+
+
+class RateMeter:
+    """Steps per second of steady-clock time over a sliding window of ``window`` seconds."""
+
+    def __init__(self, window: float = 5.0) -> None:
+        self.window = window
+        self.times: deque[float] = deque()
+
+    def tick(self) -> None:
+        """One step done now."""
+        now = time.monotonic()
+        self.times.append(now)
+        while self.times and now - self.times[0] > self.window:
+            self.times.popleft()
+
+    def rate(self) -> float:
+        """Achieved steps per second (0 if fewer than two steps in the window)."""
+        now = time.monotonic()
+        while self.times and now - self.times[0] > self.window:
+            self.times.popleft()
+        if len(self.times) < 2:
+            return 0.0
+        return (len(self.times) - 1) / max(self.times[-1] - self.times[0], 1e-9)
+
+
+class NISWindow:
+    """Mean NIS over the last ``size`` corrections and its two-sided chi-square band.
+
+    For M corrections with d_i measured entries, sum(NIS) ~ chi2(sum d_i) when the filter is
+    consistent, so the band of the mean is chi2.ppf([a/2, 1 - a/2], sum d) / M.
+    """
+
+    def __init__(self, size: int = 500, alpha: float = 0.05) -> None:
+        self.values: deque[tuple[float, int]] = deque(maxlen=size)
+        self.alpha = alpha
+
+    def add(self, nis: float, dof: int) -> None:
+        """One correction's NIS with ``dof`` measured entries."""
+        if dof > 0 and math.isfinite(nis):
+            self.values.append((nis, dof))
+
+    def summary(self) -> tuple[float, float, float, int]:
+        """(mean NIS, band low, band high, number of corrections); NaNs when empty."""
+        if not self.values:
+            return float("nan"), float("nan"), float("nan"), 0
+        m = len(self.values)
+        total = sum(v for v, _ in self.values)
+        dof = sum(d for _, d in self.values)
+        low, high = chi2.ppf([self.alpha / 2, 1 - self.alpha / 2], dof) / m
+        return total / m, float(low), float(high), m
+
+    def clear(self) -> None:
+        """Forget all values."""
+        self.values.clear()

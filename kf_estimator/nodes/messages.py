@@ -1,0 +1,173 @@
+"""Supported message types, topic-type resolution, stamps and building output messages.
+
+A channel's topic type is taken from ``topic_types`` (``TOPIC:pkg/msg/Type``) when given,
+otherwise from the first field of its path, which is distinct for every supported type:
+
+    =====================  =============================  =================================
+    first field            type                           example channel
+    =====================  =============================  =================================
+    name/position/velocity sensor_msgs/msg/JointState     /arm/joint_states:velocity[0]
+    /effort
+    orientation,           sensor_msgs/msg/Imu            /uav/imu:linear_acceleration.y@world
+    angular_velocity,
+    linear_acceleration
+    wrench                 geometry_msgs/msg/WrenchStamped /arm/motor_torque:wrench.torque.z
+    point                  geometry_msgs/msg/PointStamped  /uav/position:point.y
+    pose                   geometry_msgs/msg/PoseStamped   /uav/pose:pose.position.y
+    twist                  geometry_msgs/msg/TwistStamped  /uav/twist:twist.linear.y
+    vector                 geometry_msgs/msg/Vector3Stamped /uav/setpoint:vector.y
+    data                   std_msgs/msg/Float64 (unstamped: the receive time is its stamp)
+    =====================  =============================  =================================
+
+Predicted / innovation / forecast messages are built in the measurement's own type with
+only the measured field (and the header) filled, via
+:func:`kf_estimator.data.channels.write_channel`.
+"""
+from __future__ import annotations
+
+import importlib
+from typing import Any, Sequence
+
+from ..data.channels import Channel, ChannelError, field_names, write_channel
+
+SUPPORTED = (
+    "sensor_msgs/msg/JointState",
+    "sensor_msgs/msg/Imu",
+    "geometry_msgs/msg/WrenchStamped",
+    "geometry_msgs/msg/PointStamped",
+    "geometry_msgs/msg/PoseStamped",
+    "geometry_msgs/msg/TwistStamped",
+    "geometry_msgs/msg/Vector3Stamped",
+    "std_msgs/msg/Float64",
+)
+
+FIRST_FIELD = {
+    "name": "sensor_msgs/msg/JointState",
+    "position": "sensor_msgs/msg/JointState",
+    "velocity": "sensor_msgs/msg/JointState",
+    "effort": "sensor_msgs/msg/JointState",
+    "orientation": "sensor_msgs/msg/Imu",
+    "angular_velocity": "sensor_msgs/msg/Imu",
+    "linear_acceleration": "sensor_msgs/msg/Imu",
+    "wrench": "geometry_msgs/msg/WrenchStamped",
+    "point": "geometry_msgs/msg/PointStamped",
+    "pose": "geometry_msgs/msg/PoseStamped",
+    "twist": "geometry_msgs/msg/TwistStamped",
+    "vector": "geometry_msgs/msg/Vector3Stamped",
+    "data": "std_msgs/msg/Float64",
+}
+
+
+class MessageTypeError(ValueError):
+    """An unsupported or inconsistent topic type; the message names topic and type."""
+
+
+def normalise_type(name: str) -> str:
+    """``pkg/Type`` or ``pkg/msg/Type`` -> ``pkg/msg/Type`` (must be supported)."""
+    parts = name.strip().split("/")
+    if len(parts) == 2:
+        parts = [parts[0], "msg", parts[1]]
+    full = "/".join(parts)
+    if full not in SUPPORTED:
+        raise MessageTypeError(f"message type {name!r} is not supported (supported: {', '.join(SUPPORTED)})")
+    return full
+
+
+def import_type(type_name: str) -> type:
+    """The rclpy class of any installed ``pkg/msg/Type`` (or ``pkg/Type``); MessageTypeError if absent."""
+    parts = type_name.strip().split("/")
+    if len(parts) == 2:
+        parts = [parts[0], "msg", parts[1]]
+    if len(parts) != 3 or not all(parts):
+        raise MessageTypeError(f"message type {type_name!r}: expected 'pkg/msg/Type'")
+    try:
+        return getattr(importlib.import_module(f"{parts[0]}.{parts[1]}"), parts[2])
+    except (ImportError, AttributeError):
+        raise MessageTypeError(f"message type {type_name!r} is not installed (no Python module "
+                               f"{parts[0]}.{parts[1]} with {parts[2]})") from None
+
+
+def message_class(type_name: str) -> type:
+    """The rclpy message class of a supported ``pkg/msg/Type`` name."""
+    return import_type(normalise_type(type_name))
+
+
+def parse_topic_types(entries: Sequence[str]) -> dict[str, str]:
+    """``["TOPIC:pkg/msg/Type", ...]`` -> {topic: type}; raises MessageTypeError."""
+    out = {}
+    for entry in entries:
+        topic, sep, type_name = entry.rpartition(":")
+        if not sep or not topic:
+            raise MessageTypeError(f"topic_types entry {entry!r}: expected 'TOPIC:pkg/msg/Type'")
+        out[topic if topic.startswith("/") else "/" + topic] = normalise_type(type_name)
+    return out
+
+
+def infer_type(channel: Channel) -> str:
+    """The message type a channel's first field implies (see module table)."""
+    first = channel.path[0]
+    if first not in FIRST_FIELD:
+        raise MessageTypeError(
+            f"channel {channel.text!r}: cannot tell the message type from field '{first}' "
+            f"(known first fields: {', '.join(sorted(FIRST_FIELD))}); give it in topic_types")
+    return FIRST_FIELD[first]
+
+
+def check_field(cls: type, channel: Channel) -> None:
+    """Raise ChannelError unless every named part of the channel's path exists in ``cls``."""
+    obj: Any = cls()
+    for i, part in enumerate(channel.path):
+        if isinstance(part, int):
+            if i != len(channel.path) - 1:
+                return  # element of a sequence: cannot be checked on an empty default message
+            continue
+        if part not in field_names(obj):
+            where = ".".join(map(str, channel.path[:i])) or cls.__name__
+            raise ChannelError(f"channel {channel.text!r}: {where} has no field '{part}' "
+                               f"(fields: {', '.join(field_names(obj))})")
+        obj = getattr(obj, part)
+    if channel.frame == "world" and "orientation" not in field_names(cls()):
+        raise ChannelError(f"channel {channel.text!r}: '@world' needs a message with an orientation "
+                           f"(sensor_msgs/msg/Imu), not {cls.__module__.split('.')[0]}/{cls.__name__}")
+
+
+def resolve_types(channels: Sequence[Channel], overrides: dict[str, str]) -> dict[str, str]:
+    """{topic: type} for all channels; every field is checked against its type."""
+    out: dict[str, str] = {}
+    for ch in channels:
+        type_name = overrides.get(ch.topic) or infer_type(ch)
+        if ch.topic in out and out[ch.topic] != type_name:
+            raise MessageTypeError(f"topic {ch.topic}: channels imply two types, {out[ch.topic]} and {type_name}; "
+                                   "give the type in topic_types")
+        check_field(message_class(type_name), ch)
+        out[ch.topic] = type_name
+    return out
+
+
+def has_header(cls: type) -> bool:
+    """True when messages of ``cls`` carry a std_msgs/Header."""
+    return "header" in field_names(cls())
+
+
+def stamp_ns(msg: Any) -> int | None:
+    """Header stamp in ns, or None for a message without a header."""
+    header = getattr(msg, "header", None)
+    if header is None:
+        return None
+    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+
+
+def set_stamp(msg: Any, t_ns: int, frame_id: str) -> None:
+    """Fill ``msg.header`` (when there is one) with time ``t_ns`` and ``frame_id``."""
+    header = getattr(msg, "header", None)
+    if header is not None:
+        header.stamp.sec, header.stamp.nanosec = divmod(int(t_ns), 1_000_000_000)
+        header.frame_id = frame_id
+
+
+def build_message(cls: type, channel: Channel, value: float, t_ns: int, frame_id: str) -> Any:
+    """A fresh ``cls`` message with ``channel``'s field = ``value`` and the header at ``t_ns``."""
+    msg = cls()
+    set_stamp(msg, t_ns, frame_id)
+    write_channel(msg, channel, value)
+    return msg

@@ -1,0 +1,177 @@
+"""Node parameters: one :class:`ParamSpec` per parameter, declaration and validation.
+
+Every parameter is declared with dynamic typing (so a params file may give ``1`` where
+``1.0`` is meant) and then validated here; a wrong type, shape or range raises
+:class:`ParameterError` naming the parameter, what was expected and the value found.
+Validation is plain Python (rclpy is imported only by :func:`declare`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+
+
+class ParameterError(ValueError):
+    """A parameter with a wrong type, shape or range; the message names it."""
+
+    def __init__(self, name: str, expected: str, value: Any) -> None:
+        super().__init__(f"parameter '{name}': expected {expected}, found {describe(value)}")
+        self.name = name
+
+
+KINDS = {
+    "float": "a number",
+    "int": "an integer",
+    "bool": "true or false",
+    "string": "a string",
+    "string_list": "a list of strings",
+    "float_list": "a list of numbers",
+}
+
+
+def describe(value: Any) -> str:
+    """What a parameter value is, the way ROS types it (``integer 3``, ``string 'x'``, ...)."""
+    if value is None:
+        return "nothing (parameter not set)"
+    if isinstance(value, bool):
+        return f"bool {str(value).lower()}"
+    if isinstance(value, int):
+        return f"integer {value}"
+    if isinstance(value, float):
+        return f"double {value!r}"
+    if isinstance(value, str):
+        return f"string {value!r}"
+    if isinstance(value, (bytes, bytearray)):
+        return f"byte array of {len(value)}"
+    if isinstance(value, Iterable):
+        items = list(value)
+        kinds = sorted({type(x).__name__.replace("str", "string").replace("int", "integer")
+                        .replace("float", "double") for x in items})
+        shown = ", ".join(repr(x) for x in items[:6]) + (", ..." if len(items) > 6 else "")
+        return f"{'/'.join(kinds) or 'empty'} array of {len(items)} [{shown}]"
+    return f"{type(value).__name__} {value!r}"
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: ``kind`` (see KINDS), default, description and range / choice rules.
+
+    ``optional``: None (not set) is allowed and means "use the model's / built-in value".
+    ``minimum`` with ``strict`` (> instead of >=) applies to float and int kinds.
+    """
+
+    name: str
+    kind: str
+    default: Any
+    description: str
+    optional: bool = False
+    minimum: float | None = None
+    strict: bool = False
+    choices: tuple[str, ...] | None = None
+
+    def expected(self) -> str:
+        """Human description of what is accepted."""
+        text = KINDS[self.kind]
+        if self.minimum is not None:
+            text += f" {'>' if self.strict else '>='} {self.minimum:g}"
+        if self.choices:
+            text += " (one of " + ", ".join(repr(c) for c in self.choices) + ")"
+        if self.optional:
+            text += " or unset"
+        return text
+
+    def validate(self, value: Any) -> Any:
+        """The converted value (float for numbers, list for lists) or ParameterError."""
+        if value is None:
+            if self.optional:
+                return None
+            raise ParameterError(self.name, self.expected(), value)
+        bad = ParameterError(self.name, self.expected(), value)
+        if self.kind == "float":
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise bad
+            value = float(value)
+        elif self.kind == "int":
+            if isinstance(value, bool) or not isinstance(value, int):
+                if isinstance(value, float) and value.is_integer():
+                    value = int(value)
+                else:
+                    raise bad
+        elif self.kind == "bool":
+            if not isinstance(value, bool):
+                raise bad
+        elif self.kind == "string":
+            if not isinstance(value, str):
+                raise bad
+        elif self.kind == "string_list":
+            if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
+                raise bad
+            value = list(value)
+            if not all(isinstance(x, str) for x in value):
+                raise bad
+        elif self.kind == "float_list":
+            if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
+                if isinstance(value, (int, float)) and not isinstance(value, bool):
+                    value = [value]
+                else:
+                    raise bad
+            value = list(value)
+            if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in value):
+                raise bad
+            value = [float(x) for x in value]
+        else:  # pragma: no cover - programming error
+            raise ValueError(f"unknown parameter kind {self.kind!r}")
+        if self.minimum is not None and self.kind in ("float", "int"):
+            if value < self.minimum or (self.strict and value == self.minimum):
+                raise bad
+        if self.choices is not None and value not in self.choices:
+            raise bad
+        return value
+
+
+def validate_all(specs: Sequence[ParamSpec], values: dict[str, Any]) -> dict[str, Any]:
+    """Validate ``values`` (name -> raw value; missing names take the default)."""
+    return {s.name: s.validate(values.get(s.name, s.default)) for s in specs}
+
+
+def unknown_names(specs: Sequence[ParamSpec], given: Iterable[str]) -> list[str]:
+    """Names in ``given`` that no spec declares (ROS built-ins and qos_overrides.* excepted)."""
+    known = {s.name for s in specs} | {"use_sim_time", "start_type_description_service"}
+    return sorted(n for n in given if n not in known and not n.startswith("qos_overrides."))
+
+
+def declare(node: Any, specs: Sequence[ParamSpec]) -> dict[str, Any]:
+    """Declare every spec on an rclpy node (dynamic typing) and return the raw values."""
+    from rcl_interfaces.msg import ParameterDescriptor
+
+    raw = {}
+    for spec in specs:
+        descriptor = ParameterDescriptor(description=f"{spec.description} ({spec.expected()})",
+                                         dynamic_typing=True)
+        default = list(spec.default) if isinstance(spec.default, (list, tuple)) else spec.default
+        param = node.declare_parameter(spec.name, default, descriptor)
+        value = param.value
+        if value is not None and not isinstance(value, (str, bool, int, float)):
+            value = list(value)
+        raw[spec.name] = value
+    return raw
+
+
+def matrix_param(name: str, values: Sequence[float] | None, sizes: Sequence[int]) -> list | None:
+    """A flat list parameter as a diagonal (``k`` numbers) or a full row-major k x k matrix
+    (``k * k`` numbers), for ``k`` in ``sizes``; None stays None. Values are checked later by
+    the estimator (symmetry, positive semi-definiteness)."""
+    if values is None:
+        return None
+    values = [float(v) for v in values]
+    if len(values) in sizes:
+        return values
+    for k in sizes:
+        if len(values) == k * k:
+            return np.asarray(values).reshape(k, k).tolist()
+    want = " or ".join(f"{k} numbers (diagonal) or {k * k} ({k} x {k}, row-major)" for k in sorted(set(sizes)))
+    raise ParameterError(name, want, values)

@@ -1,0 +1,33 @@
+"""``pf_node``: the particle filter; own parameters particles, seed, resample_threshold."""
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+from .base import EstimatorNode, run_node
+from .params import ParamSpec
+
+
+class PFNode(EstimatorNode):
+    """Particle filter node (seeded: the same bag gives the same numbers)."""
+
+    NODE_NAME = "pf_node"
+    ESTIMATOR = "pf"
+    PARAMETERS = (
+        ParamSpec("particles", "int", 1000, "number of particles", minimum=2),
+        ParamSpec("seed", "int", 0, "random seed", minimum=0),
+        ParamSpec("resample_threshold", "float", 0.5,
+                  "resample when the effective sample size falls below this fraction", minimum=0.0),
+    )
+
+    def estimator_options(self, values: dict[str, Any]) -> dict[str, Any]:
+        return {"particles": values["particles"], "seed": values["seed"],
+                "resample_threshold": values["resample_threshold"]}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console script ``pf_node``."""
+    return run_node(PFNode, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

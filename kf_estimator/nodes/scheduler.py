@@ -1,0 +1,204 @@
+"""Time ordering for the estimator nodes: reorder buffer and prediction grid (no rclpy).
+
+Data mode (what the node does with header stamps; all times are integer nanoseconds)::
+
+    grid        t_k = t0 + k * period            t0 = earliest stamp in the buffer at the first release
+    step of s   k(s) = floor((s - t0 + period // 2) / period)     nearest grid point, ties -> later step
+    watermark   newest stamp seen - reorder_window
+    release     every step k with t_k + period - period // 2 <= watermark (no message that is
+                not late can still fall on it), in order; steps without messages are released
+                too (predict-only); ``flush`` releases everything buffered
+    late        a message whose step is <= the last released step (counted, never used)
+    time jump   a stamp more than ``jump`` before the newest stamp (backward: looping bag,
+                restarted clock) or more than ``jump`` after it (forward): the caller flushes,
+                resets the estimator and calls :meth:`ReorderBuffer.restart`
+
+Within a step, items come in (stamp, rank, arrival) order; rank 0 = input, 1 = measurement,
+so inputs go before measurements with equal stamps.
+"""
+from __future__ import annotations
+
+import heapq
+import itertools
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any
+
+INPUT = 0
+MEASUREMENT = 1
+
+
+def seconds_to_ns(seconds: float) -> int:
+    """Seconds (float) -> integer nanoseconds (rounded)."""
+    return int(round(float(seconds) * 1e9))
+
+
+class Verdict(Enum):
+    """What :meth:`ReorderBuffer.push` did with a message."""
+
+    BUFFERED = "buffered"
+    LATE = "late"
+    JUMP_BACK = "jump_back"
+    JUMP_FORWARD = "jump_forward"
+
+
+@dataclass(frozen=True)
+class Item:
+    """One buffered message: ``stamp`` ns, ``rank`` (INPUT / MEASUREMENT), ``payload`` (opaque)."""
+
+    stamp: int
+    rank: int
+    payload: Any = field(compare=False)
+
+
+@dataclass
+class Step:
+    """One released grid step: index ``k``, grid time ``t`` ns, its items in processing order."""
+
+    k: int
+    t: int
+    items: list[Item]
+
+
+class Grid:
+    """The prediction grid ``t_k = t0 + k * period`` (ns) and the nearest-step rule."""
+
+    def __init__(self, t0: int, period: int) -> None:
+        if period <= 0:
+            raise ValueError(f"prediction period must be > 0 ns, found {period}")
+        self.t0 = int(t0)
+        self.period = int(period)
+
+    def step_of(self, stamp: int) -> int:
+        """Grid step a stamp (ns) falls on (nearest, ties to the later step)."""
+        return (int(stamp) - self.t0 + self.period // 2) // self.period
+
+    def time_of(self, k: int) -> int:
+        """Grid time of step ``k`` (ns)."""
+        return self.t0 + k * self.period
+
+    def last_closed(self, watermark: int) -> int:
+        """The last step on which no stamp >= ``watermark`` can fall."""
+        return self.step_of(watermark) - 1
+
+
+class ReorderBuffer:
+    """Bounded reorder buffer releasing grid steps in stamp order (see module docstring).
+
+    ``period``, ``window`` and ``jump`` are ns; ``capacity`` bounds the number of buffered
+    items (the oldest steps are released early when it is exceeded).
+    """
+
+    def __init__(self, period: int, window: int, jump: int, capacity: int = 100_000) -> None:
+        if window < 0:
+            raise ValueError(f"reorder window must be >= 0 ns, found {window}")
+        if jump <= window:
+            raise ValueError(f"time jump threshold ({jump} ns) must exceed the reorder window ({window} ns)")
+        self.period = int(period)
+        self.window = int(window)
+        self.jump = int(jump)
+        self.capacity = int(capacity)
+        self._seq = itertools.count()
+        self.restart()
+
+    def restart(self) -> None:
+        """Forget everything (new timeline): no grid, nothing buffered, nothing released."""
+        self._heap: list[tuple[int, int, int, Item]] = []
+        self.grid: Grid | None = None
+        self.newest: int | None = None
+        self.last_k: int | None = None
+
+    def __len__(self) -> int:
+        return len(self._heap)
+
+    @property
+    def last_time(self) -> int | None:
+        """Grid time of the last released step (ns), or None."""
+        if self.grid is None or self.last_k is None:
+            return None
+        return self.grid.time_of(self.last_k)
+
+    def push(self, stamp: int, rank: int, payload: Any) -> Verdict:
+        """Offer one message; only BUFFERED messages are kept."""
+        stamp = int(stamp)
+        if self.newest is not None:
+            if stamp < self.newest - self.jump:
+                return Verdict.JUMP_BACK
+            if stamp > self.newest + self.jump:
+                return Verdict.JUMP_FORWARD
+        if self.grid is not None and self.last_k is not None and self.grid.step_of(stamp) <= self.last_k:
+            return Verdict.LATE
+        heapq.heappush(self._heap, (stamp, rank, next(self._seq), Item(stamp, rank, payload)))
+        if self.newest is None or stamp > self.newest:
+            self.newest = stamp
+        return Verdict.BUFFERED
+
+    def release(self, flush: bool = False) -> list[Step]:
+        """Steps that are complete (all buffered ones when ``flush``), oldest first."""
+        if not self._heap:
+            return []
+        grid = self.grid or Grid(self._heap[0][0], self.period)  # anchored at the first real release
+        assert self.newest is not None
+        last = grid.step_of(self.newest) if flush else grid.last_closed(self.newest - self.window)
+        excess = len(self._heap) - self.capacity
+        if excess > 0:
+            last = max(last, grid.step_of(heapq.nsmallest(excess, self._heap)[-1][0]))
+        first = 0 if self.last_k is None else self.last_k + 1
+        if last < first:
+            return []
+        self.grid = grid
+        steps: list[Step] = []
+        for k in range(first, last + 1):
+            items: list[Item] = []
+            while self._heap and self.grid.step_of(self._heap[0][0]) <= k:
+                items.append(heapq.heappop(self._heap)[3])
+            steps.append(Step(k, self.grid.time_of(k), items))
+        self.last_k = last
+        return steps
+
+
+class InputHold:
+    """Zero-order hold of ``m`` input channels: each keeps its last value (0 before any)."""
+
+    def __init__(self, m: int) -> None:
+        self.values = [0.0] * m
+        self.seen = [False] * m
+
+    def update(self, index: int, value: float) -> None:
+        """Hold ``value`` on channel ``index`` from now on."""
+        self.values[index] = float(value)
+        self.seen[index] = True
+
+    def reset(self) -> None:
+        """Back to zeros, nothing seen."""
+        self.values = [0.0] * len(self.values)
+        self.seen = [False] * len(self.seen)
+
+
+class SensorWatch:
+    """Per-topic time of the last accepted measurement and the sensor-timeout rule (ns)."""
+
+    def __init__(self, topics: list[str], timeout: int) -> None:
+        self.timeout = int(timeout)
+        self.last: dict[str, int | None] = {t: None for t in topics}
+        self.start: int | None = None
+
+    def seen(self, topic: str, t: int) -> None:
+        """A measurement of ``topic`` at time ``t``."""
+        self.last[topic] = t
+
+    def timed_out(self, now: int) -> list[str]:
+        """Topics without a measurement for more than ``timeout`` at time ``now``."""
+        if self.start is None:
+            self.start = now
+        out = []
+        for topic, t in self.last.items():
+            ref = self.start if t is None else t
+            if now - ref > self.timeout:
+                out.append(topic)
+        return out
+
+    def reset(self) -> None:
+        """Forget all times (new timeline)."""
+        self.last = {t: None for t in self.last}
+        self.start = None

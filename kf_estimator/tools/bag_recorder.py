@@ -1,0 +1,129 @@
+"""``bag_recorder OUT [--topics T... | --all] [--duration S] [--ros-args ...]``: record a rosbag2 folder.
+
+Like ``ros2 bag record``: subscribes to the topics as they appear (raw CDR, never
+deserialised), with a QoS matching their publishers (reliable when every publisher is
+reliable, else best effort; transient-local when every publisher is), and writes every
+message with its receive time (node clock) via rosbags. SIGINT/SIGTERM or the end of
+``--duration`` close the bag cleanly. Message definitions come from rosbags' type store.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+from .ros_env import init_ros, qos_to_rosbags, split_ros_args, stop_event
+
+PROG = "bag_recorder"
+SKIP_ALL = ("/rosout", "/parameter_events")
+
+
+def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+    """Command line (without ROS arguments)."""
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    p.add_argument("out", help="rosbag2 folder to create (must not exist)")
+    what = p.add_mutually_exclusive_group(required=True)
+    what.add_argument("--topics", nargs="+", metavar="T", help="topics to record")
+    what.add_argument("-a", "--all", action="store_true", help="every topic (except /rosout, /parameter_events)")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    p.add_argument("-s", "--storage", choices=("sqlite3", "mcap"), default="sqlite3", help="storage plugin")
+    args = p.parse_args(list(argv))
+    if args.duration is not None and args.duration <= 0:
+        p.error(f"--duration must be > 0 s, found {args.duration}")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console script ``bag_recorder``; returns the exit code."""
+    own, ros_args = split_ros_args(sys.argv[1:] if argv is None else argv)
+    args = parse_args(own)
+    out = Path(args.out)
+    if out.exists():
+        print(f"{PROG}: error: {out} exists (choose a new folder)", file=sys.stderr)
+        return 2
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    if not init_ros(PROG, ros_args):
+        return 2
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    from ..nodes.messages import MessageTypeError, import_type
+
+    stop = stop_event()
+    typestore = get_typestore(Stores.LATEST)
+    plugin = StoragePlugin.MCAP if args.storage == "mcap" else StoragePlugin.SQLITE3
+    writer = Writer(out, version=8, storage_plugin=plugin)
+    writer.open()
+    node = rclpy.create_node("bag_recorder")
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    subs: dict[str, Any] = {}
+    counts: dict[str, int] = {}
+    refused: set[str] = set()
+
+    def subscribe(topic: str, type_name: str) -> None:
+        infos = node.get_publishers_info_by_topic(topic)
+        if not infos:
+            return
+        reliable = all(i.qos_profile.reliability == ReliabilityPolicy.RELIABLE for i in infos)
+        latched = all(i.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL for i in infos)
+        qos = QoSProfile(history=HistoryPolicy.KEEP_ALL,
+                         reliability=ReliabilityPolicy.RELIABLE if reliable else ReliabilityPolicy.BEST_EFFORT,
+                         durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
+        try:
+            cls = import_type(type_name)
+            conn = writer.add_connection(topic, type_name, typestore=typestore,
+                                         offered_qos_profiles=[qos_to_rosbags(infos[0].qos_profile)])
+        except (MessageTypeError, Exception) as exc:  # unknown type: not recordable, say so once
+            if topic not in refused:
+                refused.add(topic)
+                print(f"{PROG}: cannot record {topic} ({type_name}): {exc}", file=sys.stderr, flush=True)
+            return
+
+        def on_raw(data: bytes, c: Any = conn, t: str = topic) -> None:
+            writer.write(c, node.get_clock().now().nanoseconds, data)
+            counts[t] += 1
+
+        counts[topic] = 0
+        subs[topic] = node.create_subscription(cls, topic, on_raw, qos, raw=True)
+        print(f"{PROG}: recording {topic} ({type_name})", flush=True)
+
+    def discover() -> None:
+        for topic, types in node.get_topic_names_and_types():
+            if topic in subs or topic in refused:
+                continue
+            if args.all and topic in SKIP_ALL:
+                continue
+            if args.all or topic in args.topics:
+                subscribe(topic, types[0])
+
+    t_end = None if args.duration is None else time.monotonic() + args.duration
+    last_discovery = 0.0
+    try:
+        while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
+            if time.monotonic() - last_discovery > 0.1:
+                discover()
+                last_discovery = time.monotonic()
+            executor.spin_once(timeout_sec=0.02)
+        drain_end = time.monotonic() + 0.2
+        while time.monotonic() < drain_end:
+            executor.spin_once(timeout_sec=0.01)
+    finally:
+        node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+        writer.close()
+    total = sum(counts.values())
+    print(f"{PROG}: wrote {total} messages to {out}", flush=True)
+    for topic in sorted(counts):
+        print(f"{PROG}:   {topic}: {counts[topic]}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,121 @@
+"""The rclpy-free time ordering of the nodes: grid rule, reorder buffer, late and jump detection."""
+from __future__ import annotations
+
+import random
+
+import pytest
+
+from kf_estimator.nodes.scheduler import (INPUT, MEASUREMENT, Grid, InputHold, ReorderBuffer, SensorWatch,
+                                          Verdict, seconds_to_ns)
+
+MS = 1_000_000
+P = 5 * MS          # 5 ms period
+T0 = 100_000 * MS   # 100 s
+
+
+def test_grid_nearest_step_ties_to_later():
+    g = Grid(T0, P)
+    assert g.step_of(T0) == 0
+    assert g.step_of(T0 + 2 * MS) == 0           # 2 ms after step 0: nearest is 0
+    assert g.step_of(T0 + 2_500_000) == 1        # exactly half way: later step
+    assert g.step_of(T0 + 3 * MS) == 1
+    assert g.step_of(T0 - 2 * MS) == 0
+    assert g.time_of(7) == T0 + 35 * MS
+    assert g.last_closed(T0 + 7_499_999) == 0    # stamps up to 7.4999 ms may still fall on step 1
+    assert g.last_closed(T0 + 7_500_000) == 1
+
+
+def test_release_waits_for_the_window_and_orders_by_stamp():
+    buf = ReorderBuffer(P, window=20 * MS, jump=1000 * MS)
+    assert buf.push(T0 + 5 * MS, MEASUREMENT, "y1") is Verdict.BUFFERED
+    assert buf.push(T0, INPUT, "u0") is Verdict.BUFFERED
+    assert buf.push(T0, MEASUREMENT, "y0") is Verdict.BUFFERED
+    assert buf.push(T0 + 5 * MS, INPUT, "u1") is Verdict.BUFFERED
+    assert buf.release() == []                   # nothing is 20 ms old yet
+    buf.push(T0 + 30 * MS, INPUT, "u6")
+    steps = buf.release()                        # watermark 10 ms: steps 0 and 1 are closed
+    assert [s.k for s in steps] == [0, 1]
+    assert [i.payload for i in steps[0].items] == ["u0", "y0"]
+    assert [i.payload for i in steps[1].items] == ["u1", "y1"]   # input before measurement
+    assert steps[1].t == T0 + 5 * MS
+    rest = buf.release(flush=True)               # flush: empty steps 2..5 and step 6
+    assert [s.k for s in rest] == [2, 3, 4, 5, 6]
+    assert [len(s.items) for s in rest] == [0, 0, 0, 0, 1]
+    assert len(buf) == 0
+
+
+def test_late_message_is_reported_not_buffered():
+    buf = ReorderBuffer(P, window=0, jump=1000 * MS)
+    for k in range(4):
+        buf.push(T0 + k * P, INPUT, k)
+    done = buf.release()
+    assert [s.k for s in done] == [0, 1, 2]
+    assert buf.push(T0 + P, MEASUREMENT, "old") is Verdict.LATE
+    assert buf.push(T0 + 2 * P + 2 * MS, MEASUREMENT, "on step 2") is Verdict.LATE
+    assert buf.push(T0 + 3 * P, MEASUREMENT, "on step 3") is Verdict.BUFFERED
+
+
+def test_time_jumps_both_directions():
+    buf = ReorderBuffer(P, window=10 * MS, jump=500 * MS)
+    buf.push(T0, INPUT, 0)
+    buf.push(T0 + 100 * MS, INPUT, 1)
+    assert buf.push(T0 - 401 * MS, INPUT, "back") is Verdict.JUMP_BACK
+    assert buf.push(T0 + 601 * MS, INPUT, "fwd") is Verdict.JUMP_FORWARD
+    assert buf.push(T0 + 599 * MS, INPUT, "ok") is Verdict.BUFFERED
+    buf.restart()
+    assert buf.push(T0 - 10_000 * MS, INPUT, "new timeline") is Verdict.BUFFERED
+    assert buf.release(flush=True)[0].t == T0 - 10_000 * MS
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_shuffled_arrival_within_window_gives_the_in_order_steps(seed):
+    """Any arrival order whose displacement stays inside the window releases the same steps."""
+    items = [(T0 + k * P, rank, (k, rank)) for k in range(200) for rank in (INPUT, MEASUREMENT)]
+    rng = random.Random(seed)
+    shuffled = list(items)
+    for i in range(0, len(shuffled), 6):         # shuffle blocks of 3 steps (15 ms < 20 ms window)
+        block = shuffled[i:i + 6]
+        rng.shuffle(block)
+        shuffled[i:i + 6] = block
+
+    def run(order):
+        buf = ReorderBuffer(P, window=20 * MS, jump=1000 * MS)
+        out = []
+        for stamp, rank, payload in order:
+            assert buf.push(stamp, rank, payload) is Verdict.BUFFERED
+            out += [(s.k, [i.payload for i in s.items]) for s in buf.release()]
+        out += [(s.k, [i.payload for i in s.items]) for s in buf.release(flush=True)]
+        return out
+
+    reference = run(items)
+    assert reference == [(k, [(k, INPUT), (k, MEASUREMENT)]) for k in range(200)]
+    assert run(shuffled) == reference
+
+
+def test_capacity_bounds_the_buffer():
+    buf = ReorderBuffer(P, window=10_000 * MS, jump=100_000 * MS, capacity=10)
+    released = []
+    for k in range(50):
+        buf.push(T0 + k * P, INPUT, k)
+        released += buf.release()
+        assert len(buf) <= 10
+    assert [s.k for s in released] == list(range(len(released)))
+
+
+def test_window_and_jump_validation():
+    with pytest.raises(ValueError, match="must exceed the reorder window"):
+        ReorderBuffer(P, window=100 * MS, jump=100 * MS)
+    with pytest.raises(ValueError, match="prediction period"):
+        Grid(0, 0)
+
+
+def test_hold_and_sensor_watch():
+    hold = InputHold(2)
+    assert hold.values == [0.0, 0.0]
+    hold.update(1, 3.5)
+    assert hold.values == [0.0, 3.5] and hold.seen == [False, True]
+    watch = SensorWatch(["/a", "/b"], timeout=seconds_to_ns(0.1))
+    assert watch.timed_out(T0) == []
+    watch.seen("/a", T0 + 50 * MS)
+    assert watch.timed_out(T0 + 101 * MS) == ["/b"]
+    assert watch.timed_out(T0 + 151 * MS) == ["/a", "/b"]
