@@ -91,34 +91,130 @@ def write_arm_bag(path: Path, u: np.ndarray, y: np.ndarray, Ts: float, t0: float
     """Write a robot-arm bag: WrenchStamped torque (u) and JointState velocity[0] (y) at t0 + k Ts.
 
     ``order``: (topic 0 = torque / 1 = joints, sample k) in the order to write them (log time =
-    write order); default: sample by sample, torque first. Returns the number of messages.
+    write order, Ts / 2 apart); default: sample by sample, torque first. No offered QoS is
+    recorded. Messages are the demo's (kf_estimator.demo.bag_writer). Returns the message count.
     """
     from rosbags.rosbag2 import StoragePlugin, Writer
-    from rosbags.typesys import Stores, get_typestore
 
-    ts = get_typestore(Stores.LATEST)
-    T = ts.types
-    Header, Time = T["std_msgs/msg/Header"], T["builtin_interfaces/msg/Time"]
-    Wrench, WrenchStamped, Vector3 = T["geometry_msgs/msg/Wrench"], T["geometry_msgs/msg/WrenchStamped"], \
-        T["geometry_msgs/msg/Vector3"]
-    JointState = T["sensor_msgs/msg/JointState"]
+    from kf_estimator.demo.bag_writer import TYPESTORE, joint_state, wrench_stamped
+
     N = len(y)
     order = order or [(i, k) for k in range(N) for i in (0, 1)]
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
-    base = int(round(t0 * 1e9))
-    step = int(round(Ts * 1e9))
+    base, step = int(round(t0 * 1e9)), int(round(Ts * 1e9))
     with Writer(path, version=8, storage_plugin=plugin) as w:
-        c_u = w.add_connection(TORQUE, WrenchStamped.__msgtype__, typestore=ts)
-        c_y = w.add_connection(JOINTS, JointState.__msgtype__, typestore=ts)
+        conns = [w.add_connection(TORQUE, "geometry_msgs/msg/WrenchStamped", typestore=TYPESTORE),
+                 w.add_connection(JOINTS, "sensor_msgs/msg/JointState", typestore=TYPESTORE)]
         for n, (i, k) in enumerate(order):
             stamp = base + k * step
-            header = Header(stamp=Time(sec=stamp // 1_000_000_000, nanosec=stamp % 1_000_000_000), frame_id="arm")
-            if i == 0:
-                msg = WrenchStamped(header=header, wrench=Wrench(force=Vector3(x=0.0, y=0.0, z=0.0),
-                                                                  torque=Vector3(x=0.0, y=0.0, z=float(u[k, 0]))))
-                w.write(c_u, base + n * step // 2, ts.serialize_cdr(msg, msg.__msgtype__))
-            else:
-                msg = JointState(header=header, name=["motor"], position=np.zeros(1),
-                                 velocity=np.array([float(y[k, 0])]), effort=np.zeros(0))
-                w.write(c_y, base + n * step // 2, ts.serialize_cdr(msg, msg.__msgtype__))
+            msg = (wrench_stamped(stamp, "arm", (0.0, 0.0, 0.0), (0.0, 0.0, float(u[k, 0]))) if i == 0 else
+                   joint_state(stamp, "arm", ["motor"], [0.0], [float(y[k, 0])]))
+            w.write(conns[i], base + n * step // 2, TYPESTORE.serialize_cdr(msg, msg.__msgtype__))
     return len(order)
+
+
+def stamp_of(t_ns: int) -> object:
+    """builtin_interfaces/Time of ``t_ns``."""
+    from builtin_interfaces.msg import Time
+
+    sec, nanosec = divmod(int(t_ns), 1_000_000_000)
+    return Time(sec=sec, nanosec=nanosec)
+
+
+def to_ns(stamp: object) -> int:
+    """ns of a builtin_interfaces/Time."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+class Harness:
+    """An estimator node under test plus a tester node that feeds the arm topics and records outputs.
+
+    ``params``: node parameters (reliable keep-all QoS and a short flush by default). Records per
+    output channel name: ``predicted``, ``innovation``, ``std``, ``forecast`` as lists of
+    (stamp ns, value), ``nis`` values and ``diagnostics`` (last DiagnosticStatus values dict).
+    """
+
+    def __init__(self, ctx: object, executor: object, node_cls: type, node_name: str | None = None,
+                 prefix: str = "", **params: object) -> None:
+        import rclpy
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import WrenchStamped
+        from rclpy.parameter import Parameter
+        from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+        from sensor_msgs.msg import JointState
+        from std_msgs.msg import Float64
+
+        defaults = {"qos": "reliable", "qos_depth": 0, "flush_timeout": 0.2, "diagnostics_period": 0.2}
+        if prefix:   # the arm topics under a prefix (e.g. /r1/robot_arm/...)
+            defaults.update(inputs=[f"{prefix}{TORQUE}:wrench.torque.z"], outputs=[f"{prefix}{JOINTS}:velocity[0]"])
+        defaults.update(params)
+        self.params = defaults
+        self.ctx, self.executor = ctx, executor
+        self.node = node_cls(context=ctx, node_name=node_name,
+                             parameter_overrides=[Parameter(k, value=v) for k, v in defaults.items()])
+        self.tester = rclpy.create_node(f"tester_{self.node.get_name()}", context=ctx)
+        executor.add_node(self.node)
+        executor.add_node(self.tester)
+        qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+        self.pub_u = self.tester.create_publisher(WrenchStamped, prefix + TORQUE, qos)
+        self.pub_y = self.tester.create_publisher(JointState, prefix + JOINTS, qos)
+        self.out: dict[str, list] = {"predicted": [], "innovation": [], "std": [], "forecast": [], "nis": []}
+        self.diagnostics: dict[str, str] = {}
+        base = f"/{self.node.get_name()}"
+        for key, topic in (("predicted", "predicted"), ("innovation", "innovation"), ("std", "innovation_std"),
+                           ("forecast", "forecast")):
+            self.tester.create_subscription(
+                JointState, f"{base}/{topic}/joint_states_velocity_0",
+                lambda m, k=key: self.out[k].append((to_ns(m.header.stamp), m.velocity[0])), qos)
+        self.tester.create_subscription(Float64, f"{base}/nis", lambda m: self.out["nis"].append(m.data), qos)
+        self.tester.create_subscription(DiagnosticArray, "/diagnostics", self._on_diag, 10)
+        assert spin_until(executor, lambda: self.pub_u.get_subscription_count() > 0
+                          and self.pub_y.get_subscription_count() > 0, 10.0), "node did not subscribe"
+
+    def close(self) -> None:
+        """Remove both nodes from the executor and destroy them."""
+        for n in (self.node, self.tester):
+            self.executor.remove_node(n)
+            n.destroy_node()
+
+    def _on_diag(self, msg: object) -> None:
+        for status in msg.status:
+            if status.name.startswith(f"/{self.node.get_name()}"):
+                self.diagnostics = {kv.key: kv.value for kv in status.values}
+
+    def torque(self, t_ns: int, value: float) -> None:
+        from geometry_msgs.msg import WrenchStamped
+
+        msg = WrenchStamped()
+        msg.header.stamp = stamp_of(t_ns)
+        msg.wrench.torque.z = float(value)
+        self.pub_u.publish(msg)
+
+    def joints(self, t_ns: int, value: float, velocity: list | None = None) -> None:
+        from sensor_msgs.msg import JointState
+
+        msg = JointState()
+        msg.header.stamp = stamp_of(t_ns)
+        msg.name = ["motor"]
+        msg.velocity = [float(value)] if velocity is None else velocity
+        self.pub_y.publish(msg)
+
+    def send(self, u: np.ndarray, y: np.ndarray, t0: float = 100.0, Ts: float = 0.005,
+             order: list[tuple[int, int]] | None = None, spin_every: int = 50) -> None:
+        """Publish samples k as torque (0) / joints (1) in ``order`` (default in time order)."""
+        base, step = int(round(t0 * 1e9)), int(round(Ts * 1e9))
+        order = order or [(i, k) for k in range(len(y)) for i in (0, 1)]
+        for n, (i, k) in enumerate(order):
+            if i == 0:
+                self.torque(base + k * step, u[k, 0])
+            else:
+                self.joints(base + k * step, y[k, 0])
+            if n % spin_every == 0:
+                self.executor.spin_once(timeout_sec=0.0)
+
+    def wait_predicted(self, count: int, timeout: float = 20.0) -> None:
+        assert spin_until(self.executor, lambda: len(self.out["predicted"]) >= count, timeout), \
+            f"{len(self.out['predicted'])} of {count} predictions; {self.node.summary()}"
+
+    def values(self, key: str) -> np.ndarray:
+        return np.array([v for _, v in self.out[key]])

@@ -92,6 +92,9 @@ def test_node_replays_bag_and_publishes_parameters_and_variance(tmp_path: Path, 
     assert got["oe"][-1] == pytest.approx(ref.output_error_variance, rel=1e-9)
     assert got["oe"][-1] == pytest.approx(0.09, rel=0.35)          # sigma^2 = 0.3^2, 50-sample window
     assert node.counters.steps == N and node.counters.corrections == N
+    diag = node.diagnostic_values()
+    assert float(diag["armax_a1"]) == pytest.approx(ref.parameters[0], rel=1e-5)
+    assert int(diag["armax_skipped"]) == 0
 
 
 @pytest.mark.parametrize("overrides, key", [
@@ -112,3 +115,54 @@ def test_bad_parameters_are_named_startup_errors(ros_context, overrides, key) ->
     given = [p for p in given if p.value is not None]
     with pytest.raises(STARTUP_ERRORS, match=key):
         ArmaxRlsNode(context=ros_context, parameter_overrides=given)
+
+
+def test_missing_orders_without_model_file_is_a_named_error(ros_context) -> None:
+    from kf_estimator.nodes.armax_rls_node import ArmaxRlsNode
+    from kf_estimator.nodes.base import STARTUP_ERRORS
+
+    given = [p for p in params() if p.name != "orders"]
+    with pytest.raises(STARTUP_ERRORS, match="orders"):
+        ArmaxRlsNode(context=ros_context, parameter_overrides=given)
+
+
+def test_node_initialises_from_a_batch_armax_model_file(tmp_path: Path, ros_context) -> None:
+    """model_file with an ARMAX polynomial (batch estimate saved as model file v1): theta(0), orders and
+    sigma^2(0) come from it; no orders parameter needed."""
+    from kf_estimator.data.dataset import IOData
+    from kf_estimator.identification.polynomial import estimate
+    from kf_estimator.model.model_file import save_model
+    from kf_estimator.nodes.armax_rls_node import ArmaxRlsNode
+
+    u, y = armax_record(seed=5)
+    result = estimate(IOData(u=u, y=y, Ts=TS), "armax", [2, 2, 1, 1])
+    path = tmp_path / "armax.yaml"
+    save_model(result.model, path)
+    given = [p for p in params(model_file=str(path)) if p.name not in ("orders", "prediction_period")]
+    node = ArmaxRlsNode(context=ros_context, parameter_overrides=given)
+    try:
+        np.testing.assert_allclose(node.estimator.parameters, result.theta, rtol=1e-12)
+        assert node.estimator.parameter_names == result.theta_names
+        assert node.estimator.noise_variance == pytest.approx(result.criteria["noise_variance"], rel=1e-12)
+        assert node.estimator.Ts == TS and node.model.n == 2
+    finally:
+        node.destroy_node()
+
+
+def test_shipped_config_file_starts_the_node() -> None:
+    from rclpy.context import Context
+
+    from conftest import REPO
+    from kf_estimator.nodes.armax_rls_node import ArmaxRlsNode
+
+    ctx = Context()
+    rclpy.init(context=ctx, args=["armax_rls_node", "--ros-args", "--params-file",
+                                  str(REPO / "config/armax_rls_node.yaml")])
+    try:
+        node = ArmaxRlsNode(context=ctx)
+        assert node.estimator.rls.lam == 0.995
+        assert node.estimator.orders.d == 5 and node.estimator.moving_variance.window == 200
+        assert node.estimator.Ts == 0.005
+        node.destroy_node()
+    finally:
+        rclpy.shutdown(context=ctx)

@@ -131,7 +131,9 @@ def converged() -> list[tuple[np.ndarray, np.ndarray, RecursiveArmax]]:
 
 
 def test_estimates_within_three_reported_std_of_truth(converged) -> None:
-    """lambda = 1: the reported std is then the least-squares sigma^2 P (no forgetting correction)."""
+    """lambda = 1 (no forgetting, so the whole record counts). The reported std is the RELS sandwich
+    sigma^2 H^-1 M H^-T; its calibration measured on 60 seeds x 5 parameters: std of the z-scores
+    0.91..1.18, 0.3 % beyond 3 (2000 samples). Here 8 seeds, all within 3."""
     for _, _, rls in converged:
         std = rls.parameter_std()
         z = (rls.theta - TRUTH) / std
@@ -161,8 +163,8 @@ def test_agrees_with_batch_prediction_error_armax(converged) -> None:
 def test_reestimates_a_jump_with_forgetting_and_not_without() -> None:
     """Jump of every parameter at sample 1000 of 2000. Re-converged = from then on every parameter stays
     within 5 of its own reported std of the new truth. lambda = 0.98 (memory 50 samples): measured
-    31..85 samples on 20 seeds; required <= 200. lambda = 1 still > 15 std away at the end
-    (measured >= 21.6 std on 20 seeds)."""
+    24..74 samples on 20 seeds; required <= 200. lambda = 1 never gets there: measured >= 19 std
+    away on every sample after 1200, on 20 seeds; required > 10."""
     rng = np.random.default_rng(11)
     u, e = rng.standard_normal(2000), SIGMA * rng.standard_normal(2000)
     y = simulate(u, e, TRUTH, JUMPED, switch=1000)
@@ -179,8 +181,7 @@ def test_reestimates_a_jump_with_forgetting_and_not_without() -> None:
     reconverged_after = int(outside[-1]) + 1 if outside.size else 0
     assert reconverged_after <= 200, reconverged_after
     assert z[0.98][600:1000].max() < 5.0                  # and it was converged before the jump
-    assert z[1.0][-1] > 15.0
-    assert np.all(z[1.0][1200:] > 5.0)
+    assert np.all(z[1.0][1200:] > 10.0)
 
 
 # -- bad input -------------------------------------------------------------------------------
@@ -221,7 +222,8 @@ def test_nan_samples_are_skipped_and_counted() -> None:
     u[[700]] = np.nan
     rls = RecursiveArmax(ORDERS, forgetting_factor=1.0)
     errors = [rls.update(u[k], y[k])[1] for k in range(len(y))]
-    assert rls.skipped == 5 and rls.n_updates == len(y) - 5
+    # memory = max(na, nc, nk + nb - 1) = 2: the 2 samples after each gap are held (imputed regressor)
+    assert rls.skipped == 5 and rls.held == 8 and rls.n_updates == len(y) - 13
     assert np.isnan(errors[100]) and np.isnan(errors[700])
     assert np.all(np.isfinite(rls.theta))
     assert np.all(np.abs(rls.theta - TRUTH) < 3.0 * rls.parameter_std() + 0.01)
@@ -291,3 +293,67 @@ def test_robot_arm_validation_one_step_fit() -> None:
         fits[lam] = float(fit_percent(data.y, y_pred)[0])
     assert fits[1.0] > 95.0, fits
     assert fits[0.995] > 93.0, fits
+
+
+def test_update_allocates_only_small_temporaries() -> None:
+    """No per-step growth and only small temporaries (measured with tracemalloc over 2000 updates of a
+    d = 20 model: growth 280 B, peak 8.1 kB above the baseline, i.e. a few d x d / d arrays)."""
+    import tracemalloc
+
+    u, _, y = record(0, 2500)
+    rls = RecursiveArmax([8, 8, 4, 1], forgetting_factor=0.99)
+    for k in range(500):
+        rls.update(u[k], y[k])
+    tracemalloc.start()
+    try:
+        base, _ = tracemalloc.get_traced_memory()
+        tracemalloc.reset_peak()
+        for k in range(500, 2500):
+            rls.update(u[k], y[k])
+        now, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert now - base < 4096
+    assert peak - base < 16 * 20 * 20 * 8
+
+
+def test_no_covariance_windup_without_excitation() -> None:
+    """lambda = 0.9 on 8000 samples of zero data: unguarded, P would grow like 0.9^-8000 (overflow).
+    With the guard P stays bounded and the estimator recovers when excitation returns."""
+    u, _, y = record(1, 1000)
+    rls = RecursiveArmax(ORDERS, forgetting_factor=0.9)
+    run(rls, u[:500], y[:500])
+    for _ in range(8000):
+        rls.update(0.0, 0.0)
+    assert np.all(np.isfinite(rls.P)) and np.trace(rls.P) <= np.trace(rls._P0) / 0.9 * (1 + 1e-9)
+    assert np.all(np.isfinite(rls.theta)) and np.all(np.isfinite(rls.parameter_std()))
+    run(rls, u[500:], y[500:])         # (the record continues: its state is the system's)
+    assert np.all(np.abs(rls.theta - TRUTH) < 5.0 * rls.parameter_std()), (rls.theta, rls.parameter_std())
+
+
+def test_two_input_model_converges_to_truth() -> None:
+    """MISO regressor: A = 1 - 0.8 q^-1, B1 = q^-1 (1 + 0.5 q^-1), B2 = 2 (nk = 0), C = 1 + 0.4 q^-1."""
+    rng = np.random.default_rng(8)
+    u = rng.standard_normal((2000, 2))
+    e = SIGMA * rng.standard_normal(2000)
+    A = [1.0, -0.8]
+    y = lfilter([0.0, 1.0, 0.5], A, u[:, 0]) + lfilter([2.0], A, u[:, 1]) + lfilter([1.0, 0.4], A, e)
+    truth = np.array([-0.8, 1.0, 0.5, 2.0, 0.4])
+    rls = RecursiveArmax([1, [2, 1], 1, [1, 0]], forgetting_factor=1.0)
+    for k in range(2000):
+        rls.update(u[k], y[k])
+    assert rls.names == ["a1", "b1_1", "b1_2", "b2_1", "c1"]
+    assert np.all(np.abs(rls.theta - truth) < 3.0 * rls.parameter_std()), (rls.theta, rls.parameter_std())
+
+
+def test_multirate_keeps_parameters_instead_of_fitting_imputed_regressors() -> None:
+    """Correction every 10 samples: every regressor holds predicted outputs, so theta stays at theta(0)
+    (here the truth) and the published N-step predictions stay finite and informative."""
+    from kf_estimator.estimators.multirate import run as run_multirate
+
+    u, _, y = record(9, 1000)
+    f = ArmaxTVKF(ORDERS, Ts=0.01, forgetting_factor=0.98, initial_parameters=TRUTH, initial_noise_variance=SIGMA ** 2)
+    trace = run_multirate(f, u[:, None], y[:, None], correction_every=10)
+    np.testing.assert_array_equal(f.parameters, TRUTH)
+    assert f.rls.skipped == 900 and f.rls.held == 99
+    assert np.all(np.isfinite(trace.y_pred)) and fit_percent(y, trace.y_pred[:, 0])[0] > 50.0

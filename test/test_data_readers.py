@@ -1,7 +1,6 @@
 """CSV and rosbag2 readers (bags written here with rosbags' Writer, sqlite3 and mcap) and preprocessing."""
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 
 import numpy as np

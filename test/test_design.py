@@ -7,7 +7,8 @@ import pytest
 from scipy.linalg import solve_discrete_are
 
 from estimator_cases import correlated_model, seed_model
-from kf_estimator.estimators.design import care_design, dare_design, model_design, psd_sqrt
+from kf_estimator.estimators.common import discrete_system
+from kf_estimator.estimators.design import care_design, dare_design, model_design, psd_sqrt, system_design
 
 
 def test_dlqe_returns_the_predictor_gain_not_the_filter_gain() -> None:
@@ -113,3 +114,15 @@ def test_psd_sqrt_of_a_singular_covariance() -> None:
     M = v @ v.T
     L = psd_sqrt(M)
     np.testing.assert_allclose(L @ L.T, M, atol=1e-12)
+
+
+def test_sampled_continuous_innovations_model_approaches_the_continuous_gain() -> None:
+    """ZOH + Van Loan sampling (correlated N_d = Gamma G N / Ts) then the DARE: the discrete predictor
+    gain per second, Kp / Ts, tends to the continuous K as Ts -> 0 (first order in Ts)."""
+    m = seed_model("seed000_linsys1_continuous")
+    errors = []
+    for Ts in (2e-4, 5e-5):
+        d = system_design(discrete_system(m, Ts))
+        errors.append(np.abs(d.predictor_gain / Ts - m.K).max() / np.abs(m.K).max())
+    assert errors[1] < 0.03
+    assert 2.5 < errors[0] / errors[1] < 6.0     # ~4x smaller for a 4x smaller Ts

@@ -104,19 +104,19 @@ def test_seed001_time_varying_covariance_converges_to_the_dare() -> None:
 
 
 def test_frozen_gains_give_the_same_numbers() -> None:
-    """Gain freezing after Riccati convergence changes nothing beyond rounding."""
+    """Gain freezing after Riccati convergence changes nothing beyond the recursion's own rounding
+    noise (on this ill-conditioned UAV model, P itself fluctuates ~1e-11 relative step to step)."""
     m = seed_model("seed001_uav_lateral")
     u, y, _ = simulate_model(m, 1500, seed=2, u_std=0.5)
-    a = run(KalmanFilter(m, P0=m.Q), u, y)
     kf = KalmanFilter(m, P0=m.Q)
     b = run(kf, u, y)
     assert kf._frozen is not None      # the fast path was actually exercised
-    scale = np.abs(a.x).max()
-    np.testing.assert_allclose(b.x, a.x, rtol=0, atol=1e-10 * scale)
     ref = run(KalmanFilter(m, P0=m.Q, freeze_tol=0.0), u, y)
-    np.testing.assert_allclose(b.x, ref.x, rtol=0, atol=1e-10 * scale)
-    np.testing.assert_allclose(b.y_pred, ref.y_pred, rtol=0, atol=1e-10 * np.abs(y).max())
-    np.testing.assert_allclose(b.nis, ref.nis, rtol=1e-8)
+    np.testing.assert_allclose(b.x, ref.x, rtol=0, atol=1e-9 * np.abs(ref.x).max())
+    np.testing.assert_allclose(b.y_pred, ref.y_pred, rtol=0, atol=1e-9 * np.abs(y).max())
+    np.testing.assert_allclose(b.y_corr, ref.y_corr, rtol=0, atol=1e-9 * np.abs(y).max())
+    np.testing.assert_allclose(b.S, ref.S, rtol=1e-8)
+    np.testing.assert_allclose(b.nis, ref.nis, rtol=1e-6)
 
 
 def test_steady_state_filter_is_the_dare_filter() -> None:
@@ -206,3 +206,37 @@ def test_output_and_forecast() -> None:
     np.testing.assert_allclose(F2[0], m.C @ x1 + m.D @ u, rtol=1e-12)
     kf.predict(u)
     np.testing.assert_allclose(kf.x, x1, rtol=1e-12)
+
+
+def test_steady_state_partial_measurements_use_the_subset_gain() -> None:
+    """steady_state with NaN entries: the gain of the measured rows from the DARE prior P,
+    M_s = P C_s' (C_s P C_s' + R_s)^-1, Kp_s = A M_s + G N_s S_s^-1 (correlated model)."""
+    m = correlated_model()
+    u, y, _ = simulate_model(m, 120, seed=8)
+    y = y.copy()
+    y[3::5, 0] = np.nan
+    y[4::9, 1] = np.inf
+    kf = KalmanFilter(m, steady_state=True)
+    d = dare_design(m.A, m.C, m.G, m.Q, m.R, m.N)
+    P = d.P
+    x = np.zeros(3)
+    for k in range(120):
+        r = kf.step(u[k], y[k])
+        ok = np.isfinite(y[k])
+        if not ok.any():      # nothing measured: no correction, open-loop prediction
+            assert not r.corrected and np.isnan(r.nis)
+            np.testing.assert_allclose(r.x, x, rtol=1e-12)
+            x = m.A @ x + m.B @ u[k]
+            continue
+        Cs, Rs, Ns = m.C[ok], m.R[np.ix_(ok, ok)], m.N[:, ok]
+        S = Cs @ P @ Cs.T + Rs
+        e = y[k][ok] - Cs @ x - m.D[ok] @ u[k]
+        M = P @ Cs.T @ np.linalg.inv(S)
+        Kp = m.A @ M + m.G @ Ns @ np.linalg.inv(S)
+        np.testing.assert_allclose(r.innovation[ok], e, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(r.x, x + M @ e, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(r.y_corr, m.C @ (x + M @ e) + m.D @ u[k], rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(r.nis, e @ np.linalg.solve(S, e), rtol=1e-9)
+        x = m.A @ x + m.B @ u[k] + Kp @ e
+        np.testing.assert_allclose(kf.x, x, rtol=1e-10, atol=1e-12)
+    assert kf.health.nonfinite_measurements == int((~np.isfinite(y)).sum())

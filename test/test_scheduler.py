@@ -119,3 +119,31 @@ def test_hold_and_sensor_watch():
     watch.seen("/a", T0 + 50 * MS)
     assert watch.timed_out(T0 + 101 * MS) == ["/b"]
     assert watch.timed_out(T0 + 151 * MS) == ["/a", "/b"]
+
+
+def test_scheduler_params_and_diagnostics_do_not_import_rclpy():
+    import subprocess
+    import sys
+
+    code = ("import sys, kf_estimator.nodes.scheduler, kf_estimator.nodes.params, kf_estimator.nodes.diagnostics; "
+            "print(sorted(m for m in sys.modules if m.split('.')[0] in ('rclpy', 'rcl_interfaces')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", out.stdout + out.stderr
+
+
+def test_parameter_validation_names_the_parameter():
+    from kf_estimator.nodes.params import ParameterError, ParamSpec, matrix_param
+
+    spec = ParamSpec("reorder_window", "float", 0.05, "s", minimum=0.0)
+    assert spec.validate(1) == 1.0 and isinstance(spec.validate(1), float)
+    with pytest.raises(ParameterError, match=r"parameter 'reorder_window': expected a number >= 0, found double -0.5"):
+        spec.validate(-0.5)
+    with pytest.raises(ParameterError, match=r"found bool true"):
+        spec.validate(True)
+    lst = ParamSpec("inputs", "string_list", [], "channels")
+    with pytest.raises(ParameterError, match=r"expected a list of strings, found integer/string array of 2"):
+        lst.validate(["/a:data", 3])
+    assert matrix_param("Q", [1, 2], [2]) == [1.0, 2.0]
+    assert matrix_param("Q", [1, 0, 0, 2], [2]) == [[1.0, 0.0], [0.0, 2.0]]
+    with pytest.raises(ParameterError, match=r"2 numbers \(diagonal\) or 4 \(2 x 2, row-major\)"):
+        matrix_param("Q", [1, 2, 3], [2])

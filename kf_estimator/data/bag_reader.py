@@ -33,7 +33,7 @@ from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.rosbag2.errors import ReaderError
 from rosbags.typesys import Stores, get_typestore
 
-from .channels import Channel, ChannelError, field_names, parse_channel, read_channel
+from .channels import Channel, field_names, parse_channel, read_channel
 from .dataset import IOData
 from .errors import DataError
 
@@ -276,4 +276,4 @@ def read_bag(path: str | os.PathLike, inputs: Sequence[str], outputs: Sequence[s
 
 
 __all__ = ["MAX_GAP", "Series", "TopicSummary", "align", "list_topics", "median_spacing", "open_bag",
-           "read_bag", "read_series", "unit_of", "ChannelError"]
+           "read_bag", "read_series", "unit_of"]

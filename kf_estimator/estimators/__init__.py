@@ -7,6 +7,7 @@ from .kalman import KalmanFilter
 from .multirate import Trace, is_correction_step, run
 from .particle import ParticleFilter
 from .ukf import UnscentedKalmanFilter
+from . import armax_tvkf as _armax_tvkf  # noqa: F401,E402  (registers the "armax" kind in ESTIMATORS)
 
 __all__ = [
     "ESTIMATORS", "Estimator", "ExtendedKalmanFilter", "HealthCounters", "KalmanFilter", "ParticleFilter",

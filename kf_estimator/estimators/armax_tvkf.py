@@ -25,6 +25,10 @@ variance. Order within one step k (see :mod:`kf_estimator.estimators.base`):
   with them (as Simulink's Kalman Filter block with its matrices on input ports):
   x(k+1|k) = Ao x(k|k) + Bo u(k) + Go w(k|k), w(k|k) the noise estimate of the correction.
 
+Multi-rate (correction every N steps): between corrections the RLS history is filled with
+predictions, and the RLS does not update on regressors holding them, so for N > max(na, nc,
+nk + nb - 1) the parameters stay at theta(0) (e.g. from a model file) and only the filter runs.
+
 The moving output-error variance is the sample variance (ddof = 1) of the last ``window``
 innovations y(k) - y(k|k-1) (Simulink's Moving Variance block on the prediction error).
 """
@@ -168,9 +172,8 @@ class ArmaxTVKF(Estimator):
 
     # -- Estimator interface -------------------------------------------------------------
     def reset(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
-        """Back to theta(0), P(0) of the RLS and the Kalman prior (x0, P0) (counted in health.resets)."""
+        """Back to theta(0), P(0) of the RLS and the Kalman prior (x0, P0); counts nothing (as KalmanFilter)."""
         self._start(x0, P0)
-        self.health.resets += 1
 
     def _start(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
         self.rls.reset()

@@ -115,8 +115,9 @@ class Estimator(ABC):
         """``u`` (m,) with non-finite entries replaced by the last good value (counted)."""
         if u is None:
             u = np.zeros(self.m) if self._u_last is None else self._u_last
-        u = np.asarray(u, dtype=float).reshape(self.m)
-        if math.isfinite(float(u @ u)):  # fast path: all entries finite (u @ u overflows only past 1e154)
+        if type(u) is not np.ndarray or u.dtype != np.float64 or u.shape != (self.m,):
+            u = np.asarray(u, dtype=float).reshape(self.m)
+        if math.isfinite(sum(u.tolist())):  # fast path: all entries finite (the sum overflows only past 1e308)
             self._u_last = u
             return u
         bad = ~np.isfinite(u)

@@ -131,7 +131,17 @@ def with_overrides(model: StateSpaceModel, Q: object = None, R: object = None, N
             g_in = G.shape[1]
             if g_in != model.n and (Qa.shape == (model.n, model.n) or (Qa.ndim == 1 and Qa.size == model.n)):
                 G = np.eye(model.n)
-            Qm = check_psd("Q", as_matrix("Q", Q, G.shape[1], G.shape[1]))
+            g = G.shape[1]
+            try:
+                Qm = as_matrix("Q", Q, g, g)
+            except ValueError:
+                if Qa.shape in ((g, g), (g,)) or Qa.ndim == 0:
+                    raise
+                raise ValueError(
+                    f"option 'Q': expected {g} x {g} (the model's noise input G is {model.n} x {g}), "
+                    f"{model.n} x {model.n} (then G = I), or a list of diagonal entries; found shape {Qa.shape}"
+                ) from None
+            Qm = check_psd("Q", Qm)
         else:
             Qm = noise.Q
         Rm = check_psd("R", as_matrix("R", R, model.p, model.p)) if R is not None else noise.R

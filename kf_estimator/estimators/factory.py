@@ -30,7 +30,7 @@ class EstimatorKind:
 
 
 ESTIMATORS: dict[str, EstimatorKind] = {
-    "kalman": EstimatorKind(KalmanFilter, COMMON_OPTIONS + ("steady_state", "use_model_gain"),
+    "kalman": EstimatorKind(KalmanFilter, COMMON_OPTIONS + ("steady_state", "use_model_gain", "freeze_tol"),
                             "linear Kalman filter (time-varying, steady-state or the model's gain)"),
     "ekf": EstimatorKind(ExtendedKalmanFilter, COMMON_OPTIONS, "extended Kalman filter"),
     "ukf": EstimatorKind(UnscentedKalmanFilter, COMMON_OPTIONS + ("alpha", "beta", "kappa"),

@@ -6,7 +6,8 @@ Model (see :mod:`kf_estimator.estimators.common`) ``x+ = A x + B u + G w``,
 * correction with the measured entries of y (NaN/Inf entries skipped, counted):
   time-varying — Joseph form, :func:`kf_estimator.estimators.gaussian.joseph_correct`;
   ``steady_state`` — constant gains from the DARE (:mod:`kf_estimator.estimators.design`),
-  P fixed at the design's steady prior (P(k|k) = its filtered value after a full correction);
+  P fixed at the design's steady prior (P(k|k) = its filtered value after a correction; a partial
+  measurement uses the gain of the measured rows from that prior; skipped corrections leave P as it is);
   ``use_model_gain`` — the model's identified innovations gain K (discrete innovations
   models only), like Simulink's "use the Kalman gain K from the model"::
 
@@ -21,13 +22,15 @@ Speed: when the time-varying Riccati recursion has converged (a full correction 
 step and ``max|P(k+1|k) - P(k|k-1)| <= freeze_tol * scale`` for 20 steps in a row, scale =
 max(max|P|, max|G Q G'|)) the gains are frozen and
 :meth:`KalmanFilter.step` runs a few matrix-vector products per step; any skipped or
-partial correction, or a reset, thaws it again. ``freeze_tol=0`` disables freezing.
+partial correction, or a reset, thaws it again. ``freeze_tol=0`` disables freezing. Frozen
+numbers equal the Riccati-every-step ones to the recursion's own rounding noise (tested).
 """
 from __future__ import annotations
 
 import math
 
 import numpy as np
+from scipy.linalg import solve_discrete_lyapunov
 
 from ..model.statespace import StateSpaceModel
 from .base import Estimator, StepResult
@@ -49,19 +52,29 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 class _Constants:
     """Precomputed constants of a frozen / steady correction of the rows ``idx`` (None = all).
 
-    ``W = [[C, D], [A, B]]`` ((p+n), (n+m)) gives [y_pred; A x + B u] from [x; u] in one product;
-    ``H = [M; Kp; C M]`` ((2n+p), q) gives [M e; Kp e; C M e] from the innovation e (q,).
+    With Cs, Ds the measured rows and ``z = [x; u]``, one step is ``out = W z + H y_s`` with::
+
+        W = [[I - M Cs, -M Ds], [A - Kp Cs, B - Kp Ds], [C - CM Cs, D - CM Ds], [-Cs, -Ds], [C, D]]
+        H = [M; Kp; CM; I; 0]          (CM = C M)
+
+    giving ``out = [x(k|k); x(k+1|k); y_corr; e; y_pred]`` (n, n, p, q, p rows).
     """
 
-    __slots__ = ("idx", "M", "Kp", "W", "H", "S", "S_inv", "P_post", "P_prior", "sinv11")
+    __slots__ = ("idx", "M", "Kp", "W", "H", "S", "S_inv", "P_post", "P_prior", "sinv11", "cuts")
 
     def __init__(self, idx: np.ndarray | None, A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray,
                  M: np.ndarray, Kp: np.ndarray, S: np.ndarray, S_inv: np.ndarray,
                  P_post: np.ndarray, P_prior: np.ndarray) -> None:
         self.idx = idx
         self.M, self.Kp = M, Kp
-        self.W = np.ascontiguousarray(np.block([[C, D], [A, B]]))
-        self.H = np.ascontiguousarray(np.vstack([M, Kp, C @ M]))
+        n, p, q = A.shape[0], C.shape[0], M.shape[1]
+        Cs, Ds = (C, D) if idx is None else (C[idx], D[idx])
+        CM = C @ M
+        self.W = np.ascontiguousarray(np.block([
+            [np.eye(n) - M @ Cs, -M @ Ds], [A - Kp @ Cs, B - Kp @ Ds], [C - CM @ Cs, D - CM @ Ds],
+            [-Cs, -Ds], [C, D]]))
+        self.H = np.ascontiguousarray(np.vstack([M, Kp, CM, np.eye(q), np.zeros((p, q))]))
+        self.cuts = (n, 2 * n, 2 * n + p, 2 * n + p + q)
         self.S, self.S_inv = _readonly(S), S_inv
         self.P_post, self.P_prior = _readonly(P_post), _readonly(P_prior)
         self.sinv11 = float(S_inv[0, 0]) if S_inv.shape == (1, 1) else None
@@ -102,6 +115,9 @@ class KalmanFilter(Estimator):
         self._eye = np.eye(self.n)
         self._all = np.ones(self.p, dtype=bool)
         self._nan_p = np.full(self.p, np.nan)
+        self._y_shape = (self.p,)
+        self._u_shape = (self.m,)
+        self._z = np.zeros(self.n + self.m)      # [x; u] work buffer of the fused step
         self.design: SteadyStateDesign | None = None
         self._P_fixed: np.ndarray | None = None
         if self.steady_state:
@@ -111,13 +127,12 @@ class KalmanFilter(Estimator):
                 self.design = dare_design(sys.A, sys.C, sys.G, sys.Q, sys.R, sys.N)
                 self._P_fixed = self.design.P
         self._cache: dict[bytes, _Constants] = {}
+        self._gain_terms: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         self.reset()
 
     # -- set-up helpers ------------------------------------------------------------------
     def _model_gain_covariance(self) -> np.ndarray:
         """Steady covariance of the fixed-gain predictor (discrete Lyapunov, scipy)."""
-        from scipy.linalg import solve_discrete_lyapunov
-
         F, Qp = self._fixed_gain_terms(self._all)
         if np.max(np.abs(np.linalg.eigvals(F))) >= 1.0:
             raise ValueError(
@@ -176,7 +191,8 @@ class KalmanFilter(Estimator):
         else:
             self._P = (self.system.P0 if P0 is None else np.asarray(P0, dtype=float).reshape(self.n, self.n)).copy()
         self._pending: tuple | None = None
-        self._frozen: _Constants | None = None
+        # steady mode: the full-measurement constants are "frozen" from the start (hot path of step)
+        self._frozen: _Constants | None = None if self._P_fixed is None else self._fast_constants(None, self._all)
         self._P_last_prior: np.ndarray | None = None
         self._still = 0
 
@@ -188,16 +204,19 @@ class KalmanFilter(Estimator):
     def P(self) -> np.ndarray:
         return self._P
 
-    def output(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        y = self._C @ self._x
+    def _y(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        y = self._C.dot(x)
         if self._has_D:
-            y = y + self._D @ u
-        S = self._C @ self._P @ self._C.T + self._R
-        return y, 0.5 * (S + S.T)
+            y += self._D.dot(u)
+        return y
+
+    def output(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        S = self._C.dot(self._P).dot(self._C.T) + self._R
+        return self._y(self._x, u), 0.5 * (S + S.T)
 
     def _measure(self, y: np.ndarray) -> tuple[np.ndarray, bytes | None]:
         """(finite mask (p,), cache key or None for all measured); counts non-finite entries."""
-        if math.isfinite(float(y @ y)):
+        if math.isfinite(sum(y.tolist())):
             return self._all, None
         mask = np.isfinite(y)
         if mask.all():
@@ -211,26 +230,41 @@ class KalmanFilter(Estimator):
         return self._correct(y, u, mask, key)
 
     def _correct(self, y: np.ndarray, u: np.ndarray, mask: np.ndarray, key: bytes | None) -> StepResult:
-        y_pred, S_full = self.output(u)
-        q = int(mask.sum())
+        joseph = key is None and self._P_fixed is None and self._frozen is None and not self.use_model_gain
+        if joseph:   # full time-varying correction: its S is the output's S
+            y_pred, S_full = self._y(self._x, u), None
+        else:
+            y_pred, S_full = self.output(u)
+        q = self.p if key is None else int(mask.sum())
         if q == 0:
             self._pending = None
             return StepResult(y_pred=y_pred, innovation=self._nan_p.copy(), S=S_full, nis=float("nan"),
                               n_measured=0, y_corr=y_pred, x=self._x, P=self._P, corrected=False)
-        e = (y - y_pred)[mask]
-        innovation = np.full(self.p, np.nan)
-        innovation[mask] = e
-        c = self._fast_constants(key, mask)
-        if c is not None or self.use_model_gain:
-            if c is None:
-                c = self._constants(mask, self._P)
-            x_c = self._x + c.M @ e
+        if key is None:
+            e = y - y_pred
+            innovation = e
+        else:
+            e = (y - y_pred)[mask]
+            innovation = np.full(self.p, np.nan)
+            innovation[mask] = e
+        c = None if joseph else self._fast_constants(key, mask)
+        if c is None and self.use_model_gain:   # time-varying covariance of the fixed model gain
+            Cs = self._C if key is None else self._C[mask]
+            Rs = self._R if key is None else self._R[np.ix_(mask, mask)]
+            S = Cs.dot(self._P).dot(Cs.T) + Rs
+            Si = inverse_spd(0.5 * (S + S.T))
+            x_c, P_c = self._x, self._P
+            nis = float(e.dot(Si.dot(e)))
+            K = self.system.K if key is None else self.system.K[:, mask]
+            self._pending = ("gain", K.dot(e), mask)
+        elif c is not None:
+            x_c = self._x + c.M.dot(e)
             P_c = c.P_post
-            nis = float(e @ c.S_inv @ e)
+            nis = float(e.dot(c.S_inv.dot(e)))
             if self.use_model_gain:
-                self._pending = ("gain", c.Kp @ e, mask)
+                self._pending = ("gain", c.Kp.dot(e), mask)
             else:
-                self._pending = ("fixed", (c.Kp - self._A @ c.M) @ e)
+                self._pending = ("fixed", (c.Kp - self._A.dot(c.M)).dot(e))
         else:
             Cs = self._C[mask] if key is not None else self._C
             Rs = self._R[np.ix_(mask, mask)] if key is not None else self._R
@@ -238,17 +272,19 @@ class KalmanFilter(Estimator):
             corr = joseph_correct(self._x, self._P, e, Cs, Rs, Ns, self._Q, self._eye)
             x_c, P_c, nis = corr.x, corr.P, corr.nis
             self._pending = ("joseph", corr, key is None)
-        y_corr = self._C @ x_c
-        if self._has_D:
-            y_corr = y_corr + self._D @ u
+            if S_full is None:
+                S_full = corr.S
+        y_corr = self._y(x_c, u)
         self._x, self._P = x_c, P_c
         return StepResult(y_pred=y_pred, innovation=innovation, S=S_full, nis=nis, n_measured=q,
                           y_corr=y_corr, x=x_c, P=P_c, corrected=True)
 
     def predict(self, u: np.ndarray) -> None:
-        u = np.asarray(u, dtype=float).reshape(self.m)
+        if type(u) is not np.ndarray or u.dtype != np.float64 or u.shape != (self.m,):
+            u = np.asarray(u, dtype=float).reshape(self.m)
         pend, self._pending = self._pending, None
-        x_next = self._A @ self._x + self._B @ u
+        x_next = self._A.dot(self._x)
+        x_next += self._B.dot(u)
         full_correction = False
         if pend is None:
             P_next = None if self._P_fixed is not None else predict_covariance(self._A, self._P, self._G, self._GQG)
@@ -259,8 +295,12 @@ class KalmanFilter(Estimator):
         elif pend[0] == "gain":
             x_next += pend[1]
             if self._P_fixed is None:
-                F, Qp = self._fixed_gain_terms(pend[2])
-                P_next = F @ self._P @ F.T + Qp
+                gkey = pend[2].tobytes()
+                terms = self._gain_terms.get(gkey)
+                if terms is None:
+                    terms = self._gain_terms[gkey] = self._fixed_gain_terms(pend[2])
+                F, Qp = terms
+                P_next = F.dot(self._P).dot(F.T) + Qp
                 P_next = 0.5 * (P_next + P_next.T)
                 full_correction = bool(pend[2].all())
             else:
@@ -268,7 +308,7 @@ class KalmanFilter(Estimator):
         else:
             corr = pend[1]
             if corr.w_hat is not None:
-                x_next += self._G @ corr.w_hat
+                x_next += self._G.dot(corr.w_hat)
             P_next = predict_covariance(self._A, self._P, self._G, self._GQG, corr.X, corr.Qw)
             full_correction = pend[2]
         self._x = x_next
@@ -298,47 +338,54 @@ class KalmanFilter(Estimator):
 
     def _guard(self) -> None:
         """Divergence guard: a non-finite state or covariance resets the filter (counted)."""
-        s = float(self._x @ self._x)
-        if not math.isfinite(s) or (self._P is not self._P_fixed and not np.isfinite(self._P[0, 0] + self._P.sum())):
+        if not math.isfinite(sum(self._x.tolist())) or (
+                self._P is not self._P_fixed and not math.isfinite(float(self._P.sum()))):
             self.health.resets += 1
             self.reset()
 
     def step(self, u: np.ndarray | None, y: np.ndarray | None) -> StepResult:
         """``Estimator.step`` with a fused fast path once the gains are constant (same numbers)."""
-        u = self.clean_input(u)
+        if type(u) is np.ndarray and u.dtype == np.float64 and u.shape == self._u_shape \
+                and math.isfinite(sum(u.tolist())):
+            self._u_last = u           # Estimator.clean_input's fast path, inlined
+        else:
+            u = self.clean_input(u)
         if y is None:
             return self._step_no_measurement(u)
-        y = np.asarray(y, dtype=float).reshape(self.p)
-        mask, key = self._measure(y)
-        c = self._fast_constants(key, mask) if self._pending is None else None
-        if c is None or self.use_model_gain and self._P_fixed is None:
+        if type(y) is not np.ndarray or y.dtype != np.float64 or y.shape != self._y_shape:
+            y = np.asarray(y, dtype=float).reshape(self.p)
+        if self._frozen is not None and self._pending is None and math.isfinite(sum(y.tolist())):
+            c = self._frozen                                 # hot path: converged, full measurement
+        else:
+            mask, key = self._measure(y)
+            c = self._fast_constants(key, mask) if self._pending is None and mask.any() else None
+        if c is None:
             result = self._correct(y, u, mask, key)
             self.predict(u)
             return result
-        n, p = self.n, self.p
-        v = c.W @ np.concatenate((self._x, u))       # [y_pred; A x + B u]
-        y_pred = v[:p]
-        e = (y - y_pred) if c.idx is None else (y[c.idx] - y_pred[c.idx])
-        g = c.H @ e                                   # [M e; Kp e; C M e]
-        x_c = self._x + g[:n]
-        x_next = v[p:] + g[n:2 * n]
+        z = self._z
+        z[:self.n] = self._x
+        z[self.n:] = u
+        out = c.W.dot(z)
+        out += c.H.dot(y if c.idx is None else y[c.idx])   # [x(k|k); x(k+1|k); y_corr; e; y_pred]
+        i1, i2, i3, i4 = c.cuts
+        x_next = out[i1:i2]
         self._x = x_next
-        y_corr = y_pred + g[2 * n:]
+        e = out[i3:i4]
         if c.sinv11 is not None:
-            e0 = float(e[0])
+            e0 = e.item(0)
             nis = e0 * e0 * c.sinv11
         else:
-            nis = float(e @ c.S_inv @ e)
+            nis = float(e.dot(c.S_inv.dot(e)))
         if c.idx is None:
             innovation, S = e, c.S
         else:
-            innovation = np.full(p, np.nan)
+            innovation = np.full(self.p, np.nan)
             innovation[c.idx] = e
             S = self.output(u)[1]
-        if not math.isfinite(nis + float(x_next @ x_next)):
+        if not math.isfinite(nis):   # an overflowing state shows in its innovation at once
             self._guard()
-        return StepResult(y_pred=y_pred, innovation=innovation, S=S, nis=nis, n_measured=len(e),
-                          y_corr=y_corr, x=x_c, P=c.P_post, corrected=True)
+        return StepResult(out[i4:], innovation, S, nis, i4 - i3, out[i2:i3], out[:i1], c.P_post, True)
 
     def _step_no_measurement(self, u: np.ndarray) -> StepResult:
         y_pred, S = self.output(u)

@@ -1,6 +1,6 @@
 """Vectorised bootstrap particle filter with Gaussian noise, log-weights and systematic resampling.
 
-Particles X (Np, n) with log-weights; additive Gaussian noise as in the other filters
+Np particles (``states`` (Np, n); stored as columns (n, Np)) with log-weights; additive Gaussian noise as in the other filters
 (``x+ = f(x, u) + G w``, ``y = h(x, u) + v``, E[ww'] = Q, E[vv'] = R, E[wv'] = N):
 
 * correction: ``log w_i += -1/2 v_i' Rs^-1 v_i`` with ``v_i = y_s - h_s(x_i, u)`` over the measured
@@ -30,11 +30,13 @@ from .gaussian import inverse_spd
 Function = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 
-def reduced_factor(M: np.ndarray, tol: float = 1e-12) -> np.ndarray:
-    """Factor L (k, r) with L L' = M keeping only the r eigen-directions above tol * max eigenvalue."""
+def reduced_factor(M: np.ndarray, scale: float | None = None, tol: float = 1e-12) -> np.ndarray:
+    """Factor L (k, r) with L L' ~ M keeping only the r eigen-directions above ``tol * scale``
+    (``scale`` defaults to M's largest eigenvalue; pass the unconditioned noise's to drop rounding residue)."""
     lam, V = np.linalg.eigh(0.5 * (M + M.T))
     top = float(lam.max()) if lam.size else 0.0
-    keep = lam > tol * top if top > 0 else np.zeros(lam.shape, dtype=bool)
+    ref = top if scale is None else scale
+    keep = lam > tol * ref if ref > 0 else np.zeros(lam.shape, dtype=bool)
     return V[:, keep] * np.sqrt(lam[keep])
 
 
@@ -44,7 +46,8 @@ def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.nda
     positions = (rng.random() + np.arange(Np)) / Np
     cdf = np.cumsum(weights)
     cdf[-1] = 1.0
-    return np.searchsorted(cdf, positions, side="right").clip(max=Np - 1)
+    idx = np.searchsorted(cdf, positions, side="right")
+    return np.minimum(idx, Np - 1, out=idx)
 
 
 class ParticleFilter(Estimator):
@@ -70,34 +73,49 @@ class ParticleFilter(Estimator):
         self.particles = int(particles)
         self.seed = seed
         self.resample_threshold = float(resample_threshold)
-        A, B, C, D = sys.A, sys.B, sys.C, sys.D
-        self._AT, self._B, self._CT, self._D = np.ascontiguousarray(A.T), B, np.ascontiguousarray(C.T), D
+        self._A, self._B, self._C, self._D = sys.A, sys.B, sys.C, sys.D
+        self._has_D = bool(np.any(sys.D != 0.0))
+        self._all = np.ones(self.p, dtype=bool)
+        self._CA = np.ascontiguousarray(np.vstack([sys.C, sys.A]))   # [h; f] of the linear model in one product
         self._f = f
         self._h = h
         self._G, self._Q, self._R, self._N = sys.G, sys.Q, sys.R, sys.N
         self._corr = sys.correlated
-        self._noise0 = reduced_factor(sys.G @ sys.Q @ sys.G.T).T.copy()   # (r, n): w-draws @ this
+        GQG = sys.G @ sys.Q @ sys.G.T
+        self._noise_scale = float(np.max(np.linalg.eigvalsh(0.5 * (GQG + GQG.T)))) if GQG.size else 0.0
+        self._noise0 = reduced_factor(GQG, self._noise_scale)        # (n, r): x-noise = this @ N(0, I_r)
         self._cache: dict[bytes, tuple] = {}
         self.resamples = 0
         self.reset()
 
-    # -- model functions ---------------------------------------------------------------
-    def _fx(self, X: np.ndarray, u: np.ndarray) -> np.ndarray:
-        if self._f is None:
-            out = X @ self._AT
-            out += self._B @ u
-            return out
-        return np.asarray(self._f(X, u), dtype=float).reshape(X.shape[0], self.n)
-
-    def _hx(self, X: np.ndarray, u: np.ndarray) -> np.ndarray:
+    # -- model functions (particles are stored as columns: X (n, Np)) -----------------
+    def _hx(self, X: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(h(X) (p, Np), A X (n, Np) or None): the linear model computes both in one product."""
+        if self._h is None and self._f is None:
+            Z = self._CA @ X
+            Y = Z[:self.p]
+            if self._has_D:
+                Y = Y + (self._D @ u)[:, None]
+            return Y, Z[self.p:]
         if self._h is None:
-            out = X @ self._CT
-            out += self._D @ u
-            return out
-        return np.asarray(self._h(X, u), dtype=float).reshape(X.shape[0], self.p)
+            Y = self._C @ X
+            if self._has_D:
+                Y += (self._D @ u)[:, None]
+            return Y, None
+        return np.asarray(self._h(X.T, u), dtype=float).reshape(X.shape[1], self.p).T, None
+
+    def _fx(self, X: np.ndarray, u: np.ndarray, AX: np.ndarray | None = None) -> np.ndarray:
+        """f(X) (n, Np); ``AX`` = A X when already computed."""
+        if self._f is None:
+            if AX is None:
+                out = self._A.dot(X)
+                out += self._B.dot(u)[:, None]
+                return out
+            return AX + self._B.dot(u)[:, None]
+        return np.asarray(self._f(X.T, u), dtype=float).reshape(X.shape[1], self.n).T.copy()
 
     def _mask_terms(self, mask: np.ndarray) -> tuple:
-        """(Rs^-1 (q, q), noise mean map (q, n) = (G Ns Rs^-1)', noise factor (r, n)) for a mask."""
+        """(Rs^-1 (q, q), noise mean map G Ns Rs^-1 (n, q), noise factor (n, r)) for a mask."""
         key = mask.tobytes()
         t = self._cache.get(key)
         if t is None:
@@ -107,8 +125,8 @@ class ParticleFilter(Estimator):
                 Ns = self._N[:, mask]
                 J = Ns @ Ri                                   # (g, q)
                 Qw = self._Q - J @ Ns.T
-                mean_map = (self._G @ J).T.copy()             # (q, n)
-                factor = reduced_factor(self._G @ Qw @ self._G.T).T.copy()
+                mean_map = self._G @ J                        # (n, q)
+                factor = reduced_factor(self._G @ Qw @ self._G.T, self._noise_scale)
             else:
                 mean_map, factor = None, self._noise0
             t = self._cache[key] = (Ri, mean_map, factor)
@@ -121,11 +139,16 @@ class ParticleFilter(Estimator):
         x0 = self.system.x0 if x0 is None else np.asarray(x0, dtype=float).reshape(self.n)
         P0 = self.system.P0 if P0 is None else np.asarray(P0, dtype=float).reshape(self.n, self.n)
         L = psd_sqrt(P0)
-        self._X = x0 + self._rng.standard_normal((self.particles, self.n)) @ L.T
+        self._X = x0[:, None] + L @ self._rng.standard_normal((self.n, self.particles))
         self._w = np.full(self.particles, 1.0 / self.particles)
         self._logw = np.log(self._w)
         self._pending: tuple | None = None
         self._stats: tuple | None = None
+
+    @property
+    def states(self) -> np.ndarray:
+        """Particles (Np, n) (a view)."""
+        return self._X.T
 
     @property
     def weights(self) -> np.ndarray:
@@ -144,9 +167,10 @@ class ParticleFilter(Estimator):
 
     def _moments(self) -> tuple[np.ndarray, np.ndarray]:
         if self._stats is None:
-            x = self._w @ self._X
-            dX = self._X - x
-            P = (dX.T * self._w) @ dX
+            w = self._w
+            x = self._X @ w
+            dX = self._X - x[:, None]
+            P = (dX * w) @ dX.T
             self._stats = (x, 0.5 * (P + P.T))
         return self._stats
 
@@ -159,22 +183,22 @@ class ParticleFilter(Estimator):
         return self._moments()[1]
 
     def _output_stats(self, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        y = self._w @ Y
-        dY = Y - y
-        S = (dY.T * self._w) @ dY + self._R
+        y = Y @ self._w
+        dY = Y - y[:, None]
+        S = (dY * self._w) @ dY.T + self._R
         return y, 0.5 * (S + S.T)
 
     def output(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return self._output_stats(self._hx(self._X, np.asarray(u, dtype=float).reshape(self.m)))
+        return self._output_stats(self._hx(self._X, np.asarray(u, dtype=float).reshape(self.m))[0])
 
     def correct(self, y: np.ndarray, u: np.ndarray) -> StepResult:
         y = np.asarray(y, dtype=float).reshape(self.p)
         u = np.asarray(u, dtype=float).reshape(self.m)
         finite = math.isfinite(float(y @ y))
-        mask = np.ones(self.p, dtype=bool) if finite else np.isfinite(y)
-        q = int(mask.sum())
+        mask = self._all if finite else np.isfinite(y)
+        q = self.p if finite else int(mask.sum())
         self.health.nonfinite_measurements += self.p - q
-        Y = self._hx(self._X, u)
+        Y, AX = self._hx(self._X, u)
         y_pred, S_full = self._output_stats(Y)
         self._pending = None
         if q == 0:
@@ -182,52 +206,68 @@ class ParticleFilter(Estimator):
             return StepResult(y_pred=y_pred, innovation=np.full(self.p, np.nan), S=S_full, nis=float("nan"),
                               n_measured=0, y_corr=y_pred, x=x, P=P, corrected=False)
         Ri, mean_map, factor = self._mask_terms(mask)
-        V = y[mask] - (Y if q == self.p else Y[:, mask])         # (Np, q) per-particle residuals
+        full = q == self.p
+        ys = y if full else y[mask]
+        V = ys[:, None] - (Y if full else Y[mask])                 # (q, Np) per-particle residuals
         if q == 1:
-            loglik = (-0.5 * Ri[0, 0]) * (V[:, 0] * V[:, 0])
+            v = V[0]
+            loglik = v * v
+            loglik *= -0.5 * Ri[0, 0]
         else:
-            loglik = -0.5 * np.einsum("ij,jk,ik->i", V, Ri, V)
+            loglik = -0.5 * np.sum((Ri @ V) * V, axis=0)
         logw = self._logw + loglik
-        logw -= logw.max()
+        top = float(logw.max())
+        if not math.isfinite(top):   # no particle explains y (or y overflows): divergence guard
+            self.health.resets += 1
+            self.reset()
+            x, P = self._moments()
+            return StepResult(y_pred=y_pred, innovation=np.full(self.p, np.nan), S=S_full, nis=float("nan"),
+                              n_measured=0, y_corr=y_pred, x=x, P=P, corrected=False)
+        logw -= top
         w = np.exp(logw)
-        total = w.sum()
+        total = float(w.sum())
         w /= total
-        self._w = w
-        self._logw = logw - math.log(total)
-        self._stats = None
+        logw -= math.log(total)
+        self._w, self._logw, self._stats = w, logw, None
         x, P = self._moments()
-        y_corr = w @ Y
-        e = y[mask] - y_pred[mask]
-        S = S_full[np.ix_(mask, mask)] if q < self.p else S_full
+        y_corr = Y @ w
+        e = ys - (y_pred if full else y_pred[mask])
+        S = S_full if full else S_full[np.ix_(mask, mask)]
         nis = float(e @ inverse_spd(S) @ e)
         if 1.0 / float(w @ w) < self.resample_threshold * self.particles:
             idx = systematic_resample(w, self._rng)
-            self._X = self._X[idx]
-            V = V[idx]
+            self._X = self._X[:, idx]
+            V = V[:, idx]
+            if AX is not None:
+                AX = AX[:, idx]
             self._w = np.full(self.particles, 1.0 / self.particles)
-            self._logw = np.log(self._w)
+            self._logw = np.full(self.particles, -math.log(self.particles))
             self.resamples += 1
             self._stats = (x, P)   # the estimate is the pre-resampling (lower variance) one
-        self._pending = (V, mean_map, factor)
-        innovation = np.full(self.p, np.nan)
-        innovation[mask] = e
+        self._pending = (V, mean_map, factor, AX)
+        if full:
+            innovation = e
+        else:
+            innovation = np.full(self.p, np.nan)
+            innovation[mask] = e
         return StepResult(y_pred=y_pred, innovation=innovation, S=S_full, nis=nis, n_measured=q,
                           y_corr=y_corr, x=x, P=P, corrected=True)
 
     def predict(self, u: np.ndarray) -> None:
         u = np.asarray(u, dtype=float).reshape(self.m)
         pend, self._pending = self._pending, None
-        X = self._fx(self._X, u)
         if pend is None:
+            X = self._fx(self._X, u)
             factor = self._noise0
         else:
-            V, mean_map, factor = pend
+            V, mean_map, factor, AX = pend
+            X = self._fx(self._X, u, AX)
             if mean_map is not None:
-                X += V @ mean_map
-        if factor.shape[0]:
-            X += self._rng.standard_normal((self.particles, factor.shape[0])) @ factor
+                X += mean_map @ V
+        if factor.shape[1]:
+            X += factor @ self._rng.standard_normal((factor.shape[1], self.particles))
         self._stats = None
-        if not math.isfinite(float(np.sum(X))):
+        if not math.isfinite(float(X.sum())):
             self.health.resets += 1
             self.reset()
             return
@@ -238,11 +278,12 @@ class ParticleFilter(Estimator):
         U = forecast_inputs(u, horizon, self.m)
         X = self._X
         if self._pending is not None:
-            X = self._fx(X, U[0])
-            if self._pending[1] is not None:
-                X = X + self._pending[0] @ self._pending[1]
+            V, mean_map, _, AX = self._pending
+            X = self._fx(X, U[0], AX)
+            if mean_map is not None:
+                X += mean_map @ V
         out = np.empty((horizon, self.p))
         for i in range(horizon):
-            out[i] = self._w @ self._hx(X, U[i])
+            out[i] = self._hx(X, U[i])[0] @ self._w
             X = self._fx(X, U[i])
         return out

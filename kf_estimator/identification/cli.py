@@ -33,7 +33,7 @@ from ..model.statespace import Signal, StateSpaceModel
 from . import metrics
 from .errors import IdentificationError
 from .result import IdentResult
-from .validation import Comparison, ResidualAnalysis, coherence, compare, resid, stability
+from .validation import Comparison, ResidualAnalysis, coherence, compare, merge_comparisons, resid, stability
 
 #: errors a user can act on: printed as one line, exit code 2
 USER_ERRORS = (DataError, IdentificationError, ModelFileError, ChannelError, ValueError, OSError)
@@ -60,13 +60,13 @@ examples:
            --output /robot_arm/joint_states:velocity[0] --method bj --orders 5 3 3 5 1
 
   # seed 001 UAV grey box with 500 Monte-Carlo models and the transfer-function order sweep
-  identify --data bags/uav_prbs12 --validation-data bags/uav_prbs3 \\
+  identify --data bags/uav_prbs1 --data bags/uav_prbs2 --validation-data bags/uav_prbs3 \\
            --input /uav/setpoint:point.y --output /uav/position:point.y \\
            --output /uav/imu:linear_acceleration.y@world --method grey --structure uav_lateral \\
            --uncertainty --order-sweep --report out/uav --out uav_lateral.yaml
 
   # what is in a bag
-  identify --data bags/uav_prbs12 --list-topics
+  identify --data bags/uav_prbs1 --list-topics
 """
 
 
@@ -134,9 +134,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "the kf_estimator model file and a report.",
         epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     g = ap.add_argument_group("data")
-    g.add_argument("--data", required=True, metavar="PATH",
+    g.add_argument("--data", required=True, action="append", metavar="PATH",
                    help="estimation data: a rosbag2 folder (sqlite3 or mcap; a .db3/.mcap file inside one "
-                        "also works) or a CSV file with a header row")
+                        "also works) or a CSV file with a header row. Repeat for several experiments, "
+                        "estimated jointly (grey and polynomial methods; seed 001 uses two PRBS records)")
     g.add_argument("--validation-data", metavar="PATH",
                    help="separate validation record (same channels) instead of --split")
     g.add_argument("--split", type=_fraction, metavar="F",
@@ -184,6 +185,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--structure", metavar="NAME",
                    help="grey only: registered structure (robot_arm_flexible, uav_lateral) or "
                         "package.module:function returning a GreyStructure")
+    g.add_argument("--structure-option", action="append", metavar="KEY=VALUE",
+                   help="grey only, repeatable: keyword option of the structure factory (value parsed as YAML), "
+                        "e.g. --structure shared_tf --structure-option den_order=2 "
+                        "--structure-option num_orders=[1,1] --structure-option Ts=0.05")
     g.add_argument("--name", help="model name in the model file (default: from the data and method)")
 
     g = ap.add_argument_group("validation and uncertainty")
@@ -200,7 +205,12 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=0, help="random seed of the Monte-Carlo draws. Default: 0")
     g.add_argument("--order-sweep", action="store_true",
                    help="grey (uav-style): also fit shared-denominator transfer functions over numerator x "
-                        "denominator orders and report the FIT table (seed 001)")
+                        "denominator orders and report the seed-001 FIT table (heat map in the report)")
+    g.add_argument("--sweep-den", type=parse_order, metavar="SPEC",
+                   help="denominator orders of --order-sweep, e.g. 1:4 (the seed's, default)")
+    g.add_argument("--sweep-num", nargs="+", metavar="N,N",
+                   help="numerator-order tuples of --order-sweep, one order per output, e.g. 0,0 0,1 0,2 0,3 "
+                        "(the seed's, default for two outputs)")
 
     g = ap.add_argument_group("output")
     g.add_argument("--out", metavar="MODEL.yaml", help="write the identified model (kf_estimator/model/v1)")
@@ -212,13 +222,32 @@ def build_parser() -> argparse.ArgumentParser:
 # -- data ------------------------------------------------------------------------------------
 @dataclass
 class Records:
-    """Estimation / validation records and how they were made."""
+    """Estimation experiments, the validation record, and how they were made.
 
-    est: IOData
+    ``est`` is the estimation experiments stacked in time (names, units, Ts; the residual
+    and coherence analysis), ``experiments`` the records themselves.
+    """
+
+    experiments: list[IOData]
     val: IOData | None
     inputs: list[str]
     outputs: list[str]
     info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def est(self) -> IOData:
+        """The estimation experiments stacked in time (the first one when there is one)."""
+        if len(self.experiments) == 1:
+            return self.experiments[0]
+        first = self.experiments[0]
+        return IOData(u=np.vstack([d.u for d in self.experiments]), y=np.vstack([d.y for d in self.experiments]),
+                      Ts=first.Ts, input_names=first.input_names, output_names=first.output_names,
+                      input_units=first.input_units, output_units=first.output_units, t0=first.t0,
+                      name=" + ".join(d.name for d in self.experiments), source=first.source, meta=first.meta)
+
+    def data_arg(self) -> IOData | list[IOData]:
+        """What the estimators take: one record, or the list of experiments."""
+        return self.experiments[0] if len(self.experiments) == 1 else list(self.experiments)
 
 
 def _is_bag(path: Path) -> bool:
@@ -252,38 +281,49 @@ def load_records(args: argparse.Namespace, say: Progress) -> Records:
     for ch in args.input + args.output:
         if ch.startswith("/"):
             parse_channel(ch)
-    say(f"reading {args.data}")
-    full = check_finite(read_record(args.data, args.input, args.output, args.ts, args.time_column))
-    say(f"{full.N} samples, Ts = {full.Ts:g} s, {full.m} input(s), {full.p} output(s)")
+    records = []
+    for path in args.data:
+        say(f"reading {path}")
+        rec = check_finite(read_record(path, args.input, args.output, args.ts, args.time_column))
+        say(f"{rec.N} samples, Ts = {rec.Ts:g} s, {rec.m} input(s), {rec.p} output(s)")
+        if records and not np.isclose(rec.Ts, records[0].Ts, rtol=1e-6):
+            raise DataError(f"data '{path}' has Ts = {rec.Ts:g} s but '{args.data[0]}' has {records[0].Ts:g} s "
+                            "(give --ts)")
+        records.append(rec)
+    Ts = records[0].Ts
     val = None
     if args.validation_data:
         say(f"reading {args.validation_data}")
+        is_bag = _is_bag(Path(args.validation_data))
         val = check_finite(read_record(args.validation_data, args.input, args.output,
-                                       args.ts if args.ts else (full.Ts if _is_bag(Path(args.validation_data)) else None),
-                                       args.time_column))
-        if not np.isclose(val.Ts, full.Ts, rtol=1e-6):
+                                       args.ts if args.ts else (Ts if is_bag else None), args.time_column))
+        if not np.isclose(val.Ts, Ts, rtol=1e-6):
             raise DataError(f"validation data '{args.validation_data}' has Ts = {val.Ts:g} s but the estimation "
-                            f"data has {full.Ts:g} s (give --ts)")
+                            f"data has {Ts:g} s (give --ts)")
     if args.decimate > 1:
         say(f"decimating by {args.decimate} (anti-alias filter)")
-        full = decimate(full, args.decimate)
+        records = [decimate(d, args.decimate) for d in records]
         val = decimate(val, args.decimate) if val is not None else None
-    est = full
     if args.split:
-        est, val = full.split(args.split)
+        if len(records) > 1:
+            raise DataError("--split needs one --data record; with several, give --validation-data")
+        est, val = records[0].split(args.split)
         if min(est.N, val.N) < 2:
             raise DataError(f"--split {args.split} leaves {est.N} estimation and {val.N} validation samples")
-    info = {"source": full.source, "validation_source": val.source if val is not None else None,
+        records = [est]
+    info = {"source": [d.source for d in records] if len(records) > 1 else records[0].source,
+            "validation_source": val.source if val is not None else None,
             "split": args.split, "decimate": args.decimate, "detrend": bool(args.detrend),
-            "Ts": est.Ts, "N_estimation": est.N, "N_validation": val.N if val is not None else 0,
-            "t0": est.t0, "meta": {k: v for k, v in full.meta.items() if k != "decimated_by"}}
+            "Ts": records[0].Ts, "N_estimation": sum(d.N for d in records),
+            "N_validation": val.N if val is not None else 0, "t0": records[0].t0,
+            "meta": {k: v for k, v in records[0].meta.items() if k != "decimated_by"}}
     if args.detrend:
-        est = detrend(est)
-        if val is not None:
-            val = detrend(val, offsets=(est.meta["input_offset"], est.meta["output_offset"]))
-        info["input_offset"] = est.meta["input_offset"]
-        info["output_offset"] = est.meta["output_offset"]
-    return Records(est=est, val=val, inputs=list(args.input), outputs=list(args.output), info=info)
+        stacked = Records(records, None, [], []).est
+        offsets = (stacked.u.mean(axis=0).tolist(), stacked.y.mean(axis=0).tolist())
+        records = [detrend(d, offsets=offsets) for d in records]
+        val = detrend(val, offsets=offsets) if val is not None else None
+        info["input_offset"], info["output_offset"] = offsets
+    return Records(experiments=records, val=val, inputs=list(args.input), outputs=list(args.output), info=info)
 
 
 # -- estimation ------------------------------------------------------------------------------
@@ -310,16 +350,43 @@ def _precheck_polynomial(method: str, orders: list[int], data: IOData) -> None:
     check_excitation(data, max(o.get("nb", 1) + o.get("nf", 0), 1))
 
 
-def _grey_structure(spec: str, est: IOData) -> Any:
-    """The named structure, given the estimation data (for an initial prefit) when its factory takes it."""
+def structure_options(items: Sequence[str] | None) -> dict[str, Any]:
+    """``KEY=VALUE`` strings -> keyword options (values parsed as YAML: 2, [0, 2], 0.01, seed)."""
+    import yaml
+
+    out: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip().isidentifier():
+            raise IdentificationError(f"--structure-option: expected KEY=VALUE (e.g. den_order=2), found {item!r}")
+        try:
+            out[key.strip()] = yaml.safe_load(value)
+        except yaml.YAMLError:
+            raise IdentificationError(f"--structure-option {key}: cannot parse the value {value!r}") from None
+    return out
+
+
+def _grey_structure(spec: str, data: Any, options: dict[str, Any]) -> Any:
+    """The named structure with ``options``, given the estimation data (for an initial prefit)
+    when its factory takes ``data`` and the user did not set it."""
     from .structures import get_structure
 
-    try:
-        return get_structure(spec, data=est)
-    except TypeError as err:
-        if "'data'" not in str(err):
+    def build(**kw: Any) -> Any:
+        try:
+            return get_structure(spec, **kw)
+        except TypeError as err:
+            text = str(err)
+            if "argument" in text and ("required" in text or "unexpected keyword" in text):
+                raise IdentificationError(f"grey structure {spec!r}: {text} (give options with "
+                                          "--structure-option KEY=VALUE)") from None
             raise
-    return get_structure(spec)
+
+    try:
+        return build(**{"data": data, **options})
+    except IdentificationError as err:
+        if "unexpected keyword argument 'data'" not in str(err):
+            raise
+    return build(**options)
 
 
 def estimate(args: argparse.Namespace, rec: Records, say: Progress) -> IdentResult:
@@ -327,6 +394,9 @@ def estimate(args: argparse.Namespace, rec: Records, say: Progress) -> IdentResu
     est = rec.est
     if args.method == "ss":
         from .ssest import ssest
+        if len(rec.experiments) > 1:
+            raise IdentificationError(f"--method ss takes one --data record, found {len(rec.experiments)}; "
+                                      "use --validation-data for the others")
         orders = args.order or list(range(1, 11))
         return ssest(est, orders, domain=args.domain, horizons=tuple(args.horizon) if args.horizon else None,
                      feedthrough=args.feedthrough, initial_state=args.initial_state, pem=not args.no_pem,
@@ -336,12 +406,15 @@ def estimate(args: argparse.Namespace, rec: Records, say: Progress) -> IdentResu
         if not args.structure:
             raise IdentificationError("--method grey needs --structure NAME (robot_arm_flexible, uav_lateral) "
                                       "or package.module:function")
-        check_excitation(est, 1)
-        return greyest(est, _grey_structure(args.structure, est), progress=say)
+        for d in rec.experiments:
+            check_excitation(d, 1)
+        st = _grey_structure(args.structure, rec.data_arg(), structure_options(args.structure_option))
+        return greyest(rec.data_arg(), st, progress=say)
     from .polynomial import estimate as poly_estimate
     orders = _poly_orders(args)
-    _precheck_polynomial(args.method, orders, est)
-    return poly_estimate(est, args.method, orders, progress=say)
+    for d in rec.experiments:
+        _precheck_polynomial(args.method, orders, d)
+    return poly_estimate(rec.data_arg(), args.method, orders, progress=say)
 
 
 def chosen_order(args: argparse.Namespace, result: IdentResult) -> Any:
@@ -365,7 +438,8 @@ def _named(model: StateSpaceModel, rec: Records) -> StateSpaceModel:
 def _fits(c: Comparison | None) -> dict[str, list[float]] | None:
     if c is None:
         return None
-    return {"simulation": c.fit_sim.tolist(), "prediction_1": c.fit_1.tolist(), f"prediction_{c.k}": c.fit_k.tolist()}
+    return {"simulation": c.fit_sim.tolist(), "prediction_1": c.fit_1.tolist(), f"prediction_{c.k}": c.fit_k.tolist(),
+            "simulation_energy": metrics.fit_energy_percent(c.y, c.y_sim).tolist()}
 
 
 def _resid_summary(r: ResidualAnalysis | None) -> dict[str, Any] | None:
@@ -404,6 +478,11 @@ def _fpe_mse(result: IdentResult, est: IOData) -> tuple[float, list[float]]:
 
 def run(args: argparse.Namespace, say: Progress) -> dict[str, Any]:
     """The whole ``identify`` run; returns the summary (also written to --report DIR)."""
+    if (args.uncertainty or args.monte_carlo) and args.method == "ss" and args.no_pem:
+        raise IdentificationError("--uncertainty needs the parameter covariance of the prediction-error "
+                                  "refinement: drop --no-pem")
+    if args.order_sweep and args.method != "grey":
+        raise IdentificationError("--order-sweep belongs to --method grey (the seed-001 transfer-function sweep)")
     rec = load_records(args, say)
     est, val = rec.est, rec.val
     t0 = time.perf_counter()
@@ -417,7 +496,7 @@ def run(args: argparse.Namespace, say: Progress) -> dict[str, Any]:
     model = _named(result.model, rec)
     k = int(args.k_step)
     say("validating (simulation, 1-step and k-step prediction)")
-    ce = compare(model, est, k=k)
+    ce = merge_comparisons([compare(model, d, k=k) for d in rec.experiments])
     cv = compare(model, val, k=k) if val is not None else None
     re_ = resid(model, est, max_lag=args.max_lag, e=result.residuals if result.residuals is not None
                 and len(result.residuals) == est.N else None)
@@ -427,11 +506,13 @@ def run(args: argparse.Namespace, say: Progress) -> dict[str, Any]:
     fpe, mse = _fpe_mse(result, est)
     order = chosen_order(args, result)
 
+    from .uncertainty import frequency_grid
+    omega = frequency_grid(model, n=300, lowest=2 * np.pi / (est.N * est.Ts))
     extras: dict[str, Any] = {}
     if args.uncertainty or args.monte_carlo:
-        extras["uncertainty"] = uncertainty_section(result, model, args, say)
+        extras["uncertainty"] = uncertainty_section(result, model, args, say, omega)
     if args.order_sweep:
-        extras["order_sweep"] = order_sweep_section(rec, args, say)
+        extras["order_sweep"] = order_sweep_section(rec, result, args, say)
 
     summary: dict[str, Any] = {
         "tool": "kf_estimator identify", "version": __version__,
@@ -458,7 +539,7 @@ def run(args: argparse.Namespace, say: Progress) -> dict[str, Any]:
                       if coh is not None else None),
         "parameters": [{"name": q.name, "value": q.value, "std": q.std} for q in model.parameters] or None,
         "warnings": notes + list(model.provenance.get("warnings", [])),
-        **extras,
+        **{key: {k: v for k, v in sec.items() if not k.startswith("_")} for key, sec in extras.items()},
     }
     model = model.with_changes(name=args.name or _default_name(args, rec), provenance=_provenance(
         model, summary, args))
@@ -472,14 +553,15 @@ def run(args: argparse.Namespace, say: Progress) -> dict[str, Any]:
     if args.report:
         from .report import write_summary
         say(f"writing the report to {args.report}")
-        summary["figures"] = write_figures(args.report, rec, model, result, ce, cv, re_, rv, coh, extras, order)
+        summary["figures"] = write_figures(args.report, rec, model, result, ce, cv, re_, rv, coh, extras, order,
+                                           omega)
         write_summary(summary, args.report)
     print_summary(summary, ce, cv, est.output_names, k, stab)
     return summary
 
 
 def _default_name(args: argparse.Namespace, rec: Records) -> str:
-    stem = Path(args.data).stem or "data"
+    stem = Path(args.data[0]).stem or "data"
     return f"{stem}_{args.method}"
 
 
@@ -517,27 +599,108 @@ def print_summary(summary: dict[str, Any], ce: Comparison, cv: Comparison | None
             print(f"residuals ({which}): autocorrelation lags outside the {100 * r['confidence']:g} % bound "
                   f"{r['auto_outside']} of {r['max_lag']}; cross-correlation {r['cross_outside']} of "
                   f"{2 * r['max_lag'] + 1}")
+    unc = summary.get("uncertainty")
+    if unc:
+        print(f"parameters (std from the estimation; {unc['n_models']} Monte-Carlo models, "
+              f"{100 * unc['stable_fraction']:.1f} % stable):")
+        for row in unc["parameters"]:
+            flag = "" if row["significant"] else f"  (std > {unc['significant_std_percent']:g} %: not significant)"
+            print(f"  {row['name']:>12} = {row['value']: .6g} +- {row['std']:.3g}  ({row['std_percent']:.3g} %){flag}")
+    sweep = summary.get("order_sweep")
+    if sweep:
+        print("order sweep (seed-001 FIT % per output; rows: denominator order, columns: numerator orders)")
+        print("      " + "".join(f"{','.join(map(str, t)):>18}" for t in sweep["num_orders"]))
+        for d in sweep["den_orders"]:
+            cells = []
+            for t in sweep["num_orders"]:
+                r = next(r for r in sweep["rows"] if r["den_order"] == d and list(r["num_orders"]) == list(t))
+                cells.append(" ".join(f"{v:7.2f}" if abs(v) < 1e4 else f"{v:7.0e}" for v in r["fit_energy_percent"])
+                             if r["status"] == "ok"
+                             else ("N/A" if r["status"] == "n/a" else "failed"))
+            print(f"{d:>5} " + "".join(f"{c:>18}" for c in cells))
     if summary.get("model_file"):
         print(f"model: {summary['model_file']}")
 
 
 # -- uncertainty, sweep and figures ------------------------------------------------------------
 def uncertainty_section(result: IdentResult, model: StateSpaceModel, args: argparse.Namespace,
-                        say: Progress) -> dict[str, Any]:
-    """Parameter table and Monte-Carlo summary (kf_estimator.identification.uncertainty)."""
-    raise IdentificationError("--uncertainty: kf_estimator.identification.uncertainty is not available yet")
+                        say: Progress, omega: np.ndarray) -> dict[str, Any]:
+    """Parameter table, Monte-Carlo models, their pole/zero cloud and Bode band
+    (:mod:`kf_estimator.identification.uncertainty`). Keys starting with '_' hold arrays for
+    the figures and are not written to summary.json."""
+    from . import uncertainty as unc
+
+    n = int(args.monte_carlo or DEFAULT_MONTE_CARLO)
+    say(f"Monte-Carlo: {n} models from the parameter covariance (seed {args.seed})")
+    try:
+        table = unc.parameter_table(result)
+        models = [m.with_changes(inputs=model.inputs, outputs=model.outputs)
+                  for m in unc.monte_carlo(result, n, seed=args.seed)]
+    except IdentificationError as err:
+        raise IdentificationError(f"--uncertainty: {err}") from None
+    cloud = unc.pole_zero_cloud(models)
+    band = unc.bode_band(models, omega, percentiles=(2.5, 50.0, 97.5), nominal=model)
+    stab = [stability(m).stable for m in models]
+    pole_std = np.std(cloud.poles, axis=0) if len(cloud.poles) else np.zeros(0)
+    return {
+        "n_models": n, "seed": args.seed, "parameters": table,
+        "significant_std_percent": unc.SIGNIFICANT_STD_PERCENT,
+        "stable_fraction": float(np.mean(stab)),
+        "pole_std": [[float(z.real), float(z.imag)] for z in pole_std],
+        "bode_band_percentiles": list(band.percentiles),
+        "_cloud": cloud, "_band": band,
+    }
 
 
-def order_sweep_section(rec: Records, args: argparse.Namespace, say: Progress) -> dict[str, Any]:
-    """The seed-001 numerator x denominator sweep (kf_estimator.identification.order_sweep)."""
-    raise IdentificationError("--order-sweep: kf_estimator.identification.order_sweep is not available yet")
+def sweep_orders(p: int, den: Sequence[int] | None, num: Sequence[str] | None) -> tuple[list[int], list[tuple[int, ...]]]:
+    """Denominator orders and numerator-order tuples of the sweep (defaults: seed 001's for 2 outputs)."""
+    from .order_sweep import SEED_DEN_ORDERS, SEED_NUM_ORDERS
+
+    dens = list(den) if den else list(SEED_DEN_ORDERS)
+    if num:
+        try:
+            nums = [tuple(int(v) for v in item.split(",")) for item in num]
+        except ValueError:
+            raise IdentificationError(f"--sweep-num: expected tuples like 0,2 (one order per output), found {num}") from None
+    elif p == len(SEED_NUM_ORDERS[0]):
+        nums = [tuple(t) for t in SEED_NUM_ORDERS]
+    else:
+        nums = [(k,) * p for k in range(4)]
+    for t in nums:
+        if len(t) != p:
+            raise IdentificationError(f"--sweep-num: {','.join(map(str, t))} has {len(t)} orders, the data has {p} outputs")
+    return dens, nums
+
+
+def order_sweep_section(rec: Records, result: IdentResult, args: argparse.Namespace, say: Progress) -> dict[str, Any]:
+    """The seed-001 numerator x denominator sweep (:mod:`kf_estimator.identification.order_sweep`)."""
+    from .order_sweep import order_sweep
+
+    dens, nums = sweep_orders(rec.est.p, args.sweep_den, args.sweep_num)
+    weighting = result.criteria.get("weighting")
+    say(f"order sweep: denominators {dens} x numerators {[list(t) for t in nums]}")
+    rows = order_sweep(rec.data_arg(), dens, nums,
+                       output_covariance=None if weighting is None else np.asarray(weighting, dtype=float),
+                       progress=say)
+    table = np.full((len(dens), len(nums), rec.est.p), np.nan)
+    for r in rows:
+        if r["status"] == "ok":
+            table[dens.index(r["den_order"]), nums.index(tuple(r["num_orders"]))] = r["fit_energy_percent"]
+    best = [r for r in rows if r["status"] == "ok"]
+    best = max(best, key=lambda r: float(np.mean(r["fit_energy_percent"]))) if best else None
+    return {"den_orders": dens, "num_orders": [list(t) for t in nums], "fit": "fit_energy_percent (seed 001 FIT)",
+            "rows": [{k: v for k, v in r.items() if k != "theta"} for r in rows],
+            "best": None if best is None else {"den_order": best["den_order"], "num_orders": best["num_orders"],
+                                               "fit_energy_percent": best["fit_energy_percent"]},
+            "_table": table}
 
 
 def write_figures(folder: str, rec: Records, model: StateSpaceModel, result: IdentResult, ce: Comparison,
                   cv: Comparison | None, re_: ResidualAnalysis, rv: ResidualAnalysis | None, coh: Any,
-                  extras: dict[str, Any], order: Any) -> list[str]:
+                  extras: dict[str, Any], order: Any, omega: np.ndarray) -> list[str]:
     """All PNGs of the report; returns their file names."""
     from . import report
+    from . import uncertainty as unc
 
     out = Path(folder)
     est = rec.est
@@ -558,43 +721,25 @@ def write_figures(folder: str, rec: Records, model: StateSpaceModel, result: Ide
         paths.append(report.plot_order_selection(numeric, order if isinstance(order, int) else None,
                                                  out / "order_selection.png"))
     if est.m:
-        omega, H = frequency_response(model, est.Ts, est.N)
-        paths.append(report.plot_bode(omega, H, extras.get("_bode_samples"), names, est.input_names,
-                                      out / "bode.png"))
-        paths.append(report.plot_pole_zero(stability(model).poles, channel_zeros(model), model.is_discrete,
-                                           out / "pole_zero.png", extras.get("_pole_cloud"),
-                                           extras.get("_zero_cloud"), names))
+        u = extras.get("uncertainty", {})
+        band = u.get("_band") or unc.bode_band([model], omega, percentiles=(50.0,), nominal=model)
+        has_band = "_band" in u
+        paths.append(report.plot_bode(
+            band.omega, band.nominal_magnitude, band.nominal_phase_deg,
+            band.magnitude[[0, -1]] if has_band else None, band.phase_deg[[0, -1]] if has_band else None,
+            u.get("n_models", 0), names, est.input_names, out / "bode.png"))
+        nominal = unc.pole_zero_cloud([model])
+        cloud = u.get("_cloud")
+        zeros = [nominal.zeros.get((i, 0), [np.zeros(0)])[0] for i in range(model.p)]
+        zero_cloud = [np.concatenate(cloud.zeros.get((i, 0), [np.zeros(0)])) for i in range(model.p)] if cloud else None
+        paths.append(report.plot_pole_zero(nominal.poles[0], zeros, model.is_discrete, out / "pole_zero.png",
+                                           cloud.poles if cloud else None, zero_cloud, names))
+    sweep = extras.get("order_sweep")
+    if sweep is not None:
+        cols = [",".join(map(str, t)) for t in sweep["num_orders"]]
+        paths.append(report.plot_order_sweep(sweep["_table"], [str(d) for d in sweep["den_orders"]], cols,
+                                             names, out / "order_sweep.png", value="seed-001 FIT [%]"))
     return [p.name for p in paths]
-
-
-def frequency_grid(Ts: float, N: int) -> np.ndarray:
-    """Frequencies (rad/s) from the record's lowest resolvable one to just below Nyquist."""
-    lo = 2 * np.pi / (N * Ts)
-    hi = np.pi / Ts
-    return np.logspace(np.log10(lo), np.log10(hi * 0.999), 400)
-
-
-def frequency_response(model: StateSpaceModel, Ts: float, N: int) -> tuple[np.ndarray, np.ndarray]:
-    """(omega (F,) rad/s, H (F, p, m) complex) of the input -> output transfer (python-control)."""
-    import control
-
-    omega = frequency_grid(Ts, N)
-    sys_ = control.ss(model.A, model.B, model.C, model.D, model.Ts if model.is_discrete else 0)
-    resp = control.frequency_response(sys_, omega, squeeze=False)
-    return omega, np.moveaxis(np.asarray(resp.complex), -1, 0)
-
-
-def channel_zeros(model: StateSpaceModel) -> list[np.ndarray]:
-    """Zeros of each output's transfer function from the first input, after cancelling
-    pole-zero pairs (python-control TransferFunction.minreal)."""
-    import control
-
-    out = []
-    for i in range(model.p):
-        sub = control.ss(model.A, model.B[:, :1], model.C[i:i + 1], model.D[i:i + 1, :1],
-                         model.Ts if model.is_discrete else 0)
-        out.append(np.asarray(control.tf(sub).minreal().zeros()) if model.m else np.zeros(0))
-    return out
 
 
 def _one_line(err: BaseException) -> str:
@@ -610,10 +755,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     say = Progress(args.quiet)
     try:
         if args.list_topics:
-            if not _is_bag(Path(args.data)):
-                raise DataError(f"--list-topics: '{args.data}' is not a rosbag2 folder")
-            for t in list_topics(args.data):
-                print(f"{t.name}  {t.msgtype}  {t.count} messages")
+            for path in args.data:
+                if not _is_bag(Path(path)):
+                    raise DataError(f"--list-topics: '{path}' is not a rosbag2 folder")
+                for t in list_topics(path):
+                    print(f"{t.name}  {t.msgtype}  {t.count} messages")
             return 0
         run(args, say)
     except USER_ERRORS as err:

@@ -15,12 +15,13 @@ returning either
 (:func:`kf_estimator.identification.simulate.residuals`; continuous structures are sampled at
 the data's Ts) over the free parameters with ``scipy.optimize.least_squares`` (trust-region
 reflective, bounds respected). Lambda is the ``weighting`` argument, else the structure's
-``output_covariance``, else estimated: a first fit weighted by the output variances, then a
-refit weighted by the residual covariance (the maximum-likelihood / det criterion for several
-outputs). The Jacobian is exact up to the matrices: d(predictor matrices)/d theta by central
+``output_covariance``, else estimated: a first fit weighted by the output variances, then
+refits weighted by the residual covariance until its diagonal changes by < 1 % (at most 4;
+the maximum-likelihood / det criterion for several outputs). The Jacobian is exact up to the matrices: d(predictor matrices)/d theta by forward
 differences of the (cheap) matrix function, then the predictor's sensitivity equations
 ``dx(t+1) = F dx(t) + dF x(t) + dG z(t)`` run with the same linear filter as the predictor
-(plain finite differences of the simulated errors fail when poles sit close to z = 1). Parameter covariance ``s^2 (J'J)^-1`` from the Jacobian of the weighted errors with
+(plain finite differences of the simulated errors fail when poles sit close to z = 1).
+Parameter covariance ``s^2 (J'J)^-1`` from the Jacobian of the weighted errors with
 ``s^2 = |r|^2 / (N p - d)``.
 """
 from __future__ import annotations
@@ -176,12 +177,13 @@ def _whitener(Lam: np.ndarray, what: str) -> np.ndarray:
         raise IdentificationError(f"greyest: {what} weighting {Lam.tolist()} is not positive definite") from None
 
 
-def resolve_structure(structure: GreyStructure | str, **options: object) -> GreyStructure:
-    """A GreyStructure from itself, a registered name or ``"module:function"`` (called with options)."""
+def resolve_structure(structure: GreyStructure | str, data: object = None, **options: object) -> GreyStructure:
+    """A GreyStructure from itself, a registered name or ``"module:function"`` (called with
+    options, and with ``data`` when the factory takes it)."""
     if isinstance(structure, GreyStructure):
         return structure
     from .structures import get_structure
-    return get_structure(structure, **options)
+    return get_structure(structure, data=data, **options)
 
 
 def greyest(data: IOData | Sequence[IOData], structure: GreyStructure | str,
@@ -189,12 +191,15 @@ def greyest(data: IOData | Sequence[IOData], structure: GreyStructure | str,
             progress: Progress | None = None, name: str | None = None) -> IdentResult:
     """Estimate the free parameters of ``structure`` on ``data`` (one record or a list, same Ts).
 
+    ``structure``: a GreyStructure, a registered name or ``"module:function"`` (its factory
+    gets ``data`` when it takes it, for data-based initial guesses).
+
     Returns an IdentResult whose model carries the estimates with their std, K, the residual
     covariance as noise_variance (a spectral density, x Ts, for continuous structures), the
     fixed x0, and ``rebuild(theta_free)``.
     """
-    st = resolve_structure(structure)
     recs = _records(data)
+    st = resolve_structure(structure, data=recs)
     say = progress or (lambda _msg: None)
     all0 = st.values()
     free = st.free
@@ -222,14 +227,17 @@ def greyest(data: IOData | Sequence[IOData], structure: GreyStructure | str,
 
     def jacobian(th: np.ndarray, W: np.ndarray) -> np.ndarray:
         """d(weighted errors)/d theta (N_total p, d) by the sensitivity equations."""
-        F, G, C, D = pred(th)
+        base = pred(th)
+        F, G, C, D = base
         dmats = []
         for i in range(len(th)):
             h = 1e-6 * max(abs(th[i]), 1e-3 * (abs(th).max() or 1.0), 1e-12)
-            lo_i, hi_i = th.copy(), th.copy()
-            lo_i[i] -= h
-            hi_i[i] += h
-            dmats.append([(b - a) / (2 * h) for a, b in zip(pred(lo_i), pred(hi_i))])
+            step = th.copy()
+            # forward difference, stepping away from a bound the parameter sits on
+            if step[i] + h > hi[i]:
+                h = -h
+            step[i] += h
+            dmats.append([(b - a) / h for a, b in zip(base, pred(step))])
         blocks = []
         for rec in recs:
             z = np.hstack([rec.u, rec.y])
@@ -261,12 +269,23 @@ def greyest(data: IOData | Sequence[IOData], structure: GreyStructure | str,
             except (ValueError, np.linalg.LinAlgError):
                 return np.zeros((N_total * p, len(th)))
             return J if np.all(np.isfinite(J)) else np.zeros((N_total * p, len(th)))
-        return least_squares(fun, th0, jac=jac, bounds=(lo, hi), method="trf", x_scale="jac",
-                             max_nfev=max_nfev or 100 * (1 + int(free.sum())),
-                             xtol=1e-12, ftol=1e-12, gtol=1e-10)
+        with np.errstate(all="ignore"):  # trial points may be unstable; they get the penalty
+            return least_squares(fun, th0, jac=jac, bounds=(lo, hi), method="trf", x_scale="jac",
+                                 max_nfev=max_nfev or 100 * (1 + int(free.sum())),
+                                 xtol=1e-12, ftol=1e-12, gtol=1e-10)
 
     start = time.perf_counter()
     th = np.clip(all0[free], lo, hi)
+    with np.errstate(all="ignore"):
+        try:
+            e0 = errors(th)
+        except (ValueError, np.linalg.LinAlgError) as exc:
+            raise IdentificationError(f"greyest: structure '{st.name}' fails at its initial parameters: {exc}") from None
+    if not np.all(np.isfinite(e0)):
+        raise IdentificationError(
+            f"greyest: structure '{st.name}': the predictor diverges at the initial parameters "
+            f"{dict(zip(st.names, all0.tolist()))}; give a stabilising initial guess"
+        )
     given = weighting if weighting is not None else st.output_covariance
     if given is not None:
         W = _whitener(given, "the given")
@@ -277,17 +296,22 @@ def greyest(data: IOData | Sequence[IOData], structure: GreyStructure | str,
         W = _whitener(np.diag(np.var(y_all, axis=0) + 1e-300), "output-variance")
         say(f"greyest '{st.name}': first fit weighted by the output variances")
         sol = run(th, W)
-        if p > 1:
+        Lam_prev = None
+        for _ in range(4 if p > 1 else 0):   # re-weight until the residual covariance settles
             e = errors(sol.x)
-            W = _whitener(e.T @ e / len(e), "residual-covariance")
+            Lam_w = e.T @ e / len(e)
+            if Lam_prev is not None and np.all(np.abs(np.diag(Lam_w) / np.diag(Lam_prev) - 1) < 0.01):
+                break
+            W = _whitener(Lam_w, "residual-covariance")
             say(f"greyest '{st.name}': refit weighted by the residual covariance")
             sol = run(sol.x, W)
+            Lam_prev = Lam_w
     theta = sol.x
     e = errors(theta)
     r = sol.fun
     d = int(free.sum())
     s2 = float(r @ r) / max(N_total * p - d, 1)
-    J = sol.jac
+    J = jacobian(theta, W)
     cov = s2 * np.linalg.pinv(J.T @ J)
     std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     Lam = e.T @ e / len(e)

@@ -17,9 +17,9 @@ Continuous models (``domain="continuous"``) are parameterised in continuous time
 units of the sample time, i.e. A_c Ts) and the predictor is the discrete Kalman predictor of
 their ZOH / Van Loan sampling (:func:`kf_estimator.identification.simulate.predictor_matrices`).
 
-The predictor A - K C is kept stable (parameter sets outside are rejected by the trust region),
-and when the start model is stable, A is kept stable by a penalty on a spectral radius above
-``MAX_RADIUS``. The initial state is zero or estimated by linear least squares inside every
+The predictor A - K C is kept stable (parameter sets outside are rejected by the trust region)
+and its spectral radius below max(``F_MAX``, the start's) by a penalty; when the start model is
+stable, A is kept stable by a penalty on a spectral radius above ``MAX_RADIUS``. The initial state is zero or estimated by linear least squares inside every
 evaluation (variable projection).
 """
 from __future__ import annotations
@@ -35,6 +35,12 @@ from ..model.statespace import StateSpaceModel
 from .errors import IdentificationError
 from .simulate import filter_states, free_response, predictor_matrices
 from .subspace import MAX_RADIUS
+
+#: predictor spectral radius allowed without penalty (or the start model's, if larger)
+F_MAX = 0.995
+#: default cap on trust-region iterations (each costs one Jacobian of d evaluations)
+MAX_ITERATIONS = 60
+METHOD = "trf"  # or "lm" (MINPACK)
 
 Matrices = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
@@ -173,12 +179,12 @@ def pem(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, K: np.ndarra
         mc = StateSpaceModel(Am, Bm, Cm, Dm, K=Km, noise_variance=Lam_c)
         return predictor_matrices(mc, 1.0)
 
-    def errors(mats, want_x0: bool = False):
+    def errors(mats):
         Ad, Bd, Cd, Dd, Kd = predictor(*mats)
         F = Ad - Kd @ Cd
         rho_F = np.max(np.abs(np.linalg.eigvals(F))) if n else 0.0
         if not rho_F < 1.0 - 1e-9:
-            return None, None, Ad
+            return None, None, Ad, rho_F
         X = filter_states(F, np.hstack([Bd - Kd @ Dd, Kd]), z)
         E = ys - X @ Cd.T - us @ Dd.T
         x0 = np.zeros(n)
@@ -186,7 +192,7 @@ def pem(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, K: np.ndarra
             Phi = free_response(F, Cd, N).reshape(N * p, n)
             x0 = np.linalg.lstsq(Phi, E.ravel(), rcond=None)[0]
             E = E - (Phi @ x0).reshape(N, p)
-        return E, x0, Ad
+        return E, x0, Ad, rho_F
 
     # state scaling: unit covariance of the one-step predicted states of the start model
     Lam_c = np.eye(p) if noise_variance is None else (
@@ -207,10 +213,13 @@ def pem(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, K: np.ndarra
     stable_start = _radius(As, cont) < 1.0
     notes: list[str] = []
     theta0 = _pack({"A": As, "B": Bs, "C": Cs, "K": Ks, "D": Ds}, layout)
-    E0, _, _ = errors(unpack(theta0))
+    E0, _, _, rho_F0 = errors(unpack(theta0))
     Lam_d = E0.T @ E0 / N
     if noise_variance is None and cont:
         Lam_c = Lam_d
+    # predictor poles may not creep towards the unit circle beyond the start (an estimated x0
+    # would otherwise absorb the slow free response of a nearly unstable predictor)
+    F_max = max(F_MAX, rho_F0)
     total_nfev, total_iter, message, sol, Qb = 0, 0, "", None, None
     passes = 2 if p > 1 else 1
     for _ in range(passes):
@@ -223,20 +232,28 @@ def pem(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, K: np.ndarra
 
         def fun(zeta, theta0=theta0, Qb=Qb, Wh=Wh):
             mats = unpack(theta0 + Qb @ zeta)
-            E, _, Ad = errors(mats)
+            E, _, Ad, rho_F = errors(mats)
             if E is None or not np.all(np.isfinite(E)):
                 return bad
             r = (E @ Wh.T).ravel()
             excess = max(0.0, _radius(mats[0], cont) - MAX_RADIUS) if stable_start else 0.0
+            excess += max(0.0, rho_F - F_max)
             return np.append(r, 1e3 * np.sqrt(N) * excess)
 
-        sol = least_squares(fun, np.zeros(Qb.shape[1]), method="trf", x_scale=1.0, ftol=1e-9, xtol=1e-9,
-                            gtol=1e-9, max_nfev=max_nfev or 60 * (Qb.shape[1] + 1))
+        dz = Qb.shape[1]
+        if METHOD == "lm":  # MINPACK: own QR (no threaded BLAS); its nfev counts Jacobian columns
+            sol = least_squares(fun, np.zeros(dz), method="lm", ftol=1e-9, xtol=1e-9, gtol=1e-9,
+                                max_nfev=(max_nfev or MAX_ITERATIONS) * (dz + 1))
+        else:
+            sol = least_squares(fun, np.zeros(dz), method="trf", ftol=1e-9, xtol=1e-9, gtol=1e-9,
+                                max_nfev=max_nfev or MAX_ITERATIONS)
         total_nfev += sol.nfev
+        if sol.status == 0:
+            notes.append(f"PEM stopped at the iteration limit ({sol.nfev} evaluations) before converging")
         total_iter += getattr(sol, "njev", 0) or 0
         message = sol.message
         theta0 = theta0 + Qb @ sol.x
-        E, _, _ = errors(unpack(theta0))
+        E, _, _, _ = errors(unpack(theta0))
         Lam_d = E.T @ E / N
         if cont and noise_variance is None:
             Lam_c = Lam_d
@@ -248,7 +265,7 @@ def pem(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, K: np.ndarra
     cov_z = s2 * np.linalg.pinv(J.T @ J)
     cov_s = Qb @ cov_z @ Qb.T
     As, Bs, Cs, Ds, Ks = unpack(theta0)
-    E, x0, Ad = errors((As, Bs, Cs, Ds, Ks), want_x0=True)
+    E, x0, Ad, _ = errors((As, Bs, Cs, Ds, Ks))
     if _radius(As, cont) >= 1.0:
         notes.append(f"PEM model is unstable (spectral radius of the sampled A {np.max(np.abs(np.linalg.eigvals(Ad))):.4f})")
     # back to original units (and per-second time for continuous models)

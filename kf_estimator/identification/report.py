@@ -128,30 +128,25 @@ def _is_num(v: Any) -> bool:
     return isinstance(v, (int, float, np.floating, np.integer)) and not isinstance(v, bool)
 
 
-def plot_bode(omega: np.ndarray, nominal: np.ndarray, samples: np.ndarray | None,
-              out_names: Sequence[str], in_names: Sequence[str], path: Path,
-              band: tuple[float, float] = (2.5, 97.5), hz: bool = True) -> Path:
-    """Bode magnitude/phase of the nominal response (F, p, m) complex, with the percentile
-    band of Monte-Carlo responses ``samples`` (S, F, p, m) when given; omega in rad/s."""
-    F, p, m = nominal.shape
+def plot_bode(omega: np.ndarray, magnitude: np.ndarray, phase_deg: np.ndarray,
+              band_magnitude: np.ndarray | None, band_phase_deg: np.ndarray | None, n_models: int,
+              out_names: Sequence[str], in_names: Sequence[str], path: Path, hz: bool = True) -> Path:
+    """Bode magnitude (dB) and phase of the nominal model, (p, m, F) absolute magnitude and
+    degrees at omega (F,) rad/s, with the Monte-Carlo band (lower, upper) = (2, p, m, F) each
+    (:class:`kf_estimator.identification.uncertainty.BodeBand` percentiles) when given."""
+    p, m, _ = magnitude.shape
     x = omega / (2 * np.pi) if hz else omega
+    db = lambda a: 20 * np.log10(np.maximum(np.abs(a), 1e-300))  # noqa: E731
     fig, axes = plt.subplots(2 * p, m, figsize=(6 * m, 2.6 * 2 * p), squeeze=False, sharex=True)
     for i in range(p):
         for j in range(m):
             am, ap = axes[2 * i, j], axes[2 * i + 1, j]
-            mag = 20 * np.log10(np.maximum(np.abs(nominal[:, i, j]), 1e-300))
-            ph = np.degrees(np.unwrap(np.angle(nominal[:, i, j])))
-            if samples is not None and len(samples):
-                smag = 20 * np.log10(np.maximum(np.abs(samples[:, :, i, j]), 1e-300))
-                sph = np.degrees(np.unwrap(np.angle(samples[:, :, i, j]), axis=1))
-                sph += 360.0 * np.round((ph[None, :1] - sph[:, :1]) / 360.0)  # same branch as nominal
-                lo, hi = np.percentile(smag, band, axis=0)
-                am.fill_between(x, lo, hi, color="C0", alpha=0.25, lw=0,
-                                label=f"{band[1] - band[0]:g} % band of {len(samples)} Monte-Carlo models")
-                lo, hi = np.percentile(sph, band, axis=0)
-                ap.fill_between(x, lo, hi, color="C0", alpha=0.25, lw=0)
-            am.semilogx(x, mag, color="C0", lw=1.2, label="nominal")
-            ap.semilogx(x, ph, color="C0", lw=1.2)
+            if band_magnitude is not None and band_phase_deg is not None:
+                am.fill_between(x, db(band_magnitude[0, i, j]), db(band_magnitude[-1, i, j]), color="C0",
+                                alpha=0.25, lw=0, label=f"95 % band of {n_models} Monte-Carlo models")
+                ap.fill_between(x, band_phase_deg[0, i, j], band_phase_deg[-1, i, j], color="C0", alpha=0.25, lw=0)
+            am.semilogx(x, db(magnitude[i, j]), color="C0", lw=1.2, label="nominal")
+            ap.semilogx(x, phase_deg[i, j], color="C0", lw=1.2)
             am.set_ylabel("magnitude [dB]")
             ap.set_ylabel("phase [deg]")
             am.set_title(f"{in_names[j]} -> {out_names[i]}", fontsize=9)
@@ -206,8 +201,7 @@ def plot_order_sweep(table: np.ndarray, row_labels: Sequence[str], col_labels: S
     p = table.shape[2]
     fig, axes = plt.subplots(1, p, figsize=(1.4 * len(col_labels) * p + 2, 0.6 * len(row_labels) + 2),
                              squeeze=False)
-    cmap = matplotlib.colormaps["viridis"].copy()
-    cmap.set_bad("0.85")
+    cmap = matplotlib.colormaps["viridis"].with_extremes(bad="0.85")
     for i in range(p):
         ax = axes[0, i]
         vals = np.ma.masked_invalid(table[:, :, i])
@@ -215,7 +209,8 @@ def plot_order_sweep(table: np.ndarray, row_labels: Sequence[str], col_labels: S
         for r in range(table.shape[0]):
             for c in range(table.shape[1]):
                 v = table[r, c, i]
-                ax.text(c, r, "N/A" if not math.isfinite(v) else f"{v:.2f}", ha="center", va="center",
+                text = "N/A" if not math.isfinite(v) else (f"{v:.2f}" if abs(v) < 1e4 else f"{v:.2g}")
+                ax.text(c, r, text, ha="center", va="center",
                         fontsize=8, color="w" if math.isfinite(v) and v < 60 else "k")
         ax.set_xticks(range(len(col_labels)), col_labels, fontsize=8)
         ax.set_yticks(range(len(row_labels)), row_labels, fontsize=8)

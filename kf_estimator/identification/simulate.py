@@ -13,6 +13,11 @@ The predictor is the steady-state Kalman (innovations) predictor of the sampled 
 with the model's identified ``K`` when it has one (discrete innovations form), otherwise the
 gain of its process / measurement noise from the discrete algebraic Riccati equation
 (``scipy.linalg.solve_discrete_are``), otherwise K = 0 (pure simulation).
+
+Functions: :func:`simulate` (y (N, p)), :func:`predict` (k-step-ahead yhat (N, p)),
+:func:`residuals` (one-step errors e (N, p)), :func:`estimate_initial_state` (x0 (n,) as
+MATLAB ``compare`` estimates it), plus the building blocks :func:`predictor_matrices`,
+:func:`predictor_gain`, :func:`filter_states` and :func:`free_response`.
 """
 from __future__ import annotations
 
@@ -96,16 +101,18 @@ def filter_states(F: np.ndarray, G: np.ndarray, z: np.ndarray, x0: np.ndarray | 
     x0 = np.zeros(n) if x0 is None else np.asarray(x0, dtype=float).reshape(n)
     if n == 0:
         return np.zeros((N, 0))
-    Gz = z @ G.T  # (N, n): input entering at time t
     lam, V = np.linalg.eig(F)
+    # (einsum, not BLAS, for the long products: multithreaded BLAS on these thin matrices is
+    # many times slower on a loaded machine)
     if np.all(np.isfinite(lam)) and np.linalg.cond(V) < _MODAL_COND_LIMIT:
-        W = np.linalg.solve(V, Gz.T)  # (n, N) modal inputs
+        W = np.einsum("iq,tq->it", np.linalg.solve(V, G.astype(complex)), z)  # (n, N) modal inputs
         xi0 = np.linalg.solve(V, x0.astype(complex))
         Xi = np.empty((n, N), dtype=complex)
         for i in range(n):
             # xi[t] = lam xi[t-1] + w[t-1], xi[0] = xi0  (b = [0, 1], a = [1, -lam], zi = xi0)
             Xi[i], _ = lfilter([0.0, 1.0], [1.0, -lam[i]], W[i], zi=[xi0[i]])
-        return (V @ Xi).real.T.copy()
+        return np.einsum("ij,jt->ti", V, Xi).real
+    Gz = z @ G.T  # (N, n): input entering at time t
     X = np.empty((N, n))
     x = x0.copy()
     for t in range(N):
@@ -122,9 +129,12 @@ def free_response(F: np.ndarray, C: np.ndarray, N: int) -> np.ndarray:
         return Phi
     lam, V = np.linalg.eig(F)
     if np.all(np.isfinite(lam)) and np.linalg.cond(V) < _MODAL_COND_LIMIT:
-        powers = lam[None, :] ** np.arange(N)[:, None]  # (N, n)
-        CV = (C @ V)[None, :, :] * powers[:, None, :]  # (N, p, n)
-        return (CV @ np.linalg.inv(V)).real
+        powers = np.empty((N, n), dtype=complex)
+        powers[0] = 1.0
+        powers[1:] = lam[None, :]
+        powers = np.cumprod(powers, axis=0)  # lam^t, (N, n)
+        CVt = powers[:, None, :] * (C @ V)[None, :, :]  # (N, p, n)
+        return (CVt.reshape(N * p, n) @ np.linalg.inv(V)).real.reshape(N, p, n)
     M = C.copy()
     for t in range(N):
         Phi[t] = M
@@ -183,3 +193,27 @@ def predict(model: StateSpaceModel, data_u: np.ndarray, data_y: np.ndarray, k: i
         Xn[1:] = X[:-1] @ A.T + Bu[:-1]
         X = Xn
     return X @ C.T + u @ D.T
+
+
+def estimate_initial_state(model: StateSpaceModel, u: np.ndarray, y: np.ndarray, k: int | float = math.inf,
+                           Ts: float | None = None) -> np.ndarray:
+    """x0 (n,) minimising the k-step prediction error on (u, y) (MATLAB ``compare``'s ``'e'``).
+
+    ``k = inf`` fits the simulation (output error), ``k = 1`` the one-step predictor. Linear
+    least squares: the output is affine in x0, yhat = yhat(x0 = 0) + Phi x0.
+    """
+    u = _2d(u, cols=model.m, what="estimate_initial_state: inputs u")
+    y = _2d(y, N=u.shape[0], cols=model.p, what="estimate_initial_state: outputs y")
+    zero = np.zeros(model.n)
+    E = y - predict(model, u, y, k, x0=zero, Ts=Ts)
+    A, B, C, D, K = predictor_matrices(model, Ts)
+    if math.isinf(k):
+        Phi = free_response(A, C, u.shape[0])
+    else:  # x0 enters through the predictor for the first step, then open loop over k-1 steps
+        Phi1 = free_response(A - K @ C, C, u.shape[0])
+        if int(k) == 1:
+            Phi = Phi1
+        else:
+            Phi = np.stack([predict(model, np.zeros_like(u), np.zeros_like(y), k, x0=e, Ts=Ts)
+                            for e in np.eye(model.n)], axis=2)
+    return np.linalg.lstsq(Phi.reshape(-1, model.n), E.ravel(), rcond=None)[0]

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import time
 import warnings
+from contextlib import nullcontext
 from typing import Callable, Sequence
 
 import numpy as np
@@ -32,6 +33,11 @@ from .pem_ss import pem as pem_refine
 from .result import IdentResult
 from .simulate import free_response, predictor_matrices, residuals
 from .subspace import Subspace, SubspaceModel, hankel_rows
+
+try:  # optional: single-threaded BLAS (thin matrices; threads only contend on a loaded machine)
+    from threadpoolctl import threadpool_limits
+except ImportError:  # pragma: no cover - depends on the environment
+    threadpool_limits = None
 
 #: at least this many samples per free parameter (times the number of outputs)
 MIN_SAMPLES_PER_PARAMETER = 2
@@ -110,7 +116,7 @@ def _stable(A: np.ndarray, continuous: bool) -> bool:
     return bool(np.all(lam.real < 0)) if continuous else bool(np.all(np.abs(lam) < 1))
 
 
-def _score(model: StateSpaceModel, data: IOData, d: int, estimate_x0: bool, Ts: float | None):
+def _score(model: StateSpaceModel, data: IOData, estimate_x0: bool, Ts: float | None):
     """(residuals, x0) of one-step prediction on data, x0 by least squares when asked."""
     x0 = np.zeros(model.n)
     if estimate_x0:
@@ -130,7 +136,14 @@ def ssest(data: IOData, orders: int | Sequence[int], domain: str = "discrete",
     domain "discrete" (model Ts = data.Ts) or "continuous"; horizons (r, sy, su) as MATLAB's
     N4Horizon (default :func:`default_horizons`); initial_state "zero" or "estimate".
     Returns an :class:`IdentResult` whose ``criteria["orders"]`` has one row per order tried.
+    BLAS runs single-threaded meanwhile when ``threadpoolctl`` is installed.
     """
+    with threadpool_limits(1, user_api="blas") if threadpool_limits else nullcontext():
+        return _ssest(data, orders, domain, horizons, feedthrough, initial_state, pem, progress)
+
+
+def _ssest(data: IOData, orders, domain: str, horizons, feedthrough: bool, initial_state: str,
+           pem: bool, progress: Callable[[str], None] | None) -> IdentResult:
     t_start = time.perf_counter()
     say = progress or (lambda _msg: None)
     if domain not in ("discrete", "continuous"):
@@ -161,7 +174,7 @@ def ssest(data: IOData, orders: int | Sequence[int], domain: str = "discrete",
         sm = sub.model(n, feedthrough)
         mod = _model(sm.A, sm.B, sm.C, sm.D, sm.K, sm.noise_variance, Ts, data, f"n4sid{n}")
         d = n_parameters(n, m, p, feedthrough, estimate_x0)
-        E, x0 = _score(mod, data, d, estimate_x0, None)
+        E, x0 = _score(mod, data, estimate_x0, None)
         row = {
             "order": n, "hankel_sv": float(sub.singular_values[n - 1]),
             "loss": metrics.loss_function(E), "aic": metrics.aic(E, d), "fpe": metrics.fpe(E, d),
@@ -192,7 +205,7 @@ def ssest(data: IOData, orders: int | Sequence[int], domain: str = "discrete",
         start = (sm.A, sm.B, sm.C, sm.D, sm.K, sm.noise_variance)
         model_ts = Ts
     model = _model(*start, model_ts, data, "ssest")
-    E, x0 = _score(model, data, 0, estimate_x0, Ts) if cont else (E_sub, x0_sub)
+    E, x0 = _score(model, data, estimate_x0, Ts) if cont else (E_sub, x0_sub)
     method = "CVA subspace"
     if pem:
         t0 = time.perf_counter()

@@ -19,9 +19,8 @@ Steps, with past horizons ``sy`` (outputs), ``su`` (inputs) and future horizon `
    projected out): singular values = canonical correlations s_i;
 4. for order n the state sequence X = S_n^-1/2 U_n' W1 L32 L22^+ Wp (pseudo-inverse by SVD);
 5. [X(t+1); y(t)] = [A B; C D] [X(t); u(t)] + [w; v] by least squares; Q, R, S of (w, v);
-6. if A is not stable it is re-estimated by the stability-guaranteeing zero-padded shift of
-   the extended observability matrix (Maciejowski 1995; Chui & Maciejowski 1996) and B from
-   the state equation; radii still >= 1 are pulled in radially to ``max_radius``;
+6. if A has poles on or outside radius ``MAX_RADIUS`` they are reflected into the unit disc
+   (:func:`reflect_unstable`) and B is re-estimated from the state equation with A fixed;
 7. K and the innovation covariance from ``predictor_gain`` (scipy DARE).
 """
 from __future__ import annotations
@@ -35,7 +34,7 @@ from .errors import IdentificationError
 from .simulate import predictor_gain
 
 #: eigenvalue radius the stabilisation pulls unstable poles to
-MAX_RADIUS = 0.999
+MAX_RADIUS = 0.9999
 
 
 @dataclass
@@ -135,18 +134,13 @@ class Subspace:
         D = Theta_y[n:].T if feedthrough else np.zeros((p, m))
         notes: list[str] = []
         stabilised = False
-        if np.max(np.abs(np.linalg.eigvals(A))) >= 1.0:
+        if np.max(np.abs(np.linalg.eigvals(A))) >= MAX_RADIUS:
             stabilised = True
-            A = self._stable_shift(n)
-            rho = np.max(np.abs(np.linalg.eigvals(A)))
-            notes.append("least-squares A was unstable: re-estimated by the zero-padded shift of "
-                         "the observability matrix")
-            if rho >= MAX_RADIUS:
-                A = A * (MAX_RADIUS / rho)
-                notes.append(f"spectral radius {rho:.4f} scaled to {MAX_RADIUS}")
-            Zb = us[:-1].T
+            A, moved = reflect_unstable(A)
+            notes.append(f"least-squares A had {moved} pole(s) on or outside radius {MAX_RADIUS}: "
+                         "reflected into the unit disc, B re-estimated")
             if m:
-                B = np.linalg.lstsq(Zb.T, (X[:, 1:] - A @ X[:, :-1]).T, rcond=None)[0].T
+                B = np.linalg.lstsq(us[:-1], (X[:, 1:] - A @ X[:, :-1]).T, rcond=None)[0].T
         W = X[:, 1:] - A @ X[:, :-1] - B @ us[:-1].T
         V = ys[:-1].T - C @ X[:, :-1] - D @ us[:-1].T
         T = W.shape[1]
@@ -164,10 +158,19 @@ class Subspace:
             D=(sy_[:, None] * D / su_[None, :]) if m else D, K=K / sy_[None, :],
             noise_variance=sy_[:, None] * Lam * sy_[None, :], stabilised=stabilised, notes=notes)
 
-    def _stable_shift(self, n: int) -> np.ndarray:
-        """A from the zero-padded shift of Gamma_n (scaled coordinates): |eig| < 1 guaranteed."""
-        p = self.p
-        sn = np.maximum(self.singular_values[:n], 1e-12)
-        Gam = self._W1inv @ self._U[:, :n] * np.sqrt(sn)[None, :]
-        shifted = np.vstack([Gam[p:], np.zeros((p, n))])
-        return np.linalg.lstsq(Gam, shifted, rcond=None)[0]
+
+def reflect_unstable(A: np.ndarray, max_radius: float = MAX_RADIUS) -> tuple[np.ndarray, int]:
+    """(A', count): eigenvalues with |lambda| >= max_radius moved to min(1/|lambda|, max_radius) at the same angle.
+
+    Reflection 1/conj(lambda) keeps the amplitude response shape (an all-pass factor); real
+    matrices stay real because conjugate pairs move together.
+    """
+    lam, V = np.linalg.eig(A)
+    r = np.abs(lam)
+    bad = r >= max_radius
+    if not bad.any():
+        return A, 0
+    r_new = np.where(bad, np.minimum(1.0 / np.maximum(r, 1e-300), max_radius), r)
+    lam_new = np.where(bad, lam / np.maximum(r, 1e-300) * r_new, lam)
+    A_new = (V @ np.diag(lam_new) @ np.linalg.inv(V)).real
+    return A_new, int(bad.sum())

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 import numpy as np
 from scipy.signal import coherence as _coherence, correlate, correlation_lags, welch
@@ -107,6 +107,20 @@ def compare(model: StateSpaceModel, data: IOData, k: int = 10, initial: str = "e
     )
 
 
+def merge_comparisons(parts: Sequence[Comparison], name: str | None = None) -> Comparison:
+    """One Comparison of several records (each simulated from its own initial state): the
+    signals stacked in time and the fits computed over the stack (x0 of the first record)."""
+    if len(parts) == 1:
+        return parts[0]
+    cat = {key: np.vstack([getattr(c, key) for c in parts]) for key in ("y", "y_sim", "y_1", "y_k")}
+    return Comparison(
+        name=name or " + ".join(c.name for c in parts), k=parts[0].k,
+        fit_sim=fit_percent(cat["y"], cat["y_sim"]), fit_1=fit_percent(cat["y"], cat["y_1"]),
+        fit_k=fit_percent(cat["y"], cat["y_k"]), x0=parts[0].x0,
+        t=np.concatenate([c.t for c in parts]), **cat,
+    )
+
+
 @dataclass
 class ResidualAnalysis:
     """Correlation tests of the one-step prediction errors (MATLAB ``resid``).
@@ -158,8 +172,11 @@ def _xcorr(a: np.ndarray, b: np.ndarray, max_lag: int) -> tuple[np.ndarray, np.n
 
 
 def resid(model: StateSpaceModel, data: IOData, max_lag: int = 25, confidence: float = 0.99,
-          e: np.ndarray | None = None) -> ResidualAnalysis:
+          e: np.ndarray | None = None, initial: str = "estimate") -> ResidualAnalysis:
     """Residual tests of ``model`` on ``data`` (``e`` (N, p) may be given to skip computing it).
+
+    The one-step prediction errors start from the least-squares initial state (``initial``
+    "estimate", as MATLAB ``resid``), or from zero ("zero").
 
     Autocorrelation bound: z / sqrt(N); cross-correlation bound (Ljung, eq. 16.73):
     z sqrt(sum_{|k|<=M} r_ee(k) r_uu(k) / N) / sqrt(r_ee(0) r_uu(0)), z the two-sided
@@ -167,7 +184,14 @@ def resid(model: StateSpaceModel, data: IOData, max_lag: int = 25, confidence: f
     """
     _check_sizes(model, data)
     if e is None:
-        e = residuals(model, data.u, data.y, Ts=_data_ts(model, data))
+        Ts = _data_ts(model, data)
+        x0 = np.zeros(model.n)
+        if initial == "estimate":
+            y_1 = lambda x: data.y - residuals(model, data.u, data.y, x0=x, Ts=Ts)  # noqa: E731
+            x0 = estimate_x0(model, y_1, data.y)
+        elif initial != "zero":
+            raise ValueError(f"resid: initial must be 'estimate' or 'zero', found {initial!r}")
+        e = residuals(model, data.u, data.y, x0=x0, Ts=Ts)
     e = np.asarray(e, dtype=float).reshape(data.N, -1)
     N, p, m = data.N, data.p, data.m
     M = int(min(max_lag, N - 1))

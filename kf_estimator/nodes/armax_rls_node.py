@@ -3,9 +3,12 @@
 Estimator: :mod:`kf_estimator.estimators.armax_tvkf` (factory kind ``"armax"``). Own parameters:
 ``orders`` [na, nb, nc, nk] (m inputs: [na, nb_1..nb_m, nc, nk_1..nk_m]), ``forgetting_factor``,
 ``initial_parameters`` (theta(0) in a, b, c order), ``initial_covariance`` (1, d or d*d numbers),
-``variance_window`` (samples), ``initial_noise_variance``. ``model_file: ""`` (config default)
-runs without a model (then ``prediction_period`` = the ARMAX sample time is required); a model
-file with an ARMAX ``polynomial`` initialises theta, orders and sigma^2 from it.
+``variance_window`` (samples), ``initial_noise_variance``. ``model_file: ""`` (as in
+config/armax_rls_node.yaml) runs without a model: then ``orders`` and ``prediction_period`` (the
+ARMAX sample time) are required. A model file with an ARMAX ``polynomial`` (e.g. from
+``identify`` with method armax) gives theta(0), the orders and sigma^2(0) unless the parameters
+set them; a model without one gives only Ts and the signal names. Note the base's default
+model_file is the state-space seed model: set ``model_file: ""`` when running without one.
 
 Topics in addition to the base's (all on every step, after ~/predicted of the same step):
 
@@ -13,15 +16,18 @@ Topics in addition to the base's (all on every step, after ~/predicted of the sa
                                                         comma-separated, e.g. "a1,a2,b1,b2,c1"
     ~/parameter_variance    std_msgs/Float64MultiArray  diagonal of the parameter covariance, same layout
     ~/output_error_variance std_msgs/Float64            moving variance of the last variance_window innovations
+
+(Float64MultiArray has no header: pair them with ~/predicted/<name> of the same step.) The
+parameter covariance is the RELS sandwich of :mod:`kf_estimator.estimators.armax_rls` (an
+O(d^3) inverse per published step). /diagnostics adds armax_noise_variance, armax_projections,
+armax_skipped and armax_<name> for every parameter.
 """
 from __future__ import annotations
 
 from typing import Any, Sequence
 
-import numpy as np
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 
-from ..estimators.armax_rls import ArmaxOrders
 from ..estimators.armax_tvkf import build_armax
 from ..model.model_file import load_model
 from ..model.statespace import Signal, StateSpaceModel
@@ -35,7 +41,8 @@ class ArmaxRlsNode(EstimatorNode):
     NODE_NAME = "armax_rls_node"
     ESTIMATOR = "armax"
     PARAMETERS = (
-        ParamSpec("orders", "float_list", [2, 2, 1, 1], "ARMAX orders [na, nb, nc, nk] (integers)"),
+        ParamSpec("orders", "float_list", None, "ARMAX orders [na, nb, nc, nk] (integers; default: the model file's)",
+                  optional=True),
         ParamSpec("forgetting_factor", "float", 0.99, "RLS forgetting factor lambda in (0, 1]",
                   minimum=0.0, strict=True),
         ParamSpec("initial_parameters", "float_list", None, "theta(0) [a.., b.., c..]", optional=True),
@@ -46,23 +53,25 @@ class ArmaxRlsNode(EstimatorNode):
                   optional=True, minimum=0.0, strict=True),
     )
 
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        qos = self._qos_out()
+        self.pub_parameters = self.create_publisher(Float64MultiArray, "~/parameters", qos)
+        self.pub_parameter_var = self.create_publisher(Float64MultiArray, "~/parameter_variance", qos)
+        self.pub_oe_var = self.create_publisher(Float64, "~/output_error_variance", qos)
+
     def estimator_options(self, values: dict[str, Any]) -> dict[str, Any]:
-        orders, cov = self._orders(values["orders"]), values["initial_covariance"]
-        if cov is not None:
-            try:
-                d = ArmaxOrders.parse(orders, len(values["inputs"])).d
-            except ValueError as exc:
-                raise StartupError(f"parameter {exc}") from None
-            cov = cov[0] if len(cov) == 1 else (np.reshape(cov, (d, d)) if len(cov) == d * d else cov)
-        options = {"orders": orders, "forgetting_factor": values["forgetting_factor"],
-                   "initial_parameters": values["initial_parameters"], "initial_covariance": cov,
-                   "variance_window": values["variance_window"]}
+        options = {"orders": self._orders(values["orders"]), "forgetting_factor": values["forgetting_factor"],
+                   "initial_parameters": values["initial_parameters"],
+                   "initial_covariance": values["initial_covariance"], "variance_window": values["variance_window"]}
         if values["initial_noise_variance"] is not None:
             options["initial_noise_variance"] = values["initial_noise_variance"]
         return options
 
-    def _orders(self, flat: Sequence[float]) -> list[Any]:
+    def _orders(self, flat: Sequence[float] | None) -> list[Any] | None:
         m = len(self.values["inputs"])
+        if flat is None:
+            return None
         if len(flat) != 2 + 2 * m:
             raise StartupError(f"parameter 'orders': expected {2 + 2 * m} integers [na, nb x{m}, nc, nk x{m}] "
                                f"for {m} input(s), found {list(flat)}")
@@ -70,17 +79,17 @@ class ArmaxRlsNode(EstimatorNode):
         return [flat[0], nb if m > 1 else nb[0], flat[1 + m], nk if m > 1 else nk[0]]
 
     def load_model(self, path: str) -> StateSpaceModel:
+        """The ARMAX model at theta(0): from the model file's polynomial, or from the parameters alone."""
         v = self.values
-        if v["model_file"]:
-            return load_model(path)
+        source = load_model(path) if v["model_file"] else None
         try:
-            est = build_armax(None, v["prediction_period"], orders=self._orders(v["orders"]),
-                              initial_parameters=v["initial_parameters"])
+            est = build_armax(source, v["prediction_period"], **self.estimator_options(v))
         except ValueError as exc:
-            raise StartupError(f"armax_rls_node without model_file: {exc}") from None
-        io = {"inputs": [Signal(c.split(":")[-1]) for c in v["inputs"]],
-              "outputs": [Signal(c.split(":")[-1]) for c in v["outputs"]][:1]}
-        return est.current_model(name="armax_rls", **io)
+            raise StartupError(f"armax_rls_node: {exc}") from None
+        if source is not None:
+            return est.current_model(name=source.name, inputs=source.inputs, outputs=source.outputs)
+        return est.current_model(name="armax_rls", inputs=[Signal(c.split(":")[-1]) for c in v["inputs"]],
+                                 outputs=[Signal(c.split(":")[-1]) for c in v["outputs"][:1]])
 
     def publish_step(self, t: int, result: Any, forecast: Any) -> None:
         super().publish_step(t, result, forecast)
@@ -93,12 +102,14 @@ class ArmaxRlsNode(EstimatorNode):
             pub.publish(msg)
         self.pub_oe_var.publish(Float64(data=float(est.output_error_variance)))
 
-    def _make_publishers(self) -> None:
-        super()._make_publishers()
-        qos = self._qos_out()
-        self.pub_parameters = self.create_publisher(Float64MultiArray, "~/parameters", qos)
-        self.pub_parameter_var = self.create_publisher(Float64MultiArray, "~/parameter_variance", qos)
-        self.pub_oe_var = self.create_publisher(Float64, "~/output_error_variance", qos)
+    def diagnostic_values(self) -> dict[str, str]:
+        """The base's values plus the RLS's: sigma^2, C projections, skipped samples, theta."""
+        est = self.estimator
+        out = super().diagnostic_values()
+        out.update({"armax_noise_variance": f"{est.noise_variance:.6g}", "armax_projections": str(est.rls.projections),
+                    "armax_skipped": str(est.rls.skipped)})
+        out.update({f"armax_{name}": f"{value:.6g}" for name, value in zip(est.parameter_names, est.parameters)})
+        return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:

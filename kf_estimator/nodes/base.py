@@ -56,6 +56,7 @@ import os
 import signal
 import sys
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Sequence
 
@@ -110,7 +111,7 @@ COMMON: tuple[ParamSpec, ...] = (
     ParamSpec("x0", "float_list", None, "initial state override (n numbers)", optional=True),
     ParamSpec("P0", "float_list", None, "initial covariance override (diagonal or row-major full)", optional=True),
     ParamSpec("qos", "string", "sensor_data", "subscription QoS", choices=("sensor_data", "reliable")),
-    ParamSpec("qos_depth", "int", 100, "history depth of reliable subscriptions and of publishers (0: keep all)",
+    ParamSpec("qos_depth", "int", 100, "history depth of the subscriptions and publishers (0: keep all)",
               minimum=0),
     ParamSpec("frame_id", "string", "", "frame_id of published messages (empty: the measurement's)"),
     ParamSpec("mode", "string", "data", "scheduling mode", choices=("data", "timer")),
@@ -204,20 +205,22 @@ class EstimatorNode(Node):
                                  seconds_to_ns(v["sensor_timeout"]))
         self.timed_out: list[str] = []
         self.last_step: int | None = None
-        self.last_arrival = self._steady()
+        self.last_arrival = time.monotonic()
         self._tick_k = 0
         self._tick_last: int | None = None
         self._pending_y = np.full(self.model.p, np.nan)
         self._lock = threading.RLock()
 
         self._make_publishers()
-        self._subscriptions = [self._subscribe(g) for g in self.groups.values()]
+        self.input_subscriptions = [self._subscribe(g) for g in self.groups.values()]
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_timer(v["diagnostics_period"], self.publish_diagnostics)
         if v["mode"] == "timer":
-            self.create_timer(self.estimator.Ts, self._on_tick)
+            self.create_timer(self.estimator.Ts, lambda: self._guarded("timer", self._on_tick))
         elif v["flush_timeout"] > 0:
-            self.create_timer(min(0.05, v["flush_timeout"] / 2), self._on_idle_check)
+            self._idle_interval = min(0.05, v["flush_timeout"] / 2)
+            self._last_idle_check = time.monotonic()
+            self.create_timer(self._idle_interval, lambda: self._guarded("flush", self._on_idle_check))
         self.get_logger().info(
             f"{self.ESTIMATOR} on model '{self.model.name}' (n={self.model.n}, m={self.model.m}, "
             f"p={self.model.p}), period {self.estimator.Ts:g} s, correction every {self.every}, "
@@ -225,7 +228,8 @@ class EstimatorNode(Node):
             f"outputs {[c.text for c in self.output_channels]}")
 
     def _model_path(self, name: str) -> str:
-        if os.path.isabs(name):
+        """``model_file`` resolved: absolute as is, relative under the share folder, '' stays ''."""
+        if not name or os.path.isabs(name):
             return name
         return os.fspath(share_path(*name.split("/")))
 
@@ -239,6 +243,10 @@ class EstimatorNode(Node):
                 out.append(parse_channel(text))
             except ChannelError as exc:
                 raise StartupError(f"parameter '{key}[{i}]': {exc}") from None
+        names = [c.name for c in out]
+        if len(set(names)) != len(names):
+            raise ParameterError(key, "channels with distinct short names (they name the ~/predicted/<name> "
+                                 f"topics), short names {names}", texts)
         return out
 
     def _make_estimator(self) -> Estimator:
@@ -280,9 +288,13 @@ class EstimatorNode(Node):
         return QoSProfile(depth=depth, reliability=ReliabilityPolicy.RELIABLE)
 
     def _qos_in(self) -> QoSProfile:
+        """Subscriptions: ``sensor_data`` = best effort (rclpy's sensor-data profile) with a
+        ``qos_depth`` history instead of 5, so a briefly busy node does not drop; or reliable."""
+        qos = self._qos_out()
         if self.values["qos"] == "sensor_data":
-            return qos_profile_sensor_data
-        return self._qos_out()
+            qos.reliability = qos_profile_sensor_data.reliability
+            qos.durability = qos_profile_sensor_data.durability
+        return qos
 
     def _make_publishers(self) -> None:
         qos = self._qos_out()
@@ -299,16 +311,20 @@ class EstimatorNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
 
     def _subscribe(self, group: TopicGroup) -> Any:
-        return self.create_subscription(group.cls, group.topic, lambda msg, g=group: self.on_message(g, msg),
+        return self.create_subscription(group.cls, group.topic,
+                                        lambda msg, g=group: self._guarded(g.topic, self.on_message, g, msg),
                                         self._qos_in())
 
+    def _guarded(self, where: str, fn: Any, *args: Any) -> None:
+        """Run a callback; an unexpected exception is counted and logged (throttled), never fatal."""
+        try:
+            fn(*args)
+        except Exception as exc:
+            self.counters.callback_errors += 1
+            self.get_logger().error(f"{where}: unexpected error (counted in callback_errors): {exc!r}",
+                                    throttle_duration_sec=5.0)
+
     # -- message intake --------------------------------------------------------------------
-    @staticmethod
-    def _steady() -> float:
-        import time
-
-        return time.monotonic()
-
     def _warn(self, text: str) -> None:
         self.get_logger().warning(text, throttle_duration_sec=5.0)
 
@@ -316,7 +332,7 @@ class EstimatorNode(Node):
         """Subscription callback: read, check, and buffer (data mode) or hold (timer mode)."""
         with self._lock:
             self.counters.received += 1
-            self.last_arrival = self._steady()
+            self.last_arrival = time.monotonic()
             try:
                 ins = [(i, read_channel(msg, ch)) for i, ch in group.inputs]
                 outs = [(i, read_channel(msg, ch)) for i, ch in group.outputs]
@@ -366,8 +382,13 @@ class EstimatorNode(Node):
         self._run(self.buffer.release())
 
     def _on_idle_check(self) -> None:
+        """Flush the reorder buffer after ``flush_timeout`` s without a message. A check that runs
+        late (the executor itself was stalled) only re-arms: queued messages go first."""
+        now = time.monotonic()
+        stalled = now - self._last_idle_check > 2 * self._idle_interval
+        self._last_idle_check = now
         with self._lock:
-            if len(self.buffer) and self._steady() - self.last_arrival >= self.values["flush_timeout"]:
+            if not stalled and len(self.buffer) and now - self.last_arrival >= self.values["flush_timeout"]:
                 self._run(self.buffer.release(flush=True))
 
     def flush(self) -> None:
@@ -495,6 +516,7 @@ class EstimatorNode(Node):
             "non_finite_measurements": health.nonfinite_measurements, "non_finite_inputs": health.nonfinite_inputs,
             "superseded": c.superseded, "unused_measurements": c.unused_measurements,
             "time_jumps": c.time_jumps, "resets": c.resets + health.resets, "steps": c.steps,
+            "callback_errors": c.callback_errors,
             "corrections": c.corrections, "achieved_rate_hz": f"{self.rate.rate():.3f}",
             "prediction_rate_hz": f"{1e9 / self.period_ns:.3f}",
             "compute_time_mean_us": f"{mean_us:.1f}", "compute_time_max_us": f"{max_us:.1f}",
@@ -508,7 +530,7 @@ class EstimatorNode(Node):
         with self._lock:
             values = self.diagnostic_values()
             nis_mean, low, high, m = self.nis.summary()
-        problems = []
+        problems = self.type_mismatches()
         if self.timed_out:
             problems.append(f"sensor timeout: {', '.join(self.timed_out)} (predicting only)")
         if m >= 20 and not (low <= nis_mean <= high):
@@ -523,6 +545,15 @@ class EstimatorNode(Node):
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
         self.pub_diag.publish(array)
+
+    def type_mismatches(self) -> list[str]:
+        """Subscribed topics that someone publishes with another type (they never reach the node)."""
+        out = []
+        for group in self.groups.values():
+            others = sorted({i.topic_type for i in self.get_publishers_info_by_topic(group.topic)} - {group.type_name})
+            if others:
+                out.append(f"{group.topic} is published as {', '.join(others)}, expected {group.type_name}")
+        return out
 
     def summary(self) -> str:
         """One line of message accounting for the log at exit."""
@@ -546,8 +577,7 @@ def run_node(cls: type[EstimatorNode], argv: Sequence[str] | None = None) -> int
         print(f"{prog}: error: cannot start ROS with these arguments: {first}", file=sys.stderr)
         return 2
     stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    previous = {sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGINT, signal.SIGTERM)}
     node = None
     try:
         try:
@@ -570,3 +600,5 @@ def run_node(cls: type[EstimatorNode], argv: Sequence[str] | None = None) -> int
             node.destroy_node()
         if rclpy.ok():
             rclpy.shutdown()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

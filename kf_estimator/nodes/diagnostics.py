@@ -35,6 +35,7 @@ class Counters:
     resets: int = 0                # estimator resets (time jumps + ~/reset calls)
     steps: int = 0
     corrections: int = 0
+    callback_errors: int = 0       # unexpected exceptions caught in a callback (a bug: please report)
 
     def reject(self, reason: str) -> None:
         """Count one rejected message."""

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import threading
 import time
 from pathlib import Path
 from typing import Sequence
@@ -124,6 +123,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                           file=sys.stderr)
                     return 1
                 time.sleep(0.01)
+        if lossless:
+            for topic in unique:
+                lossy = [i for i in node.get_subscriptions_info_by_topic(topic)
+                         if i.qos_profile.reliability == rclpy.qos.ReliabilityPolicy.BEST_EFFORT]
+                if lossy:
+                    print(f"{PROG}: warning: {topic}: {len(lossy)} best-effort subscriber(s) may lose messages at "
+                          "--rate 0 (make them reliable, e.g. kalman_node -p qos:=reliable)", file=sys.stderr)
 
         start = reader.start_time + int(round(args.start_offset * 1e9))
         t_wall0 = time.monotonic()

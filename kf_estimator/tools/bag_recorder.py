@@ -110,9 +110,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                 discover()
                 last_discovery = time.monotonic()
             executor.spin_once(timeout_sec=0.02)
-        drain_end = time.monotonic() + 0.2
-        while time.monotonic() < drain_end:
+        # drain what is already queued: until 0.25 s pass without a message (at most 5 s)
+        drain_end, quiet = time.monotonic() + 5.0, time.monotonic()
+        while time.monotonic() < drain_end and time.monotonic() - quiet < 0.25:
+            before = sum(counts.values())
             executor.spin_once(timeout_sec=0.01)
+            if sum(counts.values()) != before:
+                quiet = time.monotonic()
     finally:
         node.destroy_node()
         if rclpy.ok():

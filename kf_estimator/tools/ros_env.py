@@ -76,7 +76,9 @@ def stop_event() -> threading.Event:
 def qos_from_rosbags(profile: object | None, *, lossless: bool = False) -> QoSProfile:
     """An rclpy QoSProfile from a rosbags ``Qos`` (recorded offered QoS); None -> reliable keep-all.
 
-    ``lossless`` forces reliable delivery with keep-all history (nothing overwritten).
+    Reliability and durability are the recorded ones; a reliable topic gets keep-all history
+    (a writer-side setting that does not change matching) so that no message is overwritten
+    before its subscribers have it. ``lossless`` forces reliable delivery with keep-all history.
     """
     if profile is None or lossless:
         durability = DurabilityPolicy.VOLATILE
@@ -90,7 +92,7 @@ def qos_from_rosbags(profile: object | None, *, lossless: bool = False) -> QoSPr
     durability = DurabilityPolicy(profile.durability.value)
     if durability not in (DurabilityPolicy.VOLATILE, DurabilityPolicy.TRANSIENT_LOCAL):
         durability = DurabilityPolicy.VOLATILE
-    if profile.history.value == HistoryPolicy.KEEP_ALL.value:
+    if profile.history.value == HistoryPolicy.KEEP_ALL.value or reliability == ReliabilityPolicy.RELIABLE:
         return QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=reliability, durability=durability)
     depth = int(profile.depth) if int(profile.depth) > 0 else 1000
     return QoSProfile(depth=depth, reliability=reliability, durability=durability)

@@ -2,11 +2,14 @@
 
 Registered names: ``robot_arm_flexible`` (seed 000), ``uav_lateral`` (seed 001),
 ``shared_tf`` (one input, shared-denominator discrete transfer functions; needs
-``den_order``, ``num_orders``, ``Ts``). Keyword options are passed to the factory.
+``den_order``, ``num_orders``, ``Ts``). Keyword options are passed to the factory; so is
+``data`` (the estimation records) when the factory takes a ``data`` argument (initial guesses
+computed from data, e.g. the least-squares prefit of the transfer-function structures).
 """
 from __future__ import annotations
 
 import importlib
+import inspect
 from typing import Any
 
 from ..errors import IdentificationError
@@ -18,7 +21,7 @@ REGISTRY: dict[str, str] = {
 }
 
 
-def get_structure(spec: str, **options: Any) -> Any:
+def get_structure(spec: str, data: Any = None, **options: Any) -> Any:
     """The GreyStructure named ``spec`` (registered name or ``"package.module:function"``)."""
     from ..greybox import GreyStructure
 
@@ -36,6 +39,8 @@ def get_structure(spec: str, **options: Any) -> Any:
     factory = getattr(module, func_name, None)
     if not callable(factory):
         raise IdentificationError(f"grey structure {spec!r}: module '{module_name}' has no function '{func_name}'")
+    if data is not None and "data" in inspect.signature(factory).parameters:
+        options = {**options, "data": data}
     result = factory(**options)
     if not isinstance(result, GreyStructure):
         raise IdentificationError(

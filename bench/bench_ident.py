@@ -1,0 +1,223 @@
+"""Item 4: identification against SIPPY (N4SID, AIC order choice) and nfoursid (same order).
+
+Data sets (estimation / validation):
+
+* DaISy 96-009 flexible robot arm (``../shared/data/daisy/robot_arm.csv``, 1024 samples,
+  Ts = 1), first half / second half; skipped with a note when the folder is absent;
+* the robot-arm demo bags: ``bags/robot_arm_estimation`` / ``bags/robot_arm_validation``
+  (2000 + 2000 samples, Ts = 5 ms);
+* 4000 samples: the demo's estimation experiment run for 20 s
+  (``robot_arm_sim.simulate(estimation_reference(duration=20), seed=0)``) / the validation bag,
+  for the "sweep + PEM < 10 s for 4000 samples" goal.
+
+Ours: the ``identify`` CLI ``--method ss --order 1:10`` in a subprocess (its ``estimation_seconds``
+= order sweep + PEM; wall = the whole command). SIPPY: ``system_identification(..., "N4SID",
+IC="AIC", SS_orders=[1, 10])``; nfoursid: ``NFourSID(num_block_rows=20)`` at our chosen order, its
+Kalman gain from the DARE of its noise covariance (scipy). Every model is validated by the same
+function, :func:`kf_estimator.identification.validation.compare` (initial state estimated,
+MATLAB fit %), on the same validation record: simulation fit and 1-step prediction fit.
+"""
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common import BAGS, DAISY, OUT, fmt, table
+
+PY = sys.executable
+ARM_IN = "/robot_arm/motor_torque:wrench.torque.z"
+ARM_OUT = "/robot_arm/joint_states:velocity[0]"
+
+
+def write_csv(path: Path, data: object) -> Path:
+    """``data`` (IOData, m = p = 1) as a CSV with columns torque, motor_speed."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(path, np.column_stack([data.u[:, 0], data.y[:, 0]]), delimiter=",", header="torque,motor_speed",
+               comments="", fmt="%.17g")
+    return path
+
+
+def cases() -> tuple[list[dict], list[str]]:
+    """The data sets (est/val IOData and the identify arguments) and the skip notes."""
+    from kf_estimator.data.bag_reader import read_bag
+    from kf_estimator.data.csv_reader import read_csv
+    from kf_estimator.demo import robot_arm_sim
+
+    out, notes = [], []
+    csv = DAISY / "robot_arm.csv"
+    if csv.is_file():
+        full = read_csv(csv, ["torque"], ["acceleration"], ts=1.0)
+        est, val = full.split(0.5)
+        out.append({"name": "DaISy robot arm (half split)", "est": est, "val": val,
+                    "argv": ["--data", str(csv), "--input", "torque", "--output", "acceleration", "--ts", "1",
+                             "--split", "0.5"]})
+    else:
+        notes.append(f"DaISy robot arm skipped: {csv} not found (the shared data folder is absent)")
+    est = read_bag(BAGS / "robot_arm_estimation", [ARM_IN], [ARM_OUT])
+    val = read_bag(BAGS / "robot_arm_validation", [ARM_IN], [ARM_OUT])
+    out.append({"name": "robot-arm demo bags", "est": est, "val": val,
+                "argv": ["--data", str(BAGS / "robot_arm_estimation"), "--validation-data",
+                         str(BAGS / "robot_arm_validation"), "--input", ARM_IN, "--output", ARM_OUT]})
+    sim = robot_arm_sim.simulate(robot_arm_sim.estimation_reference(duration=20.0), seed=0, name="arm_20s")
+    e_csv = write_csv(OUT / "ident" / "arm_est_20s.csv", sim.data)
+    v_csv = write_csv(OUT / "ident" / "arm_val.csv", val)
+    est4 = read_csv(e_csv, ["torque"], ["motor_speed"], ts=est.Ts)
+    val4 = read_csv(v_csv, ["torque"], ["motor_speed"], ts=est.Ts)
+    out.append({"name": f"robot arm, {est4.N} samples (20 s simulated)", "est": est4, "val": val4,
+                "argv": ["--data", str(e_csv), "--validation-data", str(v_csv), "--input", "torque",
+                         "--output", "motor_speed", "--ts", f"{est.Ts:.17g}"]})
+    return out, notes
+
+
+def validate(model: object, val: object) -> dict:
+    """Simulation / 1-step fits (%) on the validation record and stability."""
+    from kf_estimator.identification.validation import compare
+
+    c = compare(model, val, k=10)
+    radius = float(np.max(np.abs(np.linalg.eigvals(model.A))))
+    return {"fit_sim": float(c.fit_sim[0]), "fit_1": float(c.fit_1[0]), "max_abs_pole": radius,
+            "stable": radius < 1.0}
+
+
+def ours(case: dict) -> dict:
+    """``identify --method ss --order 1:10`` in a subprocess; its model validated here."""
+    from kf_estimator.model.model_file import load_model
+
+    folder = OUT / "ident" / case["name"].split()[0].lower()
+    folder.mkdir(parents=True, exist_ok=True)
+    model_file = folder / f"{abs(hash(case['name'])) % 10**6}.yaml"
+    report = folder / f"report_{abs(hash(case['name'])) % 10**6}"
+    argv = case["argv"] + ["--method", "ss", "--order", "1:10", "--out", str(model_file), "--report", str(report),
+                           "--quiet"]
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MPLBACKEND="Agg")
+    t0 = time.perf_counter()
+    p = subprocess.run([PY, "-m", "kf_estimator.identification.cli", *argv], capture_output=True, text=True,
+                       env=env, timeout=600)
+    wall = time.perf_counter() - t0
+    if p.returncode != 0:
+        return {"error": (p.stderr.strip().splitlines() or ["?"])[-1], "wall_s": wall}
+    summary = json.loads((report / "summary.json").read_text())
+    model = load_model(model_file)
+    res = {"wall_s": wall, "seconds": summary["estimation_seconds"], "order": model.n,
+           "summary_fit_validation": summary["fit"]["validation"]}
+    res.update(validate(model, case["val"]))
+    return res
+
+
+def sippy(case: dict) -> dict:
+    """SIPPY N4SID with its AIC order choice over 1..10."""
+    try:
+        from sippy_unipi import system_identification
+    except ImportError as exc:
+        return {"error": f"sippy-unipi not installed ({exc})"}
+    from kf_estimator.model.statespace import StateSpaceModel
+
+    est = case["est"]
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(io.StringIO()):
+        sys_id = system_identification(est.y.T.copy(), est.u.T.copy(), "N4SID", IC="AIC", SS_orders=[1, 10],
+                                       tsample=est.Ts)
+    seconds = time.perf_counter() - t0
+    K = np.asarray(sys_id.K, dtype=float) if np.size(sys_id.K) else np.zeros((sys_id.A.shape[0], est.p))
+    model = StateSpaceModel(A=sys_id.A, B=sys_id.B, C=sys_id.C, D=sys_id.D, Ts=est.Ts, K=K,
+                            noise_variance=np.eye(est.p), name="sippy")
+    res = {"seconds": seconds, "order": int(sys_id.A.shape[0])}
+    res.update(validate(model, case["val"]))
+    return res
+
+
+def nfoursid(case: dict, order: int) -> dict:
+    """nfoursid at ``order`` (20 block rows), Kalman gain from the DARE of its noise covariance."""
+    try:
+        import pandas as pd
+        from nfoursid.nfoursid import NFourSID
+    except ImportError as exc:
+        return {"error": f"nfoursid not installed ({exc})"}
+    from scipy.linalg import solve_discrete_are
+
+    from kf_estimator.model.statespace import StateSpaceModel
+
+    est = case["est"]
+    df = pd.DataFrame({"u": est.u[:, 0], "y": est.y[:, 0]})
+    t0 = time.perf_counter()
+    nf = NFourSID(df, output_columns=["y"], input_columns=["u"], num_block_rows=20)
+    nf.subspace_identification()
+    ss, cov = nf.system_identification(rank=order)
+    seconds = time.perf_counter() - t0
+    A, B, C, D = (np.asarray(a, dtype=float) for a in (ss.a, ss.b, ss.c, ss.d))
+    p = C.shape[0]
+    R, S, Q = cov[:p, :p], cov[p:, :p], cov[p:, p:]
+    try:
+        P = solve_discrete_are(A.T, C.T, Q, R, s=S)
+        K = (A @ P @ C.T + S) @ np.linalg.inv(C @ P @ C.T + R)
+        gain = "DARE"
+    except (np.linalg.LinAlgError, ValueError):
+        K, gain = np.zeros((A.shape[0], p)), "none (DARE failed)"
+    model = StateSpaceModel(A=A, B=B, C=C, D=D, Ts=est.Ts, K=K, noise_variance=np.eye(p), name="nfoursid")
+    res = {"seconds": seconds, "order": order, "gain": gain}
+    res.update(validate(model, case["val"]))
+    return res
+
+
+def run() -> dict:
+    """Item 4."""
+    rows, notes = [], []
+    cs, notes = cases()
+    for c in cs:
+        o = ours(c)
+        s = sippy(c)
+        n = nfoursid(c, o.get("order", 4)) if "error" not in o else {"error": "no order (ours failed)"}
+        rows.append({"data": c["name"], "est_samples": c["est"].N, "val_samples": c["val"].N,
+                     "ours": o, "sippy_n4sid_aic": s, "nfoursid": n})
+    goals = {}
+    ok = [r for r in rows if "error" not in r["ours"]]
+    goals["stable"] = {"value": all(r["ours"]["stable"] for r in ok) and len(ok) == len(rows), "target": "all",
+                       "met": all(r["ours"]["stable"] for r in ok) and len(ok) == len(rows)}
+    better = []
+    for r in ok:
+        peers = [r[k]["fit_sim"] for k in ("sippy_n4sid_aic", "nfoursid") if "fit_sim" in r[k]]
+        better.append(all(r["ours"]["fit_sim"] > f for f in peers))
+    goals["better_validation_fit_than_both"] = {"value": f"{sum(better)} of {len(rows)} data sets",
+                                                "target": "all", "met": all(better) and len(ok) == len(rows)}
+    big = [r for r in ok if r["est_samples"] >= 4000]
+    goals["sweep_plus_pem_under_10s_for_4000_samples"] = {
+        "value": big[0]["ours"]["seconds"] if big else None, "target": "< 10 s",
+        "met": bool(big and big[0]["ours"]["seconds"] < 10.0)}
+    return {"rows": rows, "notes": notes, "goals": goals}
+
+
+def markdown(res: dict) -> str:
+    """Markdown section of item 4."""
+    rows = []
+    for r in res["rows"]:
+        for key, label in (("ours", "ours identify ss 1:10 (+PEM)"), ("sippy_n4sid_aic", "SIPPY N4SID, AIC 1..10"),
+                           ("nfoursid", "nfoursid, our order")):
+            v = r[key]
+            if "error" in v:
+                rows.append([r["data"], label, "-", "-", "-", "-", "-", f"error: {v['error']}"])
+                continue
+            wall = f" (command {fmt(v['wall_s'])})" if "wall_s" in v else ""
+            sim = fmt(v["fit_sim"]) if v["fit_sim"] > -1000 else "< -1000 (diverges)"
+            rows.append([r["data"], label, f"{fmt(v['seconds'])}{wall}", v["order"],
+                         f"{'yes' if v['stable'] else 'NO'} ({v['max_abs_pole']:.4f})", sim,
+                         fmt(v["fit_1"]), v.get("gain", "") and f"K from {v['gain']}"])
+    text = ("### 4. Identification (validation fits by the same `compare`, initial state estimated)\n\n"
+            + table(["data (est/val)", "method", "time s", "order", "stable (max |pole|)",
+                     "val. fit sim %", "val. fit 1-step %", "note"], rows))
+    if res["notes"]:
+        text += "\n\n" + "\n".join(f"- {n}" for n in res["notes"])
+    return text + "\n"
+
+
+if __name__ == "__main__":
+    r = run()
+    print(markdown(r))
+    print(json.dumps(r["goals"], indent=1))

@@ -1,0 +1,276 @@
+"""Items 2, 3 and 5: node throughput and latency, replay speed with identical outputs, memory.
+
+Every run is two processes on an isolated ROS domain (localhost discovery): the node under
+test in ``node_host.py`` (its own process, spun like its console script, reliable keep-all
+subscriptions) and ``bag_player --rate R`` publishing the recorded CDR bytes.
+
+2. Throughput: a 60 s robot-arm bag (24,000 messages) at ``--rate 0`` (as fast as the node
+   acknowledges: saturation) through the bare echo node, kalman_node and pf_node, ``repeats``
+   interleaved runs; messages/s = messages received / (last callback end - first callback
+   start) in the node process; latency = callback entry -> return of the step's last publish.
+3. Replay: the robot-arm and UAV validation bags at ``--rate 0`` through each estimator node:
+   data seconds per wall second (bag duration / the node's processing span); outputs of a
+   short segment (2 s arm, 5 s UAV) at rate 0 compared with rate 1, step by step.
+5. Memory: a 10-minute robot-arm bag (240,000 messages) at ``--rate 0`` through each node:
+   peak RSS and the RSS growth from the end of warm-up (10 % of the messages) to the end.
+"""
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from common import BAGS, OUT, REPO, fmt, table
+from synth import long_arm_bag, segment_bag
+
+PY = sys.executable
+HOST = str(Path(__file__).with_name("node_host.py"))
+ARM_TOPICS = ["/robot_arm/motor_torque:geometry_msgs/msg/WrenchStamped",
+              "/robot_arm/joint_states:sensor_msgs/msg/JointState"]
+COMMON_PARAMS = {"qos": "reliable", "qos_depth": 0}
+UAV_PARAMS = {
+    "model_file": str(REPO / "config/models/seed001_uav_lateral.yaml"),
+    "inputs": ["/uav/setpoint:point.y"],
+    "outputs": ["/uav/position:point.y", "/uav/imu:linear_acceleration.y@world"],
+}
+ESTIMATOR_NODES = ("kalman", "ekf", "ukf", "pf")
+_domain = [0]
+
+#: bag_player failures seen in this run (case, error); after the first one the runs use the patched copy
+PLAYER_FAILURES: list[dict] = []
+_PUBLISH = """                topic, pub = by_id[conn.id]
+                pub.publish(bytes(raw))
+"""
+_PUBLISH_RETRY = """                topic, pub = by_id[conn.id]
+                data = bytes(raw)
+                while True:  # BENCH PATCH: at rate 0 a full keep-all writer history makes publish fail
+                    try:     # after Fast DDS's max_blocking_time: wait for acknowledgements and retry
+                        pub.publish(data)
+                        break
+                    except _impl.RCLError:
+                        if not lossless or stop.is_set():
+                            raise
+                        pub.wait_for_all_acked(Duration(seconds=1))
+"""
+
+
+def patched_player() -> Path:
+    """bench/out/bag_player_retry.py: the package's bag_player with ONE change (publish retried after
+    waiting for acknowledgements at rate 0) -- the fix proposed for kf_estimator/tools/bag_player.py."""
+    src = (REPO / "kf_estimator/tools/bag_player.py").read_text()
+    if _PUBLISH not in src:
+        raise RuntimeError("bag_player.py changed: the bench retry patch no longer applies (is it fixed upstream?)")
+    src = src.replace(_PUBLISH, _PUBLISH_RETRY)
+    src = src.replace("from .ros_env import", "from kf_estimator.tools.ros_env import")
+    src = src.replace("from ..nodes.messages import", "from kf_estimator.nodes.messages import")
+    src = src.replace("    from rosgraph_msgs.msg import Clock\n",
+                      "    from rosgraph_msgs.msg import Clock\n"
+                      "    from rclpy.impl.implementation_singleton import rclpy_implementation as _impl\n")
+    out = OUT / "bag_player_retry.py"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(src)
+    return out
+
+
+def player_cmd(patched: bool) -> list[str]:
+    """The real ``bag_player`` (python -m kf_estimator.tools.bag_player) or the patched copy."""
+    return [PY, str(patched_player())] if patched else [PY, "-m", "kf_estimator.tools.bag_player"]
+
+
+def bag_info(path: Path) -> tuple[int, float, list[str]]:
+    """(message count, duration s, ['topic:type', ...]) of a bag."""
+    from rosbags.rosbag2 import Reader
+
+    with Reader(path) as r:
+        return r.message_count, r.duration / 1e9, [f"{c.topic}:{c.msgtype}" for c in r.connections]
+
+
+def env() -> dict[str, str]:
+    """Environment of one run: a fresh ROS domain, localhost discovery, one BLAS thread."""
+    _domain[0] += 1
+    e = dict(os.environ)
+    e.update(ROS_DOMAIN_ID=str(102 + (os.getpid() + _domain[0]) % 100), ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST",
+             OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", RCUTILS_LOGGING_BUFFERED_STREAM="0")
+    return e
+
+
+def replay(node: str, bag: Path, rate: float = 0.0, params: dict | None = None, record: bool = False,
+           timeout: float = 900.0) -> dict:
+    """Play ``bag`` at ``rate`` through ``node``; the node host's JSON plus the player's wall time."""
+    count, duration, topics = bag_info(bag)
+    if rate > 0:
+        timeout = min(timeout, 60.0 + 2.0 * duration / rate)
+    tag = f"{node}_{bag.name}_r{rate:g}_{time.monotonic_ns()}"
+    out, ready = OUT / "runs" / f"{tag}.json", OUT / "runs" / f"{tag}.ready"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    e = env()
+    cmd = [PY, HOST, "--node", node, "--expect", str(count), "--out", str(out), "--ready", str(ready),
+           "--timeout", str(timeout)]
+    if node == "echo":
+        cmd += [a for t in topics for a in ("--topic", t)]
+    else:
+        for k, v in {**COMMON_PARAMS, **(params or {})}.items():
+            cmd += ["--param", f"{k}={json.dumps(v)}"]
+    if record:
+        cmd.append("--record")
+    host = subprocess.Popen(cmd, env=e, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        t_end = time.monotonic() + 60
+        while not ready.exists() and host.poll() is None and time.monotonic() < t_end:
+            time.sleep(0.02)
+        if not ready.exists():
+            raise RuntimeError(f"{node} did not start: {host.stderr.read()[-2000:] if host.poll() is not None else ''}")
+        patched = bool(PLAYER_FAILURES)
+        t0 = time.monotonic()
+        player = subprocess.run(player_cmd(patched) + [str(bag), "--rate", str(rate), "--wait-timeout", "60",
+                                                     "--wait-for-subscribers", "1"],
+                                env=e, capture_output=True, text=True, timeout=timeout)
+        player_wall = time.monotonic() - t0
+        if player.returncode != 0 and not patched and "cannot publish data" in player.stderr:
+            PLAYER_FAILURES.append({"node": node, "bag": bag.name, "rate": rate,
+                                    "error": player.stderr.strip().splitlines()[-1]})
+            host.kill()
+            host.wait()
+            return replay(node, bag, rate, params, record, timeout)
+        _, err = host.communicate(timeout=timeout)
+    finally:
+        if host.poll() is None:
+            host.kill()
+            host.wait()
+    if player.returncode != 0 or host.returncode != 0 or not out.exists():
+        raise RuntimeError(f"{node} on {bag.name} at rate {rate}: player rc {player.returncode} "
+                           f"{player.stdout[-500:]} {player.stderr[-1000:]}; host rc {host.returncode} {err[-2000:]}")
+    res = json.loads(out.read_text())
+    out.unlink()
+    ready.unlink(missing_ok=True)
+    res.update(bag=bag.name, rate=rate, bag_messages=count, bag_seconds=duration, player_wall_s=player_wall,
+               player="bag_player + retry patch" if patched else "bag_player")
+    return res
+
+
+def throughput(repeats: int) -> dict:
+    """Item 2."""
+    bag = long_arm_bag(OUT / "bags" / "arm_60s", 60)
+    runs: dict[str, list[dict]] = {"echo": [], "kalman": [], "pf": []}
+    for _ in range(repeats):
+        for node in runs:
+            runs[node].append(replay(node, bag))
+    rows = {}
+    for node, rs in runs.items():
+        rows[node] = {
+            "msgs_per_s": statistics.median(r["msgs_per_s"] for r in rs),
+            "msgs_per_s_runs": [r["msgs_per_s"] for r in rs],
+            "latency_p50_us": statistics.median(r["latency_us"]["p50"] for r in rs),
+            "latency_p99_us": statistics.median(r["latency_us"]["p99"] for r in rs),
+            "busy_fraction": statistics.median(r["busy_fraction"] for r in rs),
+            "received": [r["received"] for r in rs], "expected": rs[0]["expected"],
+        }
+    echo = rows["echo"]["msgs_per_s"]
+    ratios = {f"{n}_over_echo": rows[n]["msgs_per_s"] / echo for n in ("kalman", "pf")}
+    return {"bag": bag.name, "messages": runs["echo"][0]["bag_messages"], "repeats": repeats, "nodes": rows,
+            "ratios": ratios,
+            "goals": {"kalman_node_at_least_0.8x_echo": {"value": ratios["kalman_over_echo"], "target": ">= 0.8",
+                                                          "met": ratios["kalman_over_echo"] >= 0.8}}}
+
+
+def _steps(res: dict) -> np.ndarray:
+    return np.array(res["steps"], dtype=float)
+
+
+def replay_speed() -> dict:
+    """Item 3."""
+    cases = [("robot_arm_validation", BAGS / "robot_arm_validation", {}, BAGS / "robot_arm_validation", 2.0),
+             ("uav_prbs3", BAGS / "uav_prbs3", UAV_PARAMS, BAGS / "uav_prbs3", 5.0)]
+    rows = []
+    for name, bag, params, src, seg_s in cases:
+        seg = segment_bag(src, OUT / "bags" / f"{name}_{seg_s:g}s", seg_s)
+        for node in ESTIMATOR_NODES:
+            full = replay(node, bag, 0.0, params)
+            fast = replay(node, seg, 0.0, params, record=True)
+            real = replay(node, seg, 1.0, params, record=True)
+            a, b = _steps(fast), _steps(real)
+            same_shape = a.shape == b.shape
+            diff = float(np.nanmax(np.abs(a - b))) if same_shape and a.size else None
+            nan_same = bool(same_shape and np.array_equal(np.isnan(a), np.isnan(b)))
+            rows.append({
+                "bag": name, "node": node, "messages": full["received"], "expected": full["expected"],
+                "data_s": full["bag_seconds"], "node_span_s": full["span_s"], "player_wall_s": full["player_wall_s"],
+                "x_real_time": full["bag_seconds"] / full["span_s"],
+                "x_real_time_player_wall": full["bag_seconds"] / full["player_wall_s"],
+                "segment_s": seg_s, "segment_steps_rate0": int(a.shape[0]) if a.size else 0,
+                "segment_steps_rate1": int(b.shape[0]) if b.size else 0,
+                "identical_to_rate1": bool(same_shape and nan_same and diff == 0.0), "max_abs_diff": diff,
+                "summary": full["summary"],
+            })
+    worst = min(r["x_real_time"] for r in rows)
+    return {"rows": rows, "goals": {
+        "replay_at_least_50x": {"value": worst, "target": ">= 50 (worst node/bag)", "met": worst >= 50},
+        "identical_to_rate1": {"value": all(r["identical_to_rate1"] for r in rows), "target": "all",
+                               "met": all(r["identical_to_rate1"] for r in rows)}}}
+
+
+def memory() -> dict:
+    """Item 5."""
+    bag = long_arm_bag(OUT / "bags" / "arm_600s", 600)
+    rows = []
+    for node in ("echo", "kalman", "pf"):
+        r = replay(node, bag)
+        s = r["rss_mb"]["samples"]
+        n_warm = 0.1 * r["received"]
+        warm = next((v for n, v in s if n >= n_warm), s[0][1] if s else None)
+        end = s[-1][1] if s else None
+        half = next((v for n, v in s if n >= 0.55 * r["received"]), None)
+        rows.append({"node": node, "messages": r["received"], "expected": r["expected"],
+                     "data_s": r["bag_seconds"], "wall_s": r["span_s"], "msgs_per_s": r["msgs_per_s"],
+                     "rss_ready_mb": r["rss_mb"]["ready"], "rss_after_warmup_mb": warm,
+                     "rss_mid_mb": half, "rss_end_mb": end, "peak_rss_mb": r["rss_mb"]["peak"],
+                     "growth_after_warmup_mb": (end - warm) if end is not None and warm is not None else None,
+                     "rss_samples": s[::10]})
+    worst = max(r["growth_after_warmup_mb"] for r in rows if r["node"] != "echo")
+    return {"bag": bag.name, "rows": rows,
+            "goals": {"no_growth_after_warmup": {"value": worst, "target": "< 5 MB over 9 minutes of data",
+                                                 "met": worst < 5.0}}}
+
+
+def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
+    """Markdown sections of items 2, 3 and 5."""
+    parts = []
+    if thr:
+        rows = [[n, fmt(r["msgs_per_s"]), fmt(r["msgs_per_s"] / thr["nodes"]["echo"]["msgs_per_s"]),
+                 fmt(r["latency_p50_us"]), fmt(r["latency_p99_us"]), fmt(r["busy_fraction"])]
+                for n, r in thr["nodes"].items()]
+        parts.append(f"### 2. Node throughput ({thr['messages']:,} messages of {thr['bag']} at bag_player --rate 0, "
+                     f"median of {thr['repeats']} interleaved runs)\n\n"
+                     + table(["node", "messages/s", "x echo", "latency p50 us", "latency p99 us", "busy fraction"],
+                             rows))
+    if rep:
+        rows = [[r["bag"], r["node"], f"{r['messages']}/{r['expected']}", fmt(r["data_s"]), fmt(r["node_span_s"]),
+                 fmt(r["x_real_time"]), fmt(r["x_real_time_player_wall"]),
+                 f"{'yes' if r['identical_to_rate1'] else 'NO'} ({r['segment_steps_rate0']} steps, {r['segment_s']:g} s)"]
+                for r in rep["rows"]]
+        parts.append("### 3. Replay at bag_player --rate 0\n\n" + table(
+            ["bag", "node", "messages", "data s", "node wall s", "x real time", "x real time (player start->end)",
+             "identical to rate 1"], rows))
+    if mem:
+        rows = [[r["node"], f"{r['messages']:,}", fmt(r["data_s"]), fmt(r["msgs_per_s"]), fmt(r["rss_ready_mb"]),
+                 fmt(r["rss_after_warmup_mb"]), fmt(r["rss_end_mb"]), fmt(r["peak_rss_mb"]),
+                 fmt(r["growth_after_warmup_mb"])] for r in mem["rows"]]
+        parts.append(f"### 5. Memory ({mem['bag']}: 10 minutes of data at --rate 0)\n\n" + table(
+            ["node", "messages", "data s", "messages/s", "RSS ready MB", "RSS after warm-up MB", "RSS end MB",
+             "peak RSS MB", "growth after warm-up MB"], rows))
+    return "\n\n".join(parts) + "\n"
+
+
+if __name__ == "__main__":
+    what = sys.argv[1:] or ["throughput"]
+    thr = throughput(int(os.environ.get("REPEATS", "1"))) if "throughput" in what else None
+    rep = replay_speed() if "replay" in what else None
+    mem = memory() if "memory" in what else None
+    print(markdown(thr, rep, mem))
+    print(json.dumps({k: v["goals"] for k, v in (("thr", thr), ("rep", rep), ("mem", mem)) if v}, indent=1))

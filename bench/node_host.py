@@ -1,0 +1,193 @@
+"""One node under test in its own process, instrumented from outside its code (items 2, 3, 5).
+
+``python bench/node_host.py --node {echo,kalman,pf,ekf,ukf} --expect N --out RESULT.json
+[--topic TOPIC:pkg/msg/Type ...] [--param NAME=YAML ...] [--record]``
+
+The node is spun by a SingleThreadedExecutor exactly as its console script does. A subclass
+(kalman/pf/...) or the bare echo node (subscribe, publish the same message object on
+``/echo<topic>``) records, per subscription callback, the steady-clock time at entry and at
+return; latency = return of the last publish of a step (or of the echo) - entry of the
+callback that released it; idle = time in executor spins that ran no subscription callback
+(the node waiting for data: near 0 at saturation). RSS (``/proc/self/statm``) is sampled every 1000 messages and the
+peak is ``getrusage(RUSAGE_SELF).ru_maxrss``. It stops once ``--expect`` messages were received
+(then flushes the reorder buffer) or after ``--timeout`` seconds; ``--record`` keeps the
+published prediction / innovation / std per step (stamp ns) for the identity checks.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import sys
+import time
+from typing import Any
+
+import yaml
+
+PAGE = os.sysconf("SC_PAGE_SIZE")
+RSS_EVERY = 1000
+
+
+def rss_mb() -> float:
+    """Resident set size of this process in MB."""
+    with open("/proc/self/statm") as fh:
+        return int(fh.read().split()[1]) * PAGE / 1e6
+
+
+class Probe:
+    """Callback times, latencies, RSS samples and (optionally) the published values."""
+
+    def __init__(self, record: bool) -> None:
+        self.n = 0
+        self.first: int | None = None
+        self.last_end = 0
+        self.busy = 0
+        self.t_in: int | None = None
+        self.latency: list[int] = []
+        self.rss: list[tuple[int, float]] = []
+        self.record = record
+        self.steps: list[list[float]] = []
+
+    def enter(self) -> None:
+        t = time.perf_counter_ns()
+        if self.first is None:
+            self.first = t
+        self.t_in = t
+        self.n += 1
+
+    def leave(self) -> None:
+        t = time.perf_counter_ns()
+        self.busy += t - self.t_in
+        self.last_end = t
+        self.t_in = None
+        if self.n % RSS_EVERY == 0:
+            self.rss.append((self.n, rss_mb()))
+
+    def published(self) -> None:
+        if self.t_in is not None:
+            self.latency.append(time.perf_counter_ns() - self.t_in)
+
+
+def echo_node(topics: list[tuple[str, str]], probe: Probe, context: Any) -> Any:
+    """The bare rclpy echo node: for each topic, subscribe and publish the same message object."""
+    from rclpy.node import Node
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    from kf_estimator.nodes.messages import import_type
+
+    node = Node("echo_node", context=context)
+    qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+    for topic, type_name in topics:
+        cls = import_type(type_name)
+        pub = node.create_publisher(cls, f"/echo{topic}", qos)
+
+        def cb(msg: Any, pub: Any = pub) -> None:
+            probe.enter()
+            pub.publish(msg)
+            probe.published()
+            probe.leave()
+
+        node.create_subscription(cls, topic, cb, qos)
+    return node
+
+
+def estimator_node(kind: str, params: dict[str, Any], probe: Probe, context: Any) -> Any:
+    """The real node class of ``kind`` with callback/publish probes (its own code unchanged)."""
+    from rclpy.parameter import Parameter
+
+    from kf_estimator.nodes.ekf_node import EKFNode
+    from kf_estimator.nodes.kalman_node import KalmanNode
+    from kf_estimator.nodes.pf_node import PFNode
+    from kf_estimator.nodes.ukf_node import UKFNode
+
+    base = {"kalman": KalmanNode, "pf": PFNode, "ekf": EKFNode, "ukf": UKFNode}[kind]
+
+    class Probed(base):  # type: ignore[misc, valid-type]
+        def on_message(self, group: Any, msg: Any) -> None:
+            probe.enter()
+            super().on_message(group, msg)
+            probe.leave()
+
+        def publish_step(self, t: int, result: Any, forecast: Any) -> None:
+            super().publish_step(t, result, forecast)
+            probe.published()
+            if probe.record:
+                probe.steps.append([float(t), *map(float, result.y_pred), *map(float, result.innovation),
+                                    *map(float, result.S.diagonal())])
+
+    return Probed(context=context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--node", required=True, choices=("echo", "kalman", "pf", "ekf", "ukf"))
+    ap.add_argument("--expect", type=int, required=True, help="messages to receive before stopping")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--topic", action="append", default=[], help="echo: TOPIC:pkg/msg/Type")
+    ap.add_argument("--param", action="append", default=[], help="NAME=VALUE (YAML)")
+    ap.add_argument("--record", action="store_true")
+    ap.add_argument("--timeout", type=float, default=600.0)
+    ap.add_argument("--ready", help="file to create once the node is subscribed")
+    args = ap.parse_args(argv)
+
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+
+    probe = Probe(args.record)
+    ctx = Context()
+    rclpy.init(context=ctx)
+    rss0 = rss_mb()
+    if args.node == "echo":
+        node = echo_node([tuple(t.rsplit(":", 1)) for t in args.topic], probe, ctx)
+    else:
+        params = {}
+        for p in args.param:
+            k, v = p.split("=", 1)
+            params[k] = yaml.safe_load(v)
+        node = estimator_node(args.node, params, probe, ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    rss_ready = rss_mb()
+    if args.ready:
+        open(args.ready, "w").close()
+    deadline = time.monotonic() + args.timeout
+    idle = 0  # ns spent in spin_once calls that ran no subscription callback (waiting for data)
+    clock = time.perf_counter_ns
+    while probe.n < args.expect and time.monotonic() < deadline:
+        n0, t0 = probe.n, clock()
+        ex.spin_once(timeout_sec=0.05)
+        if probe.n == n0 and probe.first is not None:
+            idle += clock() - t0
+    timed_out = probe.n < args.expect
+    if args.node != "echo":
+        probe.t_in = None
+        node.flush()
+    summary = node.summary() if args.node != "echo" else ""
+    ns = max(probe.last_end - (probe.first or 0), 1)
+    lat = sorted(probe.latency)
+
+    def pct(q: float) -> float | None:
+        return lat[min(len(lat) - 1, int(q * len(lat)))] / 1e3 if lat else None
+
+    out = {
+        "node": args.node, "received": probe.n, "expected": args.expect, "timed_out": timed_out,
+        "span_s": ns / 1e9, "msgs_per_s": probe.n / (ns / 1e9), "busy_fraction": probe.busy / ns,
+        "idle_fraction": idle / ns,
+        "latency_us": {"p50": pct(0.5), "p99": pct(0.99), "max": lat[-1] / 1e3 if lat else None,
+                       "count": len(lat)},
+        "rss_mb": {"start": rss0, "ready": rss_ready, "samples": probe.rss,
+                   "peak": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3},
+        "summary": summary, "steps": probe.steps if args.record else None,
+    }
+    with open(args.out, "w") as fh:
+        json.dump(out, fh)
+    node.destroy_node()
+    ex.shutdown(timeout_sec=1.0)
+    rclpy.shutdown(context=ctx)
+    return 1 if timed_out else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,55 @@
+"""Longer robot-arm bags for the node benchmarks (written into bench/out, never into bags/).
+
+The 10 s seed-000 validation experiment (``robot_arm_sim.simulate_validation(seed=1)``, the
+simulation behind ``bags/robot_arm_validation``) repeated end to end — its 0.1/0.3/0.5 Hz
+reference has a 10 s period, so the joins are smooth — with stamps continuing on the 5 ms
+grid, written by the demo's own topic builder and bag writer.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from kf_estimator.data.dataset import IOData
+from kf_estimator.demo import robot_arm_sim
+from kf_estimator.demo.bag_writer import write_bag
+from kf_estimator.demo.make_bags import robot_arm_topics
+from kf_estimator.demo.simulation import Simulation
+
+
+def long_arm_bag(path: Path, seconds: float) -> Path:
+    """A robot-arm bag of ``seconds`` of data at ``path`` (kept when it already exists)."""
+    if (path / "metadata.yaml").is_file():
+        return path
+    sim = robot_arm_sim.simulate_validation(seed=1)
+    reps = int(np.ceil(seconds / (sim.data.N * sim.data.Ts)))
+    n = int(round(seconds / sim.data.Ts))
+    data = IOData(u=np.tile(sim.u, (reps, 1))[:n], y=np.tile(sim.y, (reps, 1))[:n], Ts=sim.data.Ts,
+                  name=f"robot_arm_{seconds:g}s")
+    tiled = Simulation(data=data, x=np.tile(sim.x, (reps, 1))[:n],
+                       truth={"position": np.tile(sim.truth["position"], reps)[:n]})
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return write_bag(path, robot_arm_topics(tiled))
+
+
+def segment_bag(src: Path, path: Path, seconds: float) -> Path:
+    """The first ``seconds`` of the bag ``src`` (raw messages copied with rosbags) at ``path``."""
+    from rosbags.rosbag2 import Reader, Writer
+
+    if (path / "metadata.yaml").is_file():
+        return path
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with Reader(src) as reader:
+        end = reader.start_time + int(round(seconds * 1e9))
+        writer = Writer(path, version=8)
+        with writer:
+            conns = {}
+            for c in reader.connections:
+                profiles = getattr(c.ext, "offered_qos_profiles", None) or []
+                conns[c.id] = writer.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data,
+                                                    rihs01=c.digest, offered_qos_profiles=profiles)
+            for c, stamp, raw in reader.messages():
+                if stamp < end:
+                    writer.write(conns[c.id], stamp, raw)
+    return path

@@ -1,0 +1,24 @@
+# kalman_node parameters: robot-arm demo (seed 000, linsys2: torque -> motor speed, Ts 5 ms).
+#   ros2 run kf_estimator kalman_node --ros-args --params-file config/kalman_node.yaml
+# Every value shown is the built-in default: the node started without this file does the same.
+/**:
+  ros__parameters:
+    model_file: config/models/seed000_linsys2.yaml   # absolute, or relative to the package share folder
+    inputs: ["/robot_arm/motor_torque:wrench.torque.z"]      # one channel per model input
+    outputs: ["/robot_arm/joint_states:velocity[0]"]         # one channel per model output
+    # prediction_period: 0.005    # s; default: the model's Ts (required for a continuous model)
+    correction_every: 1           # correct on every N-th prediction step (10: the seed's 10-step case)
+    horizon: 0                    # > 0: also publish y(k+horizon|k) on ~/forecast/<output>
+    reorder_window: 0.05          # s that messages wait to be put in stamp order
+    sensor_timeout: 0.5           # s without a measurement before diagnostics report a timeout
+    time_jump_threshold: 1.0      # s; a larger stamp jump (looping bag) resets the estimator
+    flush_timeout: 0.5            # s of silence after which the reorder buffer is processed
+    # Q: [..]  R: [..]  x0: [..]  P0: [..]   # noise / initial-state overrides (diagonal or row-major full)
+    qos: sensor_data              # or reliable (with bag_player --rate 0: lossless)
+    qos_depth: 100                # history depth of subscriptions and publishers (0: keep all)
+    frame_id: ""                  # empty: the measurement's frame_id
+    mode: data                    # data: advance by header stamps; timer: by the node clock
+    diagnostics_period: 1.0       # s between /diagnostics messages
+    # kalman_node: constant DARE gains instead of the time-varying filter; or the model's own K
+    steady_state: false
+    use_model_gain: false

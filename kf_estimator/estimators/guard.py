@@ -1,0 +1,71 @@
+"""Divergence guard on the normalised innovation squared (NIS) of any :class:`Estimator`.
+
+A consistent filter's NIS over the last ``window`` corrections sums to a chi-square variable
+with D = sum of their measured entries degrees of freedom. The guard declares divergence when
+that sum exceeds ``chi2.isf(false_alarm, D)`` (default 1e-9: about one false alarm per 10^9
+windows on a correct model) - a state that is finite but far off (e.g. after a huge input)
+and no longer pulled back by the measurements. :func:`guarded_step` then resets the
+estimator and counts it in ``health.resets`` and ``health.extra["nis_resets"]``. (A
+non-finite state is each estimator's own guard; this one covers the finite divergence.)
+"""
+from __future__ import annotations
+
+import math
+from collections import deque
+
+import numpy as np
+from scipy.stats import chi2
+
+from .base import Estimator, StepResult
+
+
+class NISGuard:
+    """Sliding sum of the last ``window`` NIS values and its chi-square alarm threshold."""
+
+    def __init__(self, window: int = 50, false_alarm: float = 1e-9) -> None:
+        if window < 1:
+            raise ValueError(f"NIS guard window: expected an integer >= 1, found {window}")
+        if not 0.0 < false_alarm < 1.0:
+            raise ValueError(f"NIS guard false_alarm: expected a probability in (0, 1), found {false_alarm}")
+        self.window = int(window)
+        self.false_alarm = float(false_alarm)
+        self._values: deque[tuple[float, int]] = deque(maxlen=self.window)
+        self._thresholds: dict[int, float] = {}
+
+    def clear(self) -> None:
+        """Forget the window (after a reset)."""
+        self._values.clear()
+
+    def threshold(self, dof: int) -> float:
+        """Alarm threshold of the NIS sum with ``dof`` degrees of freedom."""
+        t = self._thresholds.get(dof)
+        if t is None:
+            t = self._thresholds[dof] = float(chi2.isf(self.false_alarm, dof))
+        return t
+
+    def update(self, nis: float, dof: int) -> bool:
+        """Add one correction; True when the full window's NIS sum is beyond the threshold.
+
+        A non-finite NIS (an overflowing innovation) counts as beyond it.
+        """
+        if dof <= 0:
+            return False
+        self._values.append((nis if math.isfinite(nis) else math.inf, int(dof)))
+        if len(self._values) < self.window:
+            return False
+        total = sum(v for v, _ in self._values)
+        return total > self.threshold(sum(d for _, d in self._values))
+
+
+def guarded_step(estimator: Estimator, guard: NISGuard, u: np.ndarray | None, y: np.ndarray | None) -> StepResult:
+    """``estimator.step(u, y)``; on divergence (see :class:`NISGuard`) reset it and count it.
+
+    The returned result is the step's own (the reset takes effect from the next step).
+    """
+    result = estimator.step(u, y)
+    if result.corrected and guard.update(result.nis, result.n_measured):
+        estimator.reset()
+        guard.clear()
+        estimator.health.resets += 1
+        estimator.health.extra["nis_resets"] = estimator.health.extra.get("nis_resets", 0) + 1
+    return result

@@ -1,0 +1,151 @@
+"""Fuzzed message streams into an estimator node, with the exact accounting they must produce (not a test module).
+
+Shared by ``test/test_fuzz_messages.py`` (~1,000 messages per topic) and ``bench/fuzz_nodes.py``
+(10,000). The stream is the robot-arm default model's known-truth data on a 5 ms grid: on every
+step one torque (WrenchStamped) and one joint-state (JointState velocity[0]) message, each
+replaced with probability ``p_bad`` by a faulty variant, plus occasional extra messages with
+faulty stamps. What the node must do with each (:data:`EXPECT`):
+
+    variant            topic    node verdict
+    nan / inf / -inf   both     rejected_non_finite
+    empty_velocity     joints   rejected_missing_field   (JointState with no velocity)
+    zero_stamp         both     rejected_bad_stamp
+    huge (1e300)       both     processed (finite: the estimator's guards deal with it)
+    extra_names        joints   processed (name has 2 entries, velocity 1; velocity[0] exists)
+    long_velocity      joints   processed (velocity has 3 entries, name 1)
+    late (extra)       joints   late (stamp 0.3 s back: < time_jump_threshold, already processed)
+    duplicate (extra)  joints   processed and superseded (same stamp twice)
+    future (extra)     joints   processed; 2 time jumps (forward to it, backward after it)
+
+After the stream, ``recover`` sends clean data 50 s back (a backward jump: reset) and the
+node's predictions must equal a fresh copy of its estimator run by the offline core.
+"""
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from conftest import Harness, simulate_linsys2, spin_until
+from kf_estimator.estimators.multirate import run
+
+TS_NS = 5_000_000
+T0_NS = 100_000_000_000
+RECOVER_T0_NS = 50_000_000_000
+
+REPLACE_U = ("nan", "inf", "-inf", "huge", "zero_stamp")
+REPLACE_Y = ("nan", "inf", "-inf", "huge", "zero_stamp", "empty_velocity", "extra_names", "long_velocity")
+EXTRA_Y = ("late", "duplicate", "future")
+EXPECT = {"nan": "non_finite", "inf": "non_finite", "-inf": "non_finite", "empty_velocity": "missing_field",
+          "zero_stamp": "bad_stamp", "huge": "processed", "extra_names": "processed", "long_velocity": "processed",
+          "late": "late", "duplicate": "processed", "future": "processed"}
+VALUE = {"nan": float("nan"), "inf": float("inf"), "-inf": float("-inf"), "huge": 1e300}
+
+
+@dataclass
+class FuzzLog:
+    """What was sent: per topic message counts and per variant counts."""
+
+    sent_u: int = 0
+    sent_y: int = 0
+    variants: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def sent(self) -> int:
+        return self.sent_u + self.sent_y
+
+    def add(self, variant: str) -> None:
+        self.variants[variant] = self.variants.get(variant, 0) + 1
+
+    def expected(self) -> dict[str, int]:
+        """Expected counters: rejected by reason, late, superseded, time_jumps (stream only)."""
+        out = {"non_finite": 0, "missing_field": 0, "bad_stamp": 0, "late": 0, "processed": 0}
+        for v, n in self.variants.items():
+            out[EXPECT[v]] += n
+        out["processed"] = self.sent - out["non_finite"] - out["missing_field"] - out["bad_stamp"] - out["late"]
+        out["superseded"] = self.variants.get("duplicate", 0)
+        out["time_jumps"] = 2 * self.variants.get("future", 0)
+        return out
+
+
+def _joints(h: Harness, t_ns: int, value: float, variant: str | None) -> None:
+    from sensor_msgs.msg import JointState
+
+    from conftest import stamp_of
+
+    msg = JointState()
+    msg.header.stamp = stamp_of(t_ns if variant != "zero_stamp" else 0)
+    msg.name = ["motor"]
+    msg.velocity = [float(VALUE.get(variant, value))]
+    if variant == "empty_velocity":
+        msg.velocity = []
+    elif variant == "extra_names":
+        msg.name = ["motor", "elbow"]
+    elif variant == "long_velocity":
+        msg.velocity = [float(value), 1.0, 2.0]
+    h.pub_y.publish(msg)
+
+
+def _torque(h: Harness, t_ns: int, value: float, variant: str | None) -> None:
+    from geometry_msgs.msg import WrenchStamped
+
+    from conftest import stamp_of
+
+    msg = WrenchStamped()
+    msg.header.stamp = stamp_of(t_ns if variant != "zero_stamp" else 0)
+    msg.wrench.torque.z = float(VALUE.get(variant, value))
+    h.pub_u.publish(msg)
+
+
+def fuzz(h: Harness, per_topic: int, seed: int = 0, p_bad: float = 0.3, p_extra: float = 0.03) -> FuzzLog:
+    """Publish about ``per_topic`` messages on each input topic (module docstring); returns the log."""
+    rng = np.random.default_rng(seed)
+    steps = int(per_topic / (1 + p_extra))
+    u, y, _ = simulate_linsys2(steps, seed=seed + 1)
+    log = FuzzLog()
+    since_restart = 0
+    for k in range(steps):
+        t = T0_NS + k * TS_NS
+        since_restart += 1
+        vu = REPLACE_U[rng.integers(len(REPLACE_U))] if rng.random() < p_bad else None
+        vy = REPLACE_Y[rng.integers(len(REPLACE_Y))] if rng.random() < p_bad else None
+        _torque(h, t, u[k, 0], vu)
+        _joints(h, t, y[k, 0], vy)
+        log.sent_u += 1
+        log.sent_y += 1
+        for v in (vu, vy):
+            if v is not None:
+                log.add(v)
+        if rng.random() < p_extra and log.sent_y < per_topic:
+            extra = EXTRA_Y[rng.integers(len(EXTRA_Y))]
+            if extra == "duplicate" and vy is None:
+                _joints(h, t, y[k, 0], None)
+            elif extra in ("late", "future") and since_restart > 100:
+                _joints(h, t - 60 * TS_NS if extra == "late" else t + 1_000_000_000_000_000, y[k, 0], None)
+                if extra == "future":
+                    since_restart = 0
+            else:
+                extra = None
+            if extra is not None:
+                log.sent_y += 1
+                log.add(extra)
+        # lockstep: the node takes this step's messages before the next step is published, so the
+        # cross-topic arrival order never exceeds the reorder window (the verdicts above stay exact)
+        assert spin_until(h.executor, lambda: h.node.counters.received >= log.sent, 10.0), h.node.summary()
+    return log
+
+
+def recover(h: Harness, oracle: object, sent: int, steps: int = 120, seed: int = 99) -> tuple[np.ndarray, np.ndarray]:
+    """Clean data from 50 s (a backward jump) after ``sent`` messages: (node predictions, core
+    predictions of ``oracle``, a copy of the node's estimator taken before its first step)."""
+    u, y, _ = simulate_linsys2(steps, seed=seed)
+    before = len(h.out["predicted"])
+    h.send(u, y, t0=RECOVER_T0_NS / 1e9)
+    assert spin_until(h.executor, lambda: h.node.counters.received >= sent + 2 * steps, 30.0)
+    h.node.flush()
+    assert spin_until(h.executor, lambda: sum(1 for t, _ in h.out["predicted"][before:]
+                                              if RECOVER_T0_NS <= t < RECOVER_T0_NS + steps * TS_NS) >= steps, 30.0), \
+        f"recovery predictions missing; {h.node.summary()}"
+    got = np.array([v for t, v in h.out["predicted"][before:] if RECOVER_T0_NS <= t < RECOVER_T0_NS + steps * TS_NS])
+    return got, run(copy.deepcopy(oracle), u, y).y_pred[:, 0]

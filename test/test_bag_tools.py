@@ -1,0 +1,312 @@
+"""bag_player / bag_recorder as processes, determinism across replay rates, and the three-process
+chain player -> kalman_node -> recorder checked against the offline core.
+
+Every wait is bounded; the bags are short (rate 1 takes about a second).
+"""
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import JOINTS, REPO, TORQUE, Harness, simulate_linsys2, spin_for, spin_until, write_arm_bag
+
+from kf_estimator.estimators.factory import build_estimator
+from kf_estimator.estimators.multirate import run
+from kf_estimator.identification.metrics import fit_percent
+from kf_estimator.model.model_file import load_model
+from kf_estimator.nodes.kalman_node import KalmanNode
+
+PY = sys.executable
+VALIDATION = REPO / "bags/robot_arm_validation"
+PREDICTED = "/kalman_node/predicted/joint_states_velocity_0"
+INNOVATION = "/kalman_node/innovation/joint_states_velocity_0"
+
+
+class Proc:
+    """A tool subprocess whose stdout/stderr lines are collected by threads (for bounded waits)."""
+
+    def __init__(self, *args: str) -> None:
+        self.p = subprocess.Popen([PY, "-m", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.out: list[str] = []
+        self.err: list[str] = []
+        for stream, sink in ((self.p.stdout, self.out), (self.p.stderr, self.err)):
+            threading.Thread(target=lambda s=stream, k=sink: [k.append(ln.rstrip("\n")) for ln in s],
+                             daemon=True).start()
+
+    def wait_line(self, pattern: str, timeout: float) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if any(re.search(pattern, ln) for ln in self.out + self.err):
+                return True
+            if self.p.poll() is not None:
+                time.sleep(0.1)
+                return any(re.search(pattern, ln) for ln in self.out + self.err)
+            time.sleep(0.02)
+        return False
+
+    def stop(self, timeout: float = 15.0, sig: int = signal.SIGINT) -> int:
+        if self.p.poll() is None:
+            self.p.send_signal(sig)
+        try:
+            return self.p.wait(timeout)
+        except subprocess.TimeoutExpired:   # never leave a process behind; the caller sees -9
+            self.p.kill()
+            return self.p.wait(5)
+
+    def text(self) -> str:
+        time.sleep(0.05)
+        return "\n".join(self.out + self.err)
+
+
+def player(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
+    return subprocess.run([PY, "-m", "kf_estimator.tools.bag_player", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def sent_counts(stdout: str) -> dict[str, int]:
+    return {m.group(1): int(m.group(2)) for m in re.finditer(r"bag_player:\s+(/\S+): (\d+)", stdout)}
+
+
+def read_raw(bag: Path) -> dict[str, list[bytes]]:
+    from rosbags.rosbag2 import Reader
+
+    out: dict[str, list[bytes]] = {}
+    with Reader(bag) as r:
+        for conn, _t, raw in r.messages():
+            out.setdefault(conn.topic, []).append(bytes(raw))
+    return out
+
+
+def read_msgs(bag: Path) -> dict[str, list]:
+    from rosbags.highlevel import AnyReader
+
+    out: dict[str, list] = {}
+    with AnyReader([bag]) as r:
+        for conn, _t, raw in r.messages():
+            out.setdefault(conn.topic, []).append(r.deserialize(raw, conn.msgtype))
+    return out
+
+
+@pytest.fixture(scope="module")
+def short_bag(tmp_path_factory) -> tuple[Path, np.ndarray, np.ndarray]:
+    """1 s of the default model at 5 ms (200 torque + 200 joint messages), sqlite3."""
+    u, y, _ = simulate_linsys2(200, seed=11)
+    path = tmp_path_factory.mktemp("bags") / "short"
+    write_arm_bag(path, u, y, 0.005)
+    return path, u, y
+
+
+def test_player_and_recorder_round_trip_raw_bytes(tmp_path, short_bag):
+    """Everything the player sends (rate 0, lossless) is recorded byte for byte: an sqlite3 bag
+    recorded to mcap and an mcap bag (remapped under /m) recorded to sqlite3, concurrently."""
+    bag, _, _ = short_bag
+    mcap_src = tmp_path / "src_mcap"
+    u, y, _ = simulate_linsys2(50, seed=12)
+    write_arm_bag(mcap_src, u, y, 0.005, storage="mcap")
+    out_a, out_b = tmp_path / "rec_mcap", tmp_path / "rec_sqlite3"
+    rec_a = Proc("kf_estimator.tools.bag_recorder", str(out_a), "--topics", TORQUE, JOINTS, "--storage", "mcap")
+    rec_b = Proc("kf_estimator.tools.bag_recorder", str(out_b), "--topics", "/m" + TORQUE, "/m" + JOINTS)
+    try:
+        # the recorders subscribe when the topics appear; the players wait for one subscriber each
+        play_a = Proc("kf_estimator.tools.bag_player", str(bag), "--rate", "0", "-w", "1")
+        play_b = Proc("kf_estimator.tools.bag_player", str(mcap_src), "--rate", "0", "-w", "1",
+                      "--remap", f"{TORQUE}:=/m{TORQUE}", f"{JOINTS}:=/m{JOINTS}")
+        assert play_a.p.wait(60) == 0 and play_b.p.wait(60) == 0, play_a.text() + play_b.text()
+    finally:
+        assert rec_a.stop() == 0 and rec_b.stop() == 0, rec_a.text() + rec_b.text()
+    for src, out, play, prefix in ((bag, out_a, play_a, ""), (mcap_src, out_b, play_b, "/m")):
+        want = {prefix + t: v for t, v in read_raw(src).items()}
+        got = read_raw(out)
+        assert sent_counts(play.text()) == {t: len(v) for t, v in want.items()}
+        assert got == want, f"{ {t: len(v) for t, v in got.items()} } != { {t: len(v) for t, v in want.items()} }"
+
+
+def test_player_options_offset_topics_remap_clock(tmp_path, short_bag):
+    bag, _, _ = short_bag
+    out = tmp_path / "rec"
+    rec = Proc("kf_estimator.tools.bag_recorder", str(out), "--all")
+    try:
+        proc = player(str(bag), "--rate", "1", "--start-offset", "0.5", "--topics", JOINTS,
+                      "--remap", f"{JOINTS}:=/replay/joints", "--clock", "100", "--wait-for-subscribers", "1",
+                      "--delay", "0.3")
+        assert proc.returncode == 0, proc.stderr
+    finally:
+        assert rec.stop() == 0
+    msgs = read_msgs(out)
+    # log times of joints are t0 + (2k + 1) Ts/2 -> the last 100 of 200 are at or after t0 + 0.5 s
+    assert sent_counts(proc.stdout) == {"/replay/joints": 100}
+    assert len(msgs["/replay/joints"]) == 100 and TORQUE not in msgs and JOINTS not in msgs
+    clock = [m.clock.sec + m.clock.nanosec * 1e-9 for m in msgs["/clock"]]
+    assert len(clock) >= 5 and np.all(np.diff(clock) >= 0)
+    assert 100.5 - 1e-6 <= clock[0] and clock[-1] <= 101.0
+
+
+def test_looping_player_stops_on_sigterm_and_recorder_on_duration(tmp_path, short_bag):
+    bag, _, _ = short_bag
+    out = tmp_path / "rec"
+    p = Proc("kf_estimator.tools.bag_player", str(bag), "--rate", "20", "--loop", "-w", "1", "--topics", JOINTS)
+    rec = Proc("kf_estimator.tools.bag_recorder", str(out), "--topics", JOINTS, "--duration", "2")
+    try:
+        assert rec.p.wait(60) == 0, rec.text()          # ends by itself after --duration
+    finally:
+        assert p.stop(sig=signal.SIGTERM) == 0, p.text()
+    total = int(re.search(r"sent (\d+) messages", p.text()).group(1))
+    assert total > 200                                  # more than one pass of the 200 joint messages
+    wrote = int(re.search(r"wrote (\d+) messages", rec.text()).group(1))
+    assert wrote > 200 and len(read_raw(out)[JOINTS]) == wrote   # closed cleanly: all of it readable
+
+
+def test_same_predictions_at_rate_1_10_and_0_and_every_message_accounted(ros_context, executor, short_bag):
+    """One bag replayed at rates 1, 10 and 0 (concurrently, each remapped under its own prefix into its
+    own kalman_node): identical outputs, equal to the core, and every sent message accounted for."""
+    bag, u, y = short_bag
+    tr = run(build_estimator("kalman", load_model(REPO / "config/models/seed000_linsys2.yaml")), u, y)
+    rates = {"1": "/r1", "10": "/r10", "0": "/r0"}
+    harness = {r: Harness(ros_context, executor, KalmanNode, node_name=f"kalman{p[1:]}", prefix=p, flush_timeout=1.0)
+               for r, p in rates.items()}
+    plays = {r: subprocess.Popen([PY, "-m", "kf_estimator.tools.bag_player", str(bag), "--rate", r, "-w", "1",
+                                  "--remap", f"{TORQUE}:={p}{TORQUE}", f"{JOINTS}:={p}{JOINTS}"],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+             for r, p in rates.items()}
+    try:
+        assert spin_until(executor, lambda: all(p.poll() is not None for p in plays.values()), 60.0)
+        sent = {}
+        for r, p in plays.items():
+            stdout, stderr = p.communicate(timeout=5)
+            assert p.returncode == 0, stderr
+            sent[r] = sum(sent_counts(stdout).values())
+        assert set(sent.values()) == {400}
+
+        def done() -> bool:
+            return all(h.node.counters.processed + h.node.counters.late + h.node.counters.rejected_total == 400
+                       and len(h.out["predicted"]) == 200 for h in harness.values())
+
+        assert spin_until(executor, done, 20.0), [h.node.summary() for h in harness.values()]
+        spin_for(executor, 0.1)
+        for h in harness.values():
+            c = h.node.counters
+            assert c.received == 400 and c.processed == 400 and c.late == 0 and c.rejected_total == 0
+        ref = harness["0"]
+        assert len(ref.out["predicted"]) == 200 and len(ref.out["innovation"]) == 200
+        np.testing.assert_allclose(ref.values("predicted"), tr.y_pred[:, 0], rtol=0, atol=1e-12)
+        for r in ("1", "10"):
+            h = harness[r]
+            assert [t for t, _ in h.out["predicted"]] == [t for t, _ in ref.out["predicted"]]
+            assert [t for t, _ in h.out["innovation"]] == [t for t, _ in ref.out["innovation"]]
+            np.testing.assert_allclose(h.values("predicted"), ref.values("predicted"), rtol=0, atol=1e-12)
+            np.testing.assert_allclose(h.values("innovation"), ref.values("innovation"), rtol=0, atol=1e-12)
+    finally:
+        for p in plays.values():
+            if p.poll() is None:
+                p.kill()
+        for h in harness.values():
+            h.close()
+
+
+def test_one_replay_into_each_of_the_four_nodes_matches_the_core(ros_context, executor, short_bag):
+    """bag_player (rate 0, waiting for 4 subscribers) feeds kalman_node, ekf_node, ukf_node and pf_node
+    at once; each publishes the predictions and innovations of its offline core estimator."""
+    from kf_estimator.nodes.ekf_node import EKFNode
+    from kf_estimator.nodes.pf_node import PFNode
+    from kf_estimator.nodes.ukf_node import UKFNode
+
+    bag, u, y = short_bag
+    model = load_model(REPO / "config/models/seed000_linsys2.yaml")
+    cases = {"kalman": (KalmanNode, {}), "ekf": (EKFNode, {}), "ukf": (UKFNode, {"alpha": 0.5, "kappa": 1.0}),
+             "pf": (PFNode, {"particles": 300, "seed": 3})}
+    harness = {k: Harness(ros_context, executor, cls, flush_timeout=1.0, **opts) for k, (cls, opts) in cases.items()}
+    try:
+        p = subprocess.Popen([PY, "-m", "kf_estimator.tools.bag_player", str(bag), "--rate", "0", "-w", "4"],
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        assert spin_until(executor, lambda: p.poll() is not None, 60.0)
+        stdout, stderr = p.communicate(timeout=5)
+        assert p.returncode == 0, stderr
+        assert spin_until(executor, lambda: all(len(h.out["predicted"]) == 200 for h in harness.values()), 30.0)
+        spin_for(executor, 0.1)
+        for kind, h in harness.items():
+            tr = run(build_estimator(kind, model, **cases[kind][1]), u, y)
+            np.testing.assert_allclose(h.values("predicted"), tr.y_pred[:, 0], rtol=0, atol=1e-12, err_msg=kind)
+            np.testing.assert_allclose(h.values("innovation"), tr.innovation[:, 0], rtol=0, atol=1e-12, err_msg=kind)
+            fit_node, fit_core = fit_percent(y, h.values("predicted"))[0], fit_percent(y, tr.y_pred)[0]
+            assert abs(fit_node - fit_core) < 1e-9, kind
+            c = h.node.counters
+            assert (c.received, c.processed, c.late, c.rejected_total) == (400, 400, 0, 0), kind
+    finally:
+        for h in harness.values():
+            h.close()
+
+
+def _watch_diagnostics(ctx, executor, node_name: str):
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    seen: dict[str, str] = {}
+    watcher = rclpy.create_node("diag_watcher", context=ctx)
+
+    def on_diag(msg):
+        for st in msg.status:
+            if st.name.startswith(f"/{node_name}"):
+                seen.clear()
+                seen.update({kv.key: kv.value for kv in st.values})
+
+    watcher.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
+    executor.add_node(watcher)
+    return seen
+
+
+@pytest.mark.skipif(not VALIDATION.exists(), reason="demo bag bags/robot_arm_validation not generated")
+def test_three_processes_validation_fit_equals_the_core(tmp_path, ros_context, executor):
+    """bag_player, kalman_node and bag_recorder as separate processes on the validation demo bag.
+
+    The recorded ~/predicted and ~/innovation equal the offline core on the bag's samples (the
+    1-step fit; correction_every 10 is checked in-process in test_nodes.py); the node accounts
+    for every message the player sent.
+    """
+    every = 1
+    from kf_estimator.data.bag_reader import read_bag
+
+    data = read_bag(VALIDATION, [f"{TORQUE}:wrench.torque.z"], [f"{JOINTS}:velocity[0]"])
+    tr = run(build_estimator("kalman", load_model(REPO / "config/models/seed000_linsys2.yaml")), data.u, data.y,
+             correction_every=every)
+    params = tmp_path / "kalman.yaml"
+    params.write_text("/**:\n  ros__parameters:\n    qos: reliable\n    qos_depth: 0\n    flush_timeout: 1.0\n"
+                      f"    diagnostics_period: 0.25\n    correction_every: {every}\n")
+    out = tmp_path / "recorded"
+    seen = _watch_diagnostics(ros_context, executor, "kalman_node")
+    rec = Proc("kf_estimator.tools.bag_recorder", str(out), "--topics", PREDICTED, INNOVATION)
+    node = Proc("kf_estimator.nodes.kalman_node", "--ros-args", "--params-file", str(params))
+    try:
+        assert rec.wait_line(f"recording {PREDICTED}", 30) and rec.wait_line(f"recording {INNOVATION}", 10), \
+            rec.text() + node.text()
+        play = player(str(VALIDATION), "--rate", "0", "--wait-for-subscribers", "1")
+        assert play.returncode == 0, play.stderr
+        sent = sum(sent_counts(play.stdout).values())
+        assert sent == 4000
+        assert spin_until(executor, lambda: seen.get("processed") == str(sent), 60.0), (seen, node.text())
+        spin_for(executor, 0.5)
+    finally:
+        node_rc = node.stop()
+        rec_rc = rec.stop()
+    assert node_rc == 0 and rec_rc == 0, node.text() + rec.text()
+    summary = re.search(r"kalman_node: received=(\d+) processed=(\d+) late=(\d+) rejected=(\d+)", node.text())
+    assert summary and [int(g) for g in summary.groups()] == [sent, sent, 0, 0], node.text()
+    msgs = read_msgs(out)
+    pred = sorted((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, m.velocity[0]) for m in msgs[PREDICTED])
+    innov = sorted((m.header.stamp.sec * 10**9 + m.header.stamp.nanosec, m.velocity[0]) for m in msgs[INNOVATION])
+    assert len(pred) == data.N == 2000
+    assert pred[0][0] == int(round(data.t0 * 1e9)) and pred[1][0] - pred[0][0] == 5_000_000
+    y_pred = np.array([v for _, v in pred])
+    np.testing.assert_allclose(y_pred, tr.y_pred[:, 0], rtol=0, atol=1e-12)
+    assert len(innov) == int(tr.corrected.sum())
+    np.testing.assert_allclose([v for _, v in innov], tr.innovation[tr.corrected, 0], rtol=0, atol=1e-12)
+    fit_node, fit_core = fit_percent(data.y, y_pred)[0], fit_percent(data.y, tr.y_pred)[0]
+    assert abs(fit_node - fit_core) < 1e-9
+    print(f"correction_every={every}: node fit {fit_node:.6f} %, core fit {fit_core:.6f} %")

@@ -1,0 +1,97 @@
+"""Particle filter: close to the exact KF on linear-Gaussian models, reproducible, correct resampling."""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from estimator_cases import correlated_model, seed_model, simulate_model
+from kf_estimator.estimators import KalmanFilter, ParticleFilter, run
+from kf_estimator.estimators.particle import systematic_resample
+
+
+def test_pf_tracks_the_kalman_posterior_on_a_linear_gaussian_model() -> None:
+    """5000 particles, 500 steps, correlated noise (3 states, 2 outputs).
+
+    Tolerance: the Monte-Carlo error of a weighted mean is about sqrt(P / ESS) with ESS >= N/2 = 2500
+    (resampling below that), i.e. ~0.02 posterior std; resampling noise carried over steps inflates it
+    a few times. We require the RMS of (x_pf - x_kf) / sqrt(P_kf) over all states and steps below 0.1
+    (5x that single-step error), every single value below 1.5 posterior std (1500 comparisons), and the
+    PF's covariance to average within 3% of the KF's (relative MC error of a variance ~ sqrt(2 / ESS)).
+    Measured on seeds 0-2: RMS 0.03-0.04, max 0.3-0.65, covariance ratio 0.997-1.002.
+    """
+    m = correlated_model()
+    u, y, _ = simulate_model(m, 500, seed=31)
+    kf = run(KalmanFilter(m, freeze_tol=0.0), u, y)
+    est = ParticleFilter(m, particles=5000, seed=0)
+    pf = run(est, u, y)
+    z = (pf.x - kf.x) / np.sqrt(kf.P_diag)
+    assert np.sqrt(np.mean(z ** 2)) < 0.1
+    assert np.abs(z).max() < 1.5
+    assert abs(np.mean(pf.P_diag / kf.P_diag) - 1.0) < 0.03
+    assert 0 < est.resamples < 500
+    np.testing.assert_allclose(pf.y_pred, kf.y_pred, rtol=0, atol=0.2 * np.sqrt(kf.S_diag.max()))
+
+
+def test_pf_on_the_seed000_innovations_model_runs_the_model_predictor() -> None:
+    """Innovations noise (w = v = e): given v_i each particle's process noise is known, so the particles
+    converge on the KF's x(k|k-1) from a small initial spread."""
+    m = seed_model("seed000_linsys2")
+    u, y, _ = simulate_model(m, 600, seed=2, u_std=20.0)
+    P0 = 1e-6 * np.eye(7)
+    kf = run(KalmanFilter(m, P0=P0, freeze_tol=0.0), u, y)
+    pf = run(ParticleFilter(m, particles=1000, seed=1, P0=P0), u, y)
+    err = pf.y_pred[300:] - kf.y_pred[300:]
+    assert np.sqrt(np.mean(err ** 2)) < 0.05 * np.sqrt(m.noise_variance[0, 0])
+
+
+def test_reproducible_with_a_seed() -> None:
+    m = correlated_model()
+    u, y, _ = simulate_model(m, 100, seed=4)
+    a = run(ParticleFilter(m, particles=300, seed=7), u, y)
+    b = run(ParticleFilter(m, particles=300, seed=7), u, y)
+    c = run(ParticleFilter(m, particles=300, seed=8), u, y)
+    np.testing.assert_array_equal(a.x, b.x)
+    assert np.abs(a.x - c.x).max() > 0
+    # reset re-seeds: the same run again
+    pf = ParticleFilter(m, particles=300, seed=7)
+    run(pf, u, y)
+    pf.reset()
+    np.testing.assert_array_equal(run(pf, u, y).x, a.x)
+
+
+def test_systematic_resampling_counts() -> None:
+    """Systematic resampling gives particle i either floor(N w_i) or ceil(N w_i) copies."""
+    rng = np.random.default_rng(3)
+    w = rng.random(1000) ** 4
+    w /= w.sum()
+    for _ in range(20):
+        idx = systematic_resample(w, rng)
+        counts = np.bincount(idx, minlength=w.size)
+        assert counts.sum() == w.size
+        assert np.all(counts >= np.floor(w.size * w) - 1e-9) and np.all(counts <= np.ceil(w.size * w) + 1e-9)
+
+
+@pytest.mark.parametrize("threshold,expect", [(0.0, "never"), (1.0, "always")])
+def test_resample_threshold(threshold: float, expect: str) -> None:
+    m = correlated_model()
+    u, y, _ = simulate_model(m, 50, seed=4)
+    pf = ParticleFilter(m, particles=200, seed=0, resample_threshold=threshold)
+    run(pf, u, y)
+    assert pf.resamples == (0 if expect == "never" else 50)
+    if expect == "never":
+        assert pf.ess < 200
+        np.testing.assert_allclose(np.exp(pf.log_weights), pf.weights, rtol=1e-12)
+
+
+def test_step_time_with_1000_particles_on_the_7_state_model() -> None:
+    """Regression bound only (shared CI cores): the goal is < 100 us per step, see the report."""
+    m = seed_model("seed000_linsys2")
+    u, y, _ = simulate_model(m, 400, seed=2, u_std=20.0)
+    pf = ParticleFilter(m, particles=1000, seed=0, P0=1e-6 * np.eye(7))
+    t0 = time.perf_counter()
+    for k in range(400):
+        pf.step(u[k], y[k])
+    per_step = (time.perf_counter() - t0) / 400
+    assert per_step < 2e-3, f"{per_step * 1e6:.0f} us per step"

@@ -1,0 +1,138 @@
+"""Simulation / prediction helpers, subspace step, PEM covariance and ssest input checks."""
+from __future__ import annotations
+
+import control as ct
+import numpy as np
+import pytest
+from scipy.signal import dlsim
+
+from kf_estimator.data.dataset import IOData
+from kf_estimator.identification.errors import IdentificationError
+from kf_estimator.identification.simulate import (
+    estimate_initial_state, predict, predictor_gain, residuals, simulate)
+from kf_estimator.identification.ssest import ssest
+from kf_estimator.identification.subspace import Subspace, reflect_unstable
+from kf_estimator.model.statespace import StateSpaceModel
+
+from ss_truth import oe_record, random_stable_system
+
+
+def _innovations_system(seed: int):
+    rng = np.random.default_rng(seed)
+    A, B, C = random_stable_system(rng, 4, 2, 2)
+    K = 0.2 * rng.normal(size=(4, 2))
+    while np.max(np.abs(np.linalg.eigvals(A - K @ C))) >= 0.95:
+        K *= 0.5
+    return rng, A, B, C, K
+
+
+def test_simulate_matches_dlsim_and_c2d():
+    rng, A, B, C, K = _innovations_system(1)
+    model = StateSpaceModel(A, B, C, np.zeros((2, 2)), Ts=0.1, K=K, noise_variance=np.eye(2))
+    u, x0 = rng.normal(size=(500, 2)), rng.normal(size=4)
+    _, y_ref, _ = dlsim((A, B, C, np.zeros((2, 2)), 0.1), u, x0=x0)
+    assert np.allclose(simulate(model, u, x0), y_ref, atol=1e-10)
+    assert np.allclose(predict(model, u, y_ref, np.inf, x0=x0), y_ref, atol=1e-10)
+    mc = StateSpaceModel(np.array([[0.0, 1.0], [-4.0, -0.4]]), np.array([[0.0], [1.0]]), np.array([[1.0, 0.0]]),
+                         np.zeros((1, 1)), K=np.array([[0.5], [0.2]]), noise_variance=[[0.01]])
+    sd = ct.c2d(ct.ss(mc.A, mc.B, mc.C, mc.D), 0.05)
+    uc = rng.normal(size=(300, 1))
+    _, yc_ref, _ = dlsim((sd.A, sd.B, sd.C, sd.D, 0.05), uc)
+    assert np.allclose(simulate(mc, uc, Ts=0.05), yc_ref, atol=1e-10)
+    with pytest.raises(ValueError, match="Ts"):
+        simulate(mc, uc)
+
+
+def test_residuals_recover_innovations_and_k_step_prediction():
+    rng, A, B, C, K = _innovations_system(2)
+    N = 400
+    u, e, x = rng.normal(size=(N, 2)), rng.normal(size=(N, 2)), rng.normal(size=4)
+    x0 = x.copy()
+    y = np.zeros((N, 2))
+    for t in range(N):
+        y[t] = C @ x + e[t]
+        x = A @ x + B @ u[t] + K @ e[t]
+    model = StateSpaceModel(A, B, C, np.zeros((2, 2)), Ts=1.0, K=K, noise_variance=np.eye(2))
+    assert np.allclose(residuals(model, u, y, x0=x0), e, atol=1e-9)
+    # k-step prediction against an explicit loop: one-step states, then k-1 open-loop steps
+    xs, X1 = x0.copy(), []
+    for t in range(N):
+        X1.append(xs.copy())
+        xs = (A - K @ C) @ xs + B @ u[t] + K @ y[t]
+    k = 5
+    yk = predict(model, u, y, k, x0=x0)
+    for t in (k, 57, N - 1):
+        xx = X1[t - k + 1]
+        for j in range(t - k + 1, t):
+            xx = A @ xx + B @ u[j]
+        assert np.allclose(yk[t], C @ xx, atol=1e-9)
+    # the initial state is recovered from noise-free simulated data
+    ys = simulate(model, u, x0)
+    assert np.allclose(estimate_initial_state(model, u, ys), x0, atol=1e-6)
+
+
+def test_predictor_gain_matches_python_control_dlqe():
+    rng, A, B, C, _ = _innovations_system(3)
+    Q, R = np.diag([0.3, 0.1, 0.2, 0.05]), np.diag([0.5, 0.2])
+    K, S = predictor_gain(A, C, Q, R)
+    L, P, _ = ct.dlqe(A, np.eye(4), C, Q, R)  # x(k+1) = A x + B u + L (y - C x): the predictor gain
+    assert np.allclose(K, L, atol=1e-8)
+    assert np.allclose(S, C @ P @ C.T + R, atol=1e-8)
+
+
+def test_subspace_recovers_noise_free_system_and_order_gap():
+    rng = np.random.default_rng(4)
+    A, B, C = random_stable_system(rng, 4, 1, 1)
+    u, _, y = oe_record(rng, A, B, C, 1500)
+    sub = Subspace(u, y, (10, 20, 20))
+    sv = sub.singular_values
+    assert sv[3] > 0.99 and sv[4] < 1e-3  # canonical correlations: 4 ones, then nothing
+    sm = sub.model(4)
+    assert np.allclose(np.sort_complex(np.linalg.eigvals(sm.A)), np.sort_complex(np.linalg.eigvals(A)), atol=1e-6)
+    true = ct.ss(A, B, C, 0, 1).dcgain()
+    assert np.isclose(ct.ss(sm.A, sm.B, sm.C, sm.D, 1).dcgain(), true, rtol=1e-6)
+
+
+def test_reflect_unstable_moves_only_the_offending_poles():
+    A = np.diag([1.05, 0.5])
+    A[0, 1] = 0.3
+    As, moved = reflect_unstable(A)
+    lam = np.sort(np.linalg.eigvals(As).real)
+    assert moved == 1 and np.allclose(lam, [0.5, 1 / 1.05])
+
+
+def test_pem_covariance_matches_monte_carlo_spread():
+    """First-order system: the pole A[0,0] is similarity-invariant; its predicted std ~ the spread."""
+    a, b, poles, stds = 0.8, 0.5, [], []
+    for seed in range(25):
+        rng = np.random.default_rng(100 + seed)
+        u = rng.choice([-1.0, 1.0], size=(800, 1))
+        _, yc, _ = dlsim((np.array([[a]]), np.array([[b]]), np.array([[1.0]]), np.zeros((1, 1)), 1.0), u)
+        y = yc + 0.3 * rng.normal(size=yc.shape)
+        res = ssest(IOData(u=u, y=y, Ts=1.0), 1)
+        poles.append(res.model.A[0, 0])
+        stds.append(res.std[0])
+        model = res.rebuild(res.theta)
+        assert np.allclose(model.A, res.model.A) and np.allclose(model.K, res.model.K)
+    ratio = np.mean(stds) / np.std(poles, ddof=1)
+    assert 0.6 < ratio < 1.6, (np.mean(stds), np.std(poles, ddof=1))
+    assert abs(np.mean(poles) - a) < 3 * np.std(poles) / np.sqrt(len(poles)) + 1e-3
+
+
+def test_bad_inputs_raise_clear_errors():
+    rng = np.random.default_rng(5)
+    A, B, C = random_stable_system(rng, 2, 1, 1)
+    u, y, _ = oe_record(rng, A, B, C, 300)
+    y_nan = y.copy()
+    y_nan[17] = np.nan
+    with pytest.raises(IdentificationError, match="NaN.*index 17"):
+        ssest(IOData(u=u, y=y_nan, Ts=1.0), 2)
+    with pytest.raises(IdentificationError, match=r"order 60 .*300"):
+        ssest(IOData(u=u, y=y, Ts=1.0), [2, 60])
+    t = np.arange(300)
+    u_sine = np.sin(0.3 * t).reshape(-1, 1)  # persistently exciting of order 2 only
+    _, y_sine, _ = dlsim((A, B, C, np.zeros((1, 1)), 1.0), u_sine)
+    with pytest.raises(IdentificationError, match="persistently exciting"):
+        ssest(IOData(u=u_sine, y=y_sine, Ts=1.0), 3)
+    with pytest.raises(IdentificationError, match="domain"):
+        ssest(IOData(u=u, y=y, Ts=1.0), 2, domain="sampled")
