@@ -30,7 +30,8 @@ class DiscreteSystem:
     """The sampled model an estimator runs on (shapes in the module docstring).
 
     ``K`` (n, p) is the model's own innovations gain when it has one in this (discrete)
-    domain, else None. ``x0`` (n,), ``P0`` (n, n): initial prior x(0|-1), P(0|-1).
+    domain, else None. ``x0`` (n,), ``P0`` (n, n): initial prior x(0|-1), P(0|-1); without a
+    P0 from the model or an override, P0 is the DARE steady-state prior (:func:`stationary_prior`).
     """
 
     A: np.ndarray
@@ -179,10 +180,26 @@ def discrete_system(model: StateSpaceModel, prediction_period: float | None = No
     md = discretise(md, float(prediction_period))
     noise = md.noise()
     x0, P0 = md.initial_state()
+    if md.P0 is None:
+        P0 = stationary_prior(md.A, md.C, noise.G, noise.Q, noise.R, noise.N, P0)
     return DiscreteSystem(
         A=md.A, B=md.B, C=md.C, D=md.D, G=noise.G, Q=noise.Q, R=noise.R, N=noise.N, K=K,
         x0=x0, P0=P0, Ts=float(md.Ts), name=md.name,
     )
+
+
+def stationary_prior(A: np.ndarray, C: np.ndarray, G: np.ndarray, Q: np.ndarray, R: np.ndarray,
+                     N: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """Default P(0|-1) (n, n) when the model gives no P0: the steady-state prior covariance of
+    the DARE, so the filter starts at the uncertainty it would settle to (an identity P0 is
+    meaningless on a badly scaled model such as seed 000's, C ~ 850). ``fallback`` (usually the
+    identity) when the DARE has no stabilising solution."""
+    from .design import dare_design  # design imports this module
+
+    try:
+        return dare_design(A, C, G, Q, R, N).P.copy()
+    except (ValueError, np.linalg.LinAlgError):
+        return fallback
 
 
 def forecast_inputs(u: np.ndarray, horizon: int, m: int) -> np.ndarray:

@@ -161,34 +161,50 @@ def plot_pole_zero(poles: np.ndarray, zeros: Sequence[np.ndarray], discrete: boo
                    pole_cloud: np.ndarray | None = None, zero_cloud: Sequence[np.ndarray] | None = None,
                    out_names: Sequence[str] = ()) -> Path:
     """Pole-zero map: nominal poles (x) and zeros per output (o), Monte-Carlo clouds as dots,
-    the unit circle for discrete models (imaginary axis for continuous ones)."""
-    fig, ax = plt.subplots(figsize=(6.5, 6))
-    if pole_cloud is not None and np.size(pole_cloud):
-        pc = np.ravel(pole_cloud)
-        ax.plot(pc.real, pc.imag, ".", ms=1.5, color="C0", alpha=0.3, label="poles, Monte-Carlo")
-    for i, zc in enumerate(zero_cloud or []):
-        zc = np.ravel(zc)
-        if zc.size:
-            ax.plot(zc.real, zc.imag, ".", ms=1.5, color=f"C{i + 1}", alpha=0.3,
-                    label=f"zeros {out_names[i] if i < len(out_names) else i + 1}, Monte-Carlo")
-    ax.plot(np.real(poles), np.imag(poles), "x", color="k", ms=8, mew=1.5, label="poles")
-    for i, z in enumerate(zeros):
-        z = np.asarray(z)
-        if z.size:
-            ax.plot(z.real, z.imag, "o", mfc="none", color=f"C{i + 1}", ms=7, mew=1.3,
-                    label=f"zeros {out_names[i] if i < len(out_names) else i + 1}")
-    if discrete:
-        th = np.linspace(0, 2 * np.pi, 400)
-        ax.plot(np.cos(th), np.sin(th), color="0.5", lw=0.8)
-        ax.set_aspect("equal", adjustable="datalim")
-    else:
-        ax.axvline(0.0, color="0.5", lw=0.8)
-    ax.axhline(0.0, color="0.8", lw=0.5)
-    ax.set_xlabel("real")
-    ax.set_ylabel("imaginary")
-    ax.set_title("Pole-zero map" + (" (z-plane)" if discrete else " (s-plane, 1/s)"))
-    ax.legend(fontsize=8, loc="best")
-    ax.grid(alpha=0.3)
+    the unit circle for discrete models (imaginary axis for continuous ones). Left: the whole
+    map; right: zoomed on the nominal poles and zeros (where the clouds are visible)."""
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5.8))
+    names = [out_names[i] if i < len(out_names) else str(i + 1) for i in range(len(zeros))]
+    for k, ax in enumerate(axes):
+        if pole_cloud is not None and np.size(pole_cloud):
+            pc = np.ravel(pole_cloud)
+            ax.plot(pc.real, pc.imag, ".", ms=2, color="C0", alpha=0.3, label="poles, Monte-Carlo")
+        for i, zc in enumerate(zero_cloud or []):
+            zc = np.ravel(zc)
+            if zc.size:
+                ax.plot(zc.real, zc.imag, ".", ms=2, color=f"C{i + 1}", alpha=0.3,
+                        label=f"zeros {names[i]}, Monte-Carlo")
+        ax.plot(np.real(poles), np.imag(poles), "x", color="k", ms=8, mew=1.5, label="poles")
+        for i, z in enumerate(zeros):
+            z = np.asarray(z)
+            if z.size:
+                ax.plot(z.real, z.imag, "o", mfc="none", color=f"C{i + 1}", ms=7, mew=1.3, label=f"zeros {names[i]}")
+        if discrete:
+            th = np.linspace(0, 2 * np.pi, 2000)
+            ax.plot(np.cos(th), np.sin(th), color="0.5", lw=0.8)
+        else:
+            ax.axvline(0.0, color="0.5", lw=0.8)
+        ax.axhline(0.0, color="0.8", lw=0.5)
+        ax.set_xlabel("real" + ("" if discrete else " [1/s]"))
+        ax.set_ylabel("imaginary" + ("" if discrete else " [1/s]"))
+        ax.grid(alpha=0.3)
+        if k == 0:
+            if discrete:
+                ax.set_aspect("equal", adjustable="datalim")
+            ax.set_title("Pole-zero map" + (" (z-plane)" if discrete else " (s-plane)"))
+            ax.legend(fontsize=8, loc="best", markerscale=2)
+        else:
+            pts = np.concatenate([np.ravel(poles)] + [np.ravel(np.asarray(z)) for z in zeros])
+            pts = pts[np.isfinite(pts)]
+            if discrete:
+                pts = pts[np.abs(pts) < 2.0]
+            if pts.size:
+                span = max(float(np.ptp(pts.real)), float(np.ptp(pts.imag)), 1e-3)
+                cx, cy = float(np.mean([pts.real.min(), pts.real.max()])), float(np.mean([pts.imag.min(), pts.imag.max()]))
+                half = 0.6 * span
+                ax.set_xlim(cx - half, cx + half)
+                ax.set_ylim(cy - half, cy + half)
+            ax.set_title("zoom on the nominal poles and zeros")
     return _save(fig, path)
 
 
