@@ -53,6 +53,7 @@ setup(
         "rosbags>=0.10",
         "pyyaml>=6",
         "matplotlib>=3.7",
+        "threadpoolctl>=3",
     ],
     zip_safe=True,
     maintainer="kf_estimator maintainers",
