@@ -135,7 +135,7 @@ def runners(model: object, u: np.ndarray, y: np.ndarray, Q: np.ndarray, R: float
 
     n, m, p = model.n, model.m, model.p
     A, B, C, D = model.A, model.B, model.C, model.D
-    opts = {"Q": Q, "R": [[R]]}
+    opts = {"Q": Q, "R": [[R]], "x0": np.zeros(n), "P0": np.eye(n)}   # the same start as the peers'
     U = [u[k] for k in range(len(u))]
     Y = [y[k] for k in range(len(y))]
     Ucol = [u[k].reshape(m, 1) for k in range(len(u))]     # filterpy's KF / EKF keep x as a column (n, 1)

@@ -40,6 +40,9 @@ UAV_PARAMS = {
     "outputs": ["/uav/position:point.y", "/uav/imu:linear_acceleration.y@world"],
 }
 ESTIMATOR_NODES = ("kalman", "ekf", "ukf", "pf")
+#: nodes replayed per bag (the UAV EKF/UKF runs add minutes and nothing the arm runs do not show)
+MEMORY_NODES = ("kalman", "pf")
+REPLAY_NODES = {"robot_arm_validation": ESTIMATOR_NODES, "uav_prbs3": ("kalman", "pf")}
 _domain = [0]
 
 #: bag_player failures seen in this run (case, error); after the first one the runs use the patched copy
@@ -169,6 +172,7 @@ def throughput(repeats: int) -> dict:
             "latency_p50_us": statistics.median(r["latency_us"]["p50"] for r in rs),
             "latency_p99_us": statistics.median(r["latency_us"]["p99"] for r in rs),
             "busy_fraction": statistics.median(r["busy_fraction"] for r in rs),
+            "idle_fraction": statistics.median(r["idle_fraction"] for r in rs),
             "received": [r["received"] for r in rs], "expected": rs[0]["expected"],
         }
     echo = rows["echo"]["msgs_per_s"]
@@ -190,8 +194,15 @@ def replay_speed() -> dict:
     rows = []
     for name, bag, params, src, seg_s in cases:
         seg = segment_bag(src, OUT / "bags" / f"{name}_{seg_s:g}s", seg_s)
-        for node in ESTIMATOR_NODES:
+        echo = replay("echo", bag, 0.0)
+        rows.append({"bag": name, "node": "echo (bound for any rclpy node)", "messages": echo["received"],
+                     "expected": echo["expected"], "data_s": echo["bag_seconds"], "node_span_s": echo["span_s"],
+                     "player_wall_s": echo["player_wall_s"], "x_real_time": echo["bag_seconds"] / echo["span_s"],
+                     "x_real_time_player_wall": echo["bag_seconds"] / echo["player_wall_s"], "late": None,
+                     "identical_to_rate1": None})
+        for node in REPLAY_NODES[name]:
             full = replay(node, bag, 0.0, params)
+            counters = dict(kv.split("=", 1) for kv in full["summary"].split())
             fast = replay(node, seg, 0.0, params, record=True)
             real = replay(node, seg, 1.0, params, record=True)
             a, b = _steps(fast), _steps(real)
@@ -206,20 +217,24 @@ def replay_speed() -> dict:
                 "segment_s": seg_s, "segment_steps_rate0": int(a.shape[0]) if a.size else 0,
                 "segment_steps_rate1": int(b.shape[0]) if b.size else 0,
                 "identical_to_rate1": bool(same_shape and nan_same and diff == 0.0), "max_abs_diff": diff,
-                "summary": full["summary"],
+                "late": int(counters.get("late", -1)), "corrections": int(counters.get("corrections", -1)),
+                "steps": int(counters.get("steps", -1)), "summary": full["summary"],
             })
-    worst = min(r["x_real_time"] for r in rows)
+    ours = [r for r in rows if r["identical_to_rate1"] is not None]
+    worst = min(r["x_real_time"] for r in ours)
+    same = all(r["identical_to_rate1"] for r in ours)
+    late = sum(r["late"] for r in ours)
     return {"rows": rows, "goals": {
         "replay_at_least_50x": {"value": worst, "target": ">= 50 (worst node/bag)", "met": worst >= 50},
-        "identical_to_rate1": {"value": all(r["identical_to_rate1"] for r in rows), "target": "all",
-                               "met": all(r["identical_to_rate1"] for r in rows)}}}
+        "segment_identical_to_rate1": {"value": same, "target": "all", "met": same},
+        "no_late_message_in_full_rate0_replay": {"value": late, "target": "0 late messages", "met": late == 0}}}
 
 
 def memory() -> dict:
     """Item 5."""
     bag = long_arm_bag(OUT / "bags" / "arm_600s", 600)
     rows = []
-    for node in ("echo", "kalman", "pf"):
+    for node in MEMORY_NODES:
         r = replay(node, bag)
         s = r["rss_mb"]["samples"]
         n_warm = 0.1 * r["received"]
@@ -232,7 +247,7 @@ def memory() -> dict:
                      "rss_mid_mb": half, "rss_end_mb": end, "peak_rss_mb": r["rss_mb"]["peak"],
                      "growth_after_warmup_mb": (end - warm) if end is not None and warm is not None else None,
                      "rss_samples": s[::10]})
-    worst = max(r["growth_after_warmup_mb"] for r in rows if r["node"] != "echo")
+    worst = max(r["growth_after_warmup_mb"] for r in rows)
     return {"bag": bag.name, "rows": rows,
             "goals": {"no_growth_after_warmup": {"value": worst, "target": "< 5 MB over 9 minutes of data",
                                                  "met": worst < 5.0}}}
@@ -243,20 +258,24 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
     parts = []
     if thr:
         rows = [[n, fmt(r["msgs_per_s"]), fmt(r["msgs_per_s"] / thr["nodes"]["echo"]["msgs_per_s"]),
-                 fmt(r["latency_p50_us"]), fmt(r["latency_p99_us"]), fmt(r["busy_fraction"])]
+                 fmt(r["latency_p50_us"]), fmt(r["latency_p99_us"]), fmt(r["busy_fraction"]), fmt(r["idle_fraction"])]
                 for n, r in thr["nodes"].items()]
         parts.append(f"### 2. Node throughput ({thr['messages']:,} messages of {thr['bag']} at bag_player --rate 0, "
                      f"median of {thr['repeats']} interleaved runs)\n\n"
-                     + table(["node", "messages/s", "x echo", "latency p50 us", "latency p99 us", "busy fraction"],
+                     + table(["node", "messages/s", "x echo", "latency p50 us", "latency p99 us",
+                              "in callbacks (fraction of wall)", "waiting for data (fraction)"],
                              rows))
     if rep:
-        rows = [[r["bag"], r["node"], f"{r['messages']}/{r['expected']}", fmt(r["data_s"]), fmt(r["node_span_s"]),
-                 fmt(r["x_real_time"]), fmt(r["x_real_time_player_wall"]),
-                 f"{'yes' if r['identical_to_rate1'] else 'NO'} ({r['segment_steps_rate0']} steps, {r['segment_s']:g} s)"]
-                for r in rep["rows"]]
+        rows = []
+        for r in rep["rows"]:
+            same = "-" if r["identical_to_rate1"] is None else (
+                f"{'yes' if r['identical_to_rate1'] else 'NO'} ({r['segment_steps_rate0']} steps, {r['segment_s']:g} s)")
+            late = "-" if r["late"] is None else f"{r['late']} late, {r['corrections']}/{r['steps']} corrected"
+            rows.append([r["bag"], r["node"], f"{r['messages']}/{r['expected']}", fmt(r["data_s"]),
+                         fmt(r["node_span_s"]), fmt(r["x_real_time"]), fmt(r["x_real_time_player_wall"]), late, same])
         parts.append("### 3. Replay at bag_player --rate 0\n\n" + table(
             ["bag", "node", "messages", "data s", "node wall s", "x real time", "x real time (player start->end)",
-             "identical to rate 1"], rows))
+             "full replay: late messages, corrected steps", "segment identical to rate 1"], rows))
     if mem:
         rows = [[r["node"], f"{r['messages']:,}", fmt(r["data_s"]), fmt(r["msgs_per_s"]), fmt(r["rss_ready_mb"]),
                  fmt(r["rss_after_warmup_mb"]), fmt(r["rss_end_mb"]), fmt(r["peak_rss_mb"]),

@@ -52,7 +52,7 @@ ROBOT_TS = 0.005
 #: prediction steps between corrections of the two replays (seed 000: 1-step and 10-step)
 CORRECTION_EVERY = (1, 10)
 #: seconds of each bag kept by --quick
-QUICK_SECONDS = {"robot_arm_estimation": 10.0, "robot_arm_validation": 4.0,
+QUICK_SECONDS = {"robot_arm_estimation": 5.0, "robot_arm_validation": 4.0,
                  "uav_prbs1": 40.0, "uav_prbs2": 40.0, "uav_prbs3": 30.0}
 MONTE_CARLO = 500
 QUICK_MONTE_CARLO = 40
@@ -241,7 +241,7 @@ class Identification:
 
 
 def identifications(quick: bool) -> list[Identification]:
-    """The identify runs of the job (seed 001 first: the longest).
+    """The identify runs of the job, the longest first.
 
     ``quick``: the subspace estimate without the prediction-error refinement, fewer Monte-Carlo
     models and no order sweep.
@@ -252,28 +252,34 @@ def identifications(quick: bool) -> list[Identification]:
     mc = str(QUICK_MONTE_CARLO if quick else MONTE_CARLO)
     grey_uav = ("--method", "grey", "--structure", "uav_lateral", "--uncertainty", "--monte-carlo", mc)
     est, val = ("robot_arm_estimation",), "robot_arm_validation"
-    return [
+    runs = [
         Identification("seed001_uav_lateral", ("uav_prbs1", "uav_prbs2"), "uav_prbs3", uav,
                        grey_uav + (() if quick else ("--order-sweep",)), "UAV lateral grey box (seed 001)"),
+        Identification("seed000_greybox", est, val, arm, ("--method", "grey", "--structure", "robot_arm_flexible"),
+                       "robot_arm_flexible grey box"),
         Identification("seed000_linsys1", est, val, arm, ss + ("--domain", "continuous"),
                        "ss order 7, continuous (seed 000 linsys1)"),
         Identification("seed000_linsys2", est, val, arm, ss + ("--domain", "discrete"),
                        "ss order 7, discrete (seed 000 linsys2)"),
         Identification("seed000_bj", est, val, arm, ("--method", "bj", "--orders", "5", "3", "3", "5", "1"),
                        "BJ [5 3 3 5 1] as state space"),
-        Identification("seed000_greybox", est, val, arm, ("--method", "grey", "--structure", "robot_arm_flexible"),
-                       "robot_arm_flexible grey box"),
         Identification("seed000_armax", est, val, arm, ("--method", "armax", "--orders", *map(str, ARMAX_ORDERS)),
                        f"batch ARMAX {ARMAX_ORDERS} (initialises the recursive ARMAX node)"),
     ]
+    # longest first (measured): the PEM of the continuous ss model on full runs, the grey box on quick ones
+    first = "seed000_greybox" if quick else "seed000_linsys1"
+    return sorted(runs, key=lambda r: r.name != first)
 
 
 def _identify_cmd(job: Job, ident: Identification) -> list[str]:
+    """The identify command line; the report (figures and summary.json) on full runs only."""
     data = [a for name in ident.data for a in ("--data", str(job.bags[name]))]
-    return [job.python, "-m", "kf_estimator.identification.cli", *data,
-            "--validation-data", str(job.bags[ident.validation]), *ident.io, *ident.options,
-            "--name", ident.name, "--out", str(job.results / "models" / f"{ident.name}.yaml"),
-            "--report", str(job.results / "identification" / ident.name)]
+    cmd = [job.python, "-m", "kf_estimator.identification.cli", *data,
+           "--validation-data", str(job.bags[ident.validation]), *ident.io, *ident.options,
+           "--name", ident.name, "--out", str(job.results / "models" / f"{ident.name}.yaml")]
+    if not job.quick:
+        cmd += ["--report", str(job.results / "identification" / ident.name)]
+    return cmd
 
 
 def step_identify(job: Job, parallel: int = 2, timeout: float = 900.0) -> None:
@@ -461,6 +467,21 @@ class Replay:
     phases: dict[str, float] = field(default_factory=dict)
 
 
+def _wait_for(bg: Background, needles: Sequence[str], others: Sequence[Background], timeout: float) -> None:
+    """Wait until the log of ``bg`` holds every needle; RuntimeError if a process exits first or on timeout."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        text = bg.text()
+        if all(n in text for n in needles):
+            return
+        for p in (bg, *others):
+            if not p.alive():
+                raise RuntimeError(f"{p.name} exited early (status {p.proc.returncode}):\n{_tail(p.log)}")
+        time.sleep(0.05)
+    missing = [n for n in needles if n not in bg.text()]
+    raise RuntimeError(f"{bg.name}: not {missing} after {timeout:g} s")
+
+
 def _summary_count(summary: str, key: str) -> int | None:
     for item in summary.split():
         if item.startswith(key + "="):
@@ -468,12 +489,12 @@ def _summary_count(summary: str, key: str) -> int | None:
     return None
 
 
-def replay_once(job: Job, spec: FilterSpec, every: int, env: dict[str, str], bag: Path) -> Replay:
+def replay_once(job: Job, spec: FilterSpec, every: int, env: dict[str, str], rec: Background,
+                bag: Path) -> Replay:
     """Node + bag_player --rate 0 (two processes) on the robot-arm validation bag; the lane's
-    bag_recorder (a third, long-lived process) records the node's topics into ``bag``.
+    bag_recorder ``rec`` (a third, long-lived process) records the node's topics into ``bag``.
 
-    The node holds every message until the stream stops (``reorder_window`` longer than the bag,
-    :func:`write_params`), so it publishes nothing before the recorder has long discovered it.
+    The player starts once the recorder subscribed to every topic of the node.
     """
     t0 = time.monotonic()
     name = node_name(spec, every)
@@ -487,6 +508,8 @@ def replay_once(job: Job, spec: FilterSpec, every: int, env: dict[str, str], bag
                          [job.python, "-m", f"kf_estimator.nodes.{spec.node}", "--ros-args",
                           "-r", f"__node:={name}", "--params-file", params], env)
     try:
+        _wait_for(rec, [f"recording {t} " for t in node_topics(name)], [node], timeout=90.0)
+        phase("start")
         player_log = run_process(job, "replay", f"replay_{name}_player",
                                  [job.python, "-m", "kf_estimator.tools.bag_player", job.bags["robot_arm_validation"],
                                   "--rate", "0", "--wait-timeout", "90"], timeout=300, env=env)
@@ -533,7 +556,7 @@ def step_replay(job: Job, parallel: int = 1) -> None:
                     failures.append(f"bag_recorder of lane {i} exited early:\n{_tail(rec.log)}")
                     return
                 try:
-                    r = replay_once(job, spec, every, env, bag)
+                    r = replay_once(job, spec, every, env, rec, bag)
                 except (RuntimeError, TimeoutError, StepFailed) as exc:
                     failures.append(f"{spec.node} (correction_every {every}): {exc}")
                     continue

@@ -224,7 +224,8 @@ class ArmaxTVKF(Estimator):
     def predict(self, u: np.ndarray) -> None:
         """RLS update with (u(k), y(k)), matrices from theta(k), then x(k+1|k), P(k+1|k)."""
         u = np.asarray(u, dtype=float).reshape(self.m)
-        self.rls.update(u, self._y_meas)
+        if not self._guarded_rls_update(u):
+            return
         self._y_meas = float("nan")
         self.ss.fill(self.rls.theta)
         ss = self.ss
@@ -237,6 +238,30 @@ class ArmaxTVKF(Estimator):
         self._x = x
         self._Pc = self._P
         self._w_hat = self._X = self._Qw = None
+        if not (np.all(np.isfinite(self._x)) and np.all(np.isfinite(self._P))):
+            self._diverged()
+
+    # -- divergence guard (issue 8) ----------------------------------------------------------
+    def _guarded_rls_update(self, u: np.ndarray) -> bool:
+        """The RLS update with (u(k), y(k)); False (and the estimator reset, counted) when it diverged.
+
+        Huge (finite) data can overflow theta or the RLS covariance to Inf/NaN, after which the
+        C-polynomial projection's root finding raises; reset instead of failing or going on with NaNs.
+        """
+        try:
+            with np.errstate(over="ignore", invalid="ignore"):
+                self.rls.update(u, self._y_meas)
+            ok = bool(np.all(np.isfinite(self.rls.theta)) and np.all(np.isfinite(self.rls.P)))
+        except (np.linalg.LinAlgError, ValueError):
+            ok = False
+        if not ok:
+            self._diverged()
+        return ok
+
+    def _diverged(self) -> None:
+        """Reset to theta(0) and the Kalman prior, counted in ``health.resets``."""
+        self.health.resets += 1
+        self._start()
 
     def forecast(self, u: np.ndarray, horizon: int) -> np.ndarray:
         """y for the next ``horizon`` steps (horizon, 1) with the current model (noise-free), ``u`` (m,)

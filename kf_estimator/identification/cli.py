@@ -49,15 +49,21 @@ examples:
   identify --data robot_arm.csv --input torque --output acceleration --ts 1 \\
            --split 0.5 --method ss --order 1:10 --report out/robot_arm --out robot_arm.yaml
 
-  # seed 000 robot arm from a bag: continuous order-7 model, horizons 15 39 39, decimated x10
+  # seed 000 robot arm from the demo bags (5 ms): continuous order-7 model, horizons 15 39 39
   identify --data bags/robot_arm_estimation --validation-data bags/robot_arm_validation \\
            --input /robot_arm/motor_torque:wrench.torque.z \\
-           --output /robot_arm/joint_states:velocity[0] --decimate 10 \\
+           --output /robot_arm/joint_states:velocity[0] \\
            --method ss --domain continuous --order 7 --horizon 15 39 39 --out linsys2.yaml
+  # (a 0.5 ms recording would first be brought to 5 ms with --decimate 10, as seed 000 does)
 
   # seed 000 Box-Jenkins model (orders nb nc nd nf nk)
   identify --data bags/robot_arm_estimation --input /robot_arm/motor_torque:wrench.torque.z \\
            --output /robot_arm/joint_states:velocity[0] --method bj --orders 5 3 3 5 1
+
+  # seed 000 grey box: the 5-state flexible arm with bounded physical parameters
+  identify --data bags/robot_arm_estimation --validation-data bags/robot_arm_validation \\
+           --input /robot_arm/motor_torque:wrench.torque.z \\
+           --output /robot_arm/joint_states:velocity[0] --method grey --structure robot_arm_flexible
 
   # seed 001 UAV grey box with 500 Monte-Carlo models and the transfer-function order sweep
   identify --data bags/uav_prbs1 --data bags/uav_prbs2 --validation-data bags/uav_prbs3 \\
@@ -151,8 +157,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "/uav/position:point.y, /uav/imu:linear_acceleration.y@world (body vector rotated "
                         "to the world frame by the message's orientation); CSV: a column name")
     g.add_argument("--ts", type=_positive(float), metavar="SECONDS",
-                   help="sample time. Bag: resampling period of the common grid (default: median header-stamp "
-                        "spacing of the outputs). CSV: required unless --time-column is given")
+                   help="sample time. Bag: period of the common grid the channels are aligned on (default: "
+                        "median header-stamp spacing of the outputs; inputs are held, outputs interpolated; for "
+                        "a slower rate use --decimate, which filters against aliasing). CSV: required unless "
+                        "--time-column is given")
     g.add_argument("--time-column", metavar="NAME",
                    help="CSV only: column with the sample times in seconds (uniform spacing required)")
     g.add_argument("--decimate", type=_positive(int), default=1, metavar="N",

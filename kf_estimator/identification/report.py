@@ -38,15 +38,17 @@ def _label(name: str, unit: str) -> str:
 def plot_compare(c: Comparison, names: Sequence[str], units: Sequence[str], path: Path) -> Path:
     """Measured vs simulated vs k-step predicted output, one panel per output (MATLAB compare)."""
     p = c.y.shape[1]
+    dt = float(np.median(np.diff(c.t))) if len(c.t) > 1 else 1.0
+    t = dt * np.arange(len(c.y))  # from the record's start (records may be stacked)
     fig, axes = plt.subplots(p, 1, figsize=(9, 2.8 * p), squeeze=False, sharex=True)
     for i, ax in enumerate(axes[:, 0]):
-        ax.plot(c.t, c.y[:, i], color="0.2", lw=1.0, label="measured")
-        ax.plot(c.t, c.y_sim[:, i], lw=0.9, label=f"simulated (fit {c.fit_sim[i]:.2f} %)")
-        ax.plot(c.t, c.y_k[:, i], lw=0.9, ls="--", label=f"{c.k}-step predicted (fit {c.fit_k[i]:.2f} %)")
+        ax.plot(t, c.y[:, i], color="0.2", lw=1.0, label="measured")
+        ax.plot(t, c.y_sim[:, i], lw=0.9, label=f"simulated (fit {c.fit_sim[i]:.2f} %)")
+        ax.plot(t, c.y_k[:, i], lw=0.9, ls="--", label=f"{c.k}-step predicted (fit {c.fit_k[i]:.2f} %)")
         ax.set_ylabel(_label(names[i], units[i]))
         ax.legend(loc="upper right", fontsize=8)
         ax.grid(alpha=0.3)
-    axes[-1, 0].set_xlabel("time [s]")
+    axes[-1, 0].set_xlabel("time from the start of the record [s]")
     axes[0, 0].set_title(f"Comparison on {c.name} (1-step fit {', '.join(f'{v:.2f} %' for v in c.fit_1)})")
     return _save(fig, path)
 
