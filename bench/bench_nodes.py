@@ -2,17 +2,24 @@
 
 Every run is two processes on an isolated ROS domain (localhost discovery): the node under
 test in ``node_host.py`` (its own process, spun like its console script, reliable keep-all
-subscriptions) and ``bag_player --rate R`` publishing the recorded CDR bytes.
+subscriptions) and ``bag_player --rate R --wait-for-subscribers 1`` publishing the recorded
+CDR bytes. If the real bag_player fails at rate 0 ("cannot publish data": Fast DDS gives up
+on a full keep-all writer history), the failure is recorded and that run and all later ones
+use ``bench/out/bag_player_retry.py``, generated from the package's bag_player with one
+change (retry the publish after waiting for acknowledgements): the fix proposed upstream.
 
 2. Throughput: a 60 s robot-arm bag (24,000 messages) at ``--rate 0`` (as fast as the node
    acknowledges: saturation) through the bare echo node, kalman_node and pf_node, ``repeats``
    interleaved runs; messages/s = messages received / (last callback end - first callback
    start) in the node process; latency = callback entry -> return of the step's last publish.
-3. Replay: the robot-arm and UAV validation bags at ``--rate 0`` through each estimator node:
-   data seconds per wall second (bag duration / the node's processing span); outputs of a
-   short segment (2 s arm, 5 s UAV) at rate 0 compared with rate 1, step by step.
-5. Memory: a 10-minute robot-arm bag (240,000 messages) at ``--rate 0`` through each node:
-   peak RSS and the RSS growth from the end of warm-up (10 % of the messages) to the end.
+3. Replay: the robot-arm and UAV validation bags at ``--rate 0`` through the echo node (the
+   bound for any rclpy node) and the estimator nodes: data seconds per wall second (bag
+   duration / the node's processing span), late messages (dropped by the reorder buffer) and
+   corrected steps of the full replay; outputs of a short segment (2 s arm, 5 s UAV) at rate 0
+   compared with rate 1, step by step (stamps, predictions, innovations, S).
+5. Memory: a 10-minute robot-arm bag (240,000 messages) at ``--rate 0`` through kalman_node
+   and pf_node: peak RSS and the RSS growth from the end of warm-up (10 % of the messages) to
+   the end.
 """
 from __future__ import annotations
 
@@ -62,28 +69,42 @@ _PUBLISH_RETRY = """                topic, pub = by_id[conn.id]
                         pub.wait_for_all_acked(Duration(seconds=1))
 """
 
+_SENT = """                counts[topic] += 1
+                sent += 1
+"""
+_SENT_BATCH = """                counts[topic] += 1
+                sent += 1
+                if lossless and sent % 100 == 0:  # BENCH PATCH: bound the lead over the subscribers to 100
+                    for p_ in unique.values():    # messages (no DDS overflow/repair cycles, no cross-topic skew)
+                        p_.wait_for_all_acked(Duration(seconds=args.wait_timeout))
+"""
+
 
 def patched_player() -> Path:
-    """bench/out/bag_player_retry.py: the package's bag_player with ONE change (publish retried after
-    waiting for acknowledgements at rate 0) -- the fix proposed for kf_estimator/tools/bag_player.py."""
+    """bench/out/bag_player_fixed.py: the package's bag_player with the change proposed for
+    kf_estimator/tools/bag_player.py: at rate 0, wait for every subscriber's acknowledgements
+    after each 100 messages, and retry a publish that failed on a full writer history."""
     src = (REPO / "kf_estimator/tools/bag_player.py").read_text()
     if _PUBLISH not in src:
         raise RuntimeError("bag_player.py changed: the bench retry patch no longer applies (is it fixed upstream?)")
     src = src.replace(_PUBLISH, _PUBLISH_RETRY)
+    if _SENT not in src:
+        raise RuntimeError("bag_player.py changed: the bench batch-acknowledgement patch no longer applies")
+    src = src.replace(_SENT, _SENT_BATCH)
     src = src.replace("from .ros_env import", "from kf_estimator.tools.ros_env import")
     src = src.replace("from ..nodes.messages import", "from kf_estimator.nodes.messages import")
     src = src.replace("    from rosgraph_msgs.msg import Clock\n",
                       "    from rosgraph_msgs.msg import Clock\n"
                       "    from rclpy.impl.implementation_singleton import rclpy_implementation as _impl\n")
-    out = OUT / "bag_player_retry.py"
+    out = OUT / "bag_player_fixed.py"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(src)
     return out
 
 
-def player_cmd(patched: bool) -> list[str]:
-    """The real ``bag_player`` (python -m kf_estimator.tools.bag_player) or the patched copy."""
-    return [PY, str(patched_player())] if patched else [PY, "-m", "kf_estimator.tools.bag_player"]
+def player_cmd(player: str) -> list[str]:
+    """``"real"``: ``python -m kf_estimator.tools.bag_player``; ``"fixed"``: the patched copy."""
+    return [PY, str(patched_player())] if player == "fixed" else [PY, "-m", "kf_estimator.tools.bag_player"]
 
 
 def bag_info(path: Path) -> tuple[int, float, list[str]]:
@@ -104,8 +125,9 @@ def env() -> dict[str, str]:
 
 
 def replay(node: str, bag: Path, rate: float = 0.0, params: dict | None = None, record: bool = False,
-           timeout: float = 900.0) -> dict:
-    """Play ``bag`` at ``rate`` through ``node``; the node host's JSON plus the player's wall time."""
+           timeout: float = 900.0, player: str = "real") -> dict:
+    """Play ``bag`` at ``rate`` through ``node`` with the ``player`` ("real" or "fixed"); the node host's
+    JSON plus the player's wall time, or ``{"failed": error}`` when the real player fails to publish."""
     count, duration, topics = bag_info(bag)
     if rate > 0:
         timeout = min(timeout, 60.0 + 2.0 * duration / rate)
@@ -129,31 +151,32 @@ def replay(node: str, bag: Path, rate: float = 0.0, params: dict | None = None, 
             time.sleep(0.02)
         if not ready.exists():
             raise RuntimeError(f"{node} did not start: {host.stderr.read()[-2000:] if host.poll() is not None else ''}")
-        patched = bool(PLAYER_FAILURES)
         t0 = time.monotonic()
-        player = subprocess.run(player_cmd(patched) + [str(bag), "--rate", str(rate), "--wait-timeout", "60",
-                                                     "--wait-for-subscribers", "1"],
-                                env=e, capture_output=True, text=True, timeout=timeout)
+        proc = subprocess.run(player_cmd(player) + [str(bag), "--rate", str(rate), "--wait-timeout", "60",
+                                                    "--wait-for-subscribers", "1"],
+                              env=e, capture_output=True, text=True, timeout=timeout)
         player_wall = time.monotonic() - t0
-        if player.returncode != 0 and not patched and "cannot publish data" in player.stderr:
-            PLAYER_FAILURES.append({"node": node, "bag": bag.name, "rate": rate,
-                                    "error": player.stderr.strip().splitlines()[-1]})
+        if proc.returncode != 0 and player == "real" and "cannot publish data" in proc.stderr:
+            failure = {"node": node, "bag": bag.name, "rate": rate, "after_s": player_wall,
+                       "error": proc.stderr.strip().splitlines()[-1]}
+            PLAYER_FAILURES.append(failure)
             host.kill()
             host.wait()
-            return replay(node, bag, rate, params, record, timeout)
+            ready.unlink(missing_ok=True)
+            return {"failed": failure["error"], "after_s": player_wall}
         _, err = host.communicate(timeout=timeout)
     finally:
         if host.poll() is None:
             host.kill()
             host.wait()
-    if player.returncode != 0 or host.returncode != 0 or not out.exists():
-        raise RuntimeError(f"{node} on {bag.name} at rate {rate}: player rc {player.returncode} "
-                           f"{player.stdout[-500:]} {player.stderr[-1000:]}; host rc {host.returncode} {err[-2000:]}")
+    if proc.returncode != 0 or host.returncode != 0 or not out.exists():
+        raise RuntimeError(f"{node} on {bag.name} at rate {rate} ({player} player): player rc {proc.returncode} "
+                           f"{proc.stdout[-500:]} {proc.stderr[-1000:]}; host rc {host.returncode} {err[-2000:]}")
     res = json.loads(out.read_text())
     out.unlink()
     ready.unlink(missing_ok=True)
     res.update(bag=bag.name, rate=rate, bag_messages=count, bag_seconds=duration, player_wall_s=player_wall,
-               player="bag_player + retry patch" if patched else "bag_player")
+               player=player)
     return res
 
 
@@ -163,7 +186,7 @@ def throughput(repeats: int) -> dict:
     runs: dict[str, list[dict]] = {"echo": [], "kalman": [], "pf": []}
     for _ in range(repeats):
         for node in runs:
-            runs[node].append(replay(node, bag))
+            runs[node].append(replay(node, bag, player="fixed"))
     rows = {}
     for node, rs in runs.items():
         rows[node] = {
@@ -187,47 +210,57 @@ def _steps(res: dict) -> np.ndarray:
     return np.array(res["steps"], dtype=float)
 
 
+def _full(res: dict) -> dict:
+    """The replay figures of one full rate-0 run (or its failure)."""
+    if "failed" in res:
+        return {"failed": res["failed"], "after_s": res["after_s"]}
+    c = dict(kv.split("=", 1) for kv in res["summary"].split()) if res["summary"] else {}
+    return {"messages": res["received"], "expected": res["expected"], "data_s": res["bag_seconds"],
+            "node_span_s": res["span_s"], "player_wall_s": res["player_wall_s"],
+            "x_real_time": res["bag_seconds"] / res["span_s"],
+            "x_real_time_player_wall": res["bag_seconds"] / res["player_wall_s"],
+            "late": int(c["late"]) if "late" in c else None,
+            "corrections": int(c["corrections"]) if "corrections" in c else None,
+            "steps": int(c["steps"]) if "steps" in c else None, "summary": res["summary"]}
+
+
 def replay_speed() -> dict:
-    """Item 3."""
-    cases = [("robot_arm_validation", BAGS / "robot_arm_validation", {}, BAGS / "robot_arm_validation", 2.0),
-             ("uav_prbs3", BAGS / "uav_prbs3", UAV_PARAMS, BAGS / "uav_prbs3", 5.0)]
+    """Item 3: every full replay with the real bag_player and with the fixed copy."""
+    cases = [("robot_arm_validation", BAGS / "robot_arm_validation", {}, 2.0),
+             ("uav_prbs3", BAGS / "uav_prbs3", UAV_PARAMS, 5.0)]
     rows = []
-    for name, bag, params, src, seg_s in cases:
-        seg = segment_bag(src, OUT / "bags" / f"{name}_{seg_s:g}s", seg_s)
-        echo = replay("echo", bag, 0.0)
-        rows.append({"bag": name, "node": "echo (bound for any rclpy node)", "messages": echo["received"],
-                     "expected": echo["expected"], "data_s": echo["bag_seconds"], "node_span_s": echo["span_s"],
-                     "player_wall_s": echo["player_wall_s"], "x_real_time": echo["bag_seconds"] / echo["span_s"],
-                     "x_real_time_player_wall": echo["bag_seconds"] / echo["player_wall_s"], "late": None,
-                     "identical_to_rate1": None})
-        for node in REPLAY_NODES[name]:
-            full = replay(node, bag, 0.0, params)
-            counters = dict(kv.split("=", 1) for kv in full["summary"].split())
-            fast = replay(node, seg, 0.0, params, record=True)
-            real = replay(node, seg, 1.0, params, record=True)
-            a, b = _steps(fast), _steps(real)
-            same_shape = a.shape == b.shape
-            diff = float(np.nanmax(np.abs(a - b))) if same_shape and a.size else None
-            nan_same = bool(same_shape and np.array_equal(np.isnan(a), np.isnan(b)))
-            rows.append({
-                "bag": name, "node": node, "messages": full["received"], "expected": full["expected"],
-                "data_s": full["bag_seconds"], "node_span_s": full["span_s"], "player_wall_s": full["player_wall_s"],
-                "x_real_time": full["bag_seconds"] / full["span_s"],
-                "x_real_time_player_wall": full["bag_seconds"] / full["player_wall_s"],
-                "segment_s": seg_s, "segment_steps_rate0": int(a.shape[0]) if a.size else 0,
-                "segment_steps_rate1": int(b.shape[0]) if b.size else 0,
-                "identical_to_rate1": bool(same_shape and nan_same and diff == 0.0), "max_abs_diff": diff,
-                "late": int(counters.get("late", -1)), "corrections": int(counters.get("corrections", -1)),
-                "steps": int(counters.get("steps", -1)), "summary": full["summary"],
-            })
+    for name, bag, params, seg_s in cases:
+        seg = segment_bag(bag, OUT / "bags" / f"{name}_{seg_s:g}s", seg_s)
+        for node in ("echo", *REPLAY_NODES[name]):
+            row = {"bag": name, "node": "echo (bound for any rclpy node)" if node == "echo" else node,
+                   "real": _full(replay(node, bag, 0.0, params)),
+                   "fixed": _full(replay(node, bag, 0.0, params, player="fixed")), "identical_to_rate1": None}
+            if node != "echo":
+                fast = replay(node, seg, 0.0, params, record=True)
+                slow = replay(node, seg, 1.0, params, record=True)
+                a, b = _steps(fast), _steps(slow)
+                same_shape = a.shape == b.shape
+                diff = float(np.nanmax(np.abs(a - b))) if same_shape and a.size else None
+                nan_same = bool(same_shape and np.array_equal(np.isnan(a), np.isnan(b)))
+                row.update(segment_s=seg_s, segment_steps_rate0=int(a.shape[0]) if a.size else 0,
+                           segment_steps_rate1=int(b.shape[0]) if b.size else 0, max_abs_diff=diff,
+                           identical_to_rate1=bool(same_shape and nan_same and diff == 0.0))
+            rows.append(row)
     ours = [r for r in rows if r["identical_to_rate1"] is not None]
-    worst = min(r["x_real_time"] for r in ours)
+    goals = {}
+    for player in ("real", "fixed"):
+        ok = [r[player] for r in ours if "failed" not in r[player]]
+        worst = min((r["x_real_time"] for r in ok), default=None)
+        failed = len(ours) - len(ok)
+        goals[f"replay_at_least_50x_{player}_player"] = {
+            "value": worst, "target": ">= 50 (worst node/bag)" + (f"; {failed} run(s) failed" if failed else ""),
+            "met": bool(worst is not None and worst >= 50 and not failed)}
+        late = sum(r["late"] for r in ok)
+        goals[f"no_late_message_full_replay_{player}_player"] = {"value": late, "target": "0",
+                                                                  "met": late == 0 and not failed}
     same = all(r["identical_to_rate1"] for r in ours)
-    late = sum(r["late"] for r in ours)
-    return {"rows": rows, "goals": {
-        "replay_at_least_50x": {"value": worst, "target": ">= 50 (worst node/bag)", "met": worst >= 50},
-        "segment_identical_to_rate1": {"value": same, "target": "all", "met": same},
-        "no_late_message_in_full_rate0_replay": {"value": late, "target": "0 late messages", "met": late == 0}}}
+    goals["segment_identical_to_rate1"] = {"value": same, "target": "all", "met": same}
+    return {"rows": rows, "goals": goals}
 
 
 def memory() -> dict:
@@ -235,7 +268,7 @@ def memory() -> dict:
     bag = long_arm_bag(OUT / "bags" / "arm_600s", 600)
     rows = []
     for node in MEMORY_NODES:
-        r = replay(node, bag)
+        r = replay(node, bag, player="fixed")
         s = r["rss_mb"]["samples"]
         n_warm = 0.1 * r["received"]
         warm = next((v for n, v in s if n >= n_warm), s[0][1] if s else None)
@@ -260,7 +293,8 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
         rows = [[n, fmt(r["msgs_per_s"]), fmt(r["msgs_per_s"] / thr["nodes"]["echo"]["msgs_per_s"]),
                  fmt(r["latency_p50_us"]), fmt(r["latency_p99_us"]), fmt(r["busy_fraction"]), fmt(r["idle_fraction"])]
                 for n, r in thr["nodes"].items()]
-        parts.append(f"### 2. Node throughput ({thr['messages']:,} messages of {thr['bag']} at bag_player --rate 0, "
+        parts.append(f"### 2. Node throughput ({thr['messages']:,} messages of {thr['bag']} at --rate 0 (bag_player + proposed "
+                     f"fix), "
                      f"median of {thr['repeats']} interleaved runs)\n\n"
                      + table(["node", "messages/s", "x echo", "latency p50 us", "latency p99 us",
                               "in callbacks (fraction of wall)", "waiting for data (fraction)"],
@@ -270,17 +304,25 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
         for r in rep["rows"]:
             same = "-" if r["identical_to_rate1"] is None else (
                 f"{'yes' if r['identical_to_rate1'] else 'NO'} ({r['segment_steps_rate0']} steps, {r['segment_s']:g} s)")
-            late = "-" if r["late"] is None else f"{r['late']} late, {r['corrections']}/{r['steps']} corrected"
-            rows.append([r["bag"], r["node"], f"{r['messages']}/{r['expected']}", fmt(r["data_s"]),
-                         fmt(r["node_span_s"]), fmt(r["x_real_time"]), fmt(r["x_real_time_player_wall"]), late, same])
-        parts.append("### 3. Replay at bag_player --rate 0\n\n" + table(
-            ["bag", "node", "messages", "data s", "node wall s", "x real time", "x real time (player start->end)",
-             "full replay: late messages, corrected steps", "segment identical to rate 1"], rows))
+            cells = [r["bag"], r["node"]]
+            for player in ("real", "fixed"):
+                f = r[player]
+                if "failed" in f:
+                    cells += [f"fails after {fmt(f['after_s'])} s", "-"]
+                    continue
+                late = "" if f["late"] is None else f", {f['late']} late, {f['corrections']}/{f['steps']} corrected"
+                cells += [f"{fmt(f['x_real_time'])}x ({fmt(f['node_span_s'])} s)",
+                          f"{f['messages']}/{f['expected']}{late}"]
+            rows.append(cells + [same])
+        parts.append("### 3. Replay at --rate 0 (x real time = data s / node wall s)\n\n" + table(
+            ["bag", "node", "bag_player", "messages (late, corrected steps)", "bag_player + proposed fix",
+             "messages (late, corrected steps)", "segment identical to rate 1"], rows))
     if mem:
         rows = [[r["node"], f"{r['messages']:,}", fmt(r["data_s"]), fmt(r["msgs_per_s"]), fmt(r["rss_ready_mb"]),
                  fmt(r["rss_after_warmup_mb"]), fmt(r["rss_end_mb"]), fmt(r["peak_rss_mb"]),
                  fmt(r["growth_after_warmup_mb"])] for r in mem["rows"]]
-        parts.append(f"### 5. Memory ({mem['bag']}: 10 minutes of data at --rate 0)\n\n" + table(
+        parts.append(f"### 5. Memory ({mem['bag']}: 10 minutes of data at --rate 0, bag_player + proposed fix)\n\n"
+                     + table(
             ["node", "messages", "data s", "messages/s", "RSS ready MB", "RSS after warm-up MB", "RSS end MB",
              "peak RSS MB", "growth after warm-up MB"], rows))
     return "\n\n".join(parts) + "\n"

@@ -93,10 +93,11 @@ def markdown(res: dict) -> str:
         out.append(bench_nodes.markdown(thr, rep, mem))
     if res.get("player_failures"):
         f = res["player_failures"][0]
-        out.append(f"**bag_player --rate 0 failed** ({len(res['player_failures'])}x; first: {f['node']} on "
-                   f"{f['bag']}: `{f['error']}`); those runs and all later ones used "
-                   "`bench/out/bag_player_retry.py`, the package's bag_player with one change: at rate 0 a failed "
-                   "publish (full keep-all writer history) waits for acknowledgements and is retried.\n")
+        out.append(f"bag_player --rate 0 failed {len(res['player_failures'])}x (first: {f['node']} on {f['bag']} "
+                   f"after {f['after_s']:.1f} s: `{f['error']}`). Items 2 and 5 and the \"proposed fix\" column use "
+                   "`bench/out/bag_player_fixed.py`, generated from the package's bag_player with one change at rate "
+                   "0: wait for every subscriber's acknowledgements after each 100 messages (and retry a publish "
+                   "that failed on a full writer history).\n")
     if "ident" in sec:
         out.append(bench_ident.markdown(sec["ident"]))
     if res["errors"]:

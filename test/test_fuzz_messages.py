@@ -102,3 +102,26 @@ def test_joint_state_with_mismatched_name_and_velocity_lengths_is_rejected(ros_c
         assert h.node.counters.rejected_total == 2 and h.node.counters.processed == 0
     finally:
         h.close()
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "EstimatorNode.advance calls estimator.step directly, without the NIS divergence guard "
+    "(kf_estimator.estimators.guard.guarded_step): after a huge but finite input the state stays finite "
+    "and far off, is never reset, and the node goes on publishing useless predictions"))
+def test_diverged_filter_is_reset_counted_and_reported(ros_context, executor):
+    from conftest import simulate_linsys2
+
+    u, y, _ = simulate_linsys2(400, seed=41)
+    u = u.copy()
+    u[100:105] = 1e300
+    h = Harness(ros_context, executor, KalmanNode)
+    try:
+        with np.errstate(all="ignore"):
+            h.send(u, y)
+            h.wait_predicted(400)
+        h.node.publish_diagnostics()
+        assert spin_until(executor, lambda: h.diagnostics.get("steps") == "400", 10.0)
+        assert int(h.diagnostics["resets"]) >= 1
+        assert np.mean(h.out["nis"][-100:]) < 3.0
+    finally:
+        h.close()

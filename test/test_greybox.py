@@ -5,7 +5,7 @@ import time
 
 import numpy as np
 import pytest
-from scipy.linalg import solve_continuous_are
+from scipy.linalg import solve_continuous_are, solve_discrete_are
 from scipy.signal import lfilter
 
 from _identification_sims import arm_record, arm_truth, uav_records, uav_truth
@@ -14,7 +14,7 @@ from kf_estimator.identification.errors import IdentificationError
 from kf_estimator.identification.greybox import GreyStructure, greyest, kalman_innovations
 from kf_estimator.identification.metrics import fit_energy_percent, fit_percent
 from kf_estimator.identification.order_sweep import order_sweep
-from kf_estimator.identification.simulate import predictor_gain, simulate
+from kf_estimator.identification.simulate import simulate
 from kf_estimator.identification.structures import get_structure, robot_arm_flexible, uav_lateral
 from kf_estimator.identification.uncertainty import frequency_response
 from kf_estimator.model.statespace import Parameter
@@ -128,7 +128,9 @@ def test_kalman_design_matches_independent_riccati():
     C = np.array([[1.0, 0.5]])
     Rw, Ry = np.diag([0.3, 0.1]), np.array([[0.2]])
     K, S = kalman_innovations(A, C, Rw, Ry, "discrete")
-    K_ref, S_ref = predictor_gain(A, C, Rw, Ry)
+    Pd = solve_discrete_are(A.T, C.T, Rw, Ry)
+    S_ref = C @ Pd @ C.T + Ry
+    K_ref = A @ Pd @ C.T @ np.linalg.inv(S_ref)
     np.testing.assert_allclose(K, K_ref, rtol=1e-10)
     np.testing.assert_allclose(S, S_ref, rtol=1e-10)
     # continuous: K = P C' Ry^-1 with P solving A P + P A' - P C' Ry^-1 C P + Rw = 0
@@ -222,3 +224,19 @@ def test_estimated_weighting_converges_to_the_noise_covariance():
     np.testing.assert_allclose(np.diag(Lam), np.diag(uav_lateral.V), rtol=0.05)
     assert abs(Lam[0, 1]) / np.sqrt(Lam[0, 0] * Lam[1, 1]) < 0.05
     assert np.all(np.abs(auto.theta - known.theta) < 0.2 * known.std)
+
+
+def test_order_sweep_flags_a_finite_but_divergent_simulation(monkeypatch):
+    """An unstable cell whose short simulation stays finite (FIT -1e7 %) is a failure, not "ok"."""
+    import kf_estimator.identification.order_sweep as sweep
+    data = IOData(u=np.ones((200, 1)), y=np.ones((200, 1)), Ts=1.0)
+    real = sweep.greyest
+
+    def unstable(recs, st, **kw):
+        res = real(recs, st, **kw)
+        res.model = res.model.with_changes(A=np.array([[1.05]]))   # |pole| > 1: y grows to 1e4
+        return res
+
+    monkeypatch.setattr(sweep, "greyest", unstable)
+    rows = order_sweep(data, den_orders=[1], num_orders=[[0]])
+    assert rows[0]["status"].startswith("failed") and "unstable" in rows[0]["status"]

@@ -1,6 +1,8 @@
 """Simulation / prediction helpers, subspace step, PEM covariance and ssest input checks."""
 from __future__ import annotations
 
+import time
+
 import control as ct
 import numpy as np
 import pytest
@@ -9,7 +11,7 @@ from scipy.signal import dlsim
 from kf_estimator.data.dataset import IOData
 from kf_estimator.identification.errors import IdentificationError
 from kf_estimator.identification.simulate import (
-    estimate_initial_state, predict, predictor_gain, residuals, simulate)
+    estimate_initial_state, predict, predictor_matrices, residuals, simulate)
 from kf_estimator.identification.ssest import ssest
 from kf_estimator.identification.subspace import Subspace, reflect_unstable
 from kf_estimator.model.statespace import StateSpaceModel
@@ -71,13 +73,13 @@ def test_residuals_recover_innovations_and_k_step_prediction():
     assert np.allclose(estimate_initial_state(model, u, ys), x0, atol=1e-6)
 
 
-def test_predictor_gain_matches_python_control_dlqe():
+def test_predictor_of_a_process_noise_model_matches_python_control_dlqe():
     rng, A, B, C, _ = _innovations_system(3)
     Q, R = np.diag([0.3, 0.1, 0.2, 0.05]), np.diag([0.5, 0.2])
-    K, S = predictor_gain(A, C, Q, R)
+    model = StateSpaceModel(A=A, B=B, C=C, D=np.zeros((2, B.shape[1])), Ts=1.0, Q=Q, R=R)
+    K = predictor_matrices(model)[4]
     L, P, _ = ct.dlqe(A, np.eye(4), C, Q, R)  # x(k+1) = A x + B u + L (y - C x): the predictor gain
     assert np.allclose(K, L, atol=1e-8)
-    assert np.allclose(S, C @ P @ C.T + R, atol=1e-8)
 
 
 def test_subspace_recovers_noise_free_system_and_order_gap():
@@ -136,3 +138,58 @@ def test_bad_inputs_raise_clear_errors():
         ssest(IOData(u=u_sine, y=y_sine, Ts=1.0), 3)
     with pytest.raises(IdentificationError, match="domain"):
         ssest(IOData(u=u, y=y, Ts=1.0), 2, domain="sampled")
+
+
+def test_sample_innovations_equals_discretise_then_dare():
+    """One augmented exponential gives the same predictor as discretise (ZOH + Van Loan) + DARE."""
+    from kf_estimator.identification.pem_ss import sample_innovations
+    rng = np.random.default_rng(11)
+    A = rng.normal(size=(5, 5))
+    A -= (np.max(np.linalg.eigvals(A).real) + 0.5) * np.eye(5)
+    B, C, K = rng.normal(size=(5, 2)), rng.normal(size=(2, 5)), rng.normal(size=(5, 2))
+    Lam = np.array([[2.0, 0.3], [0.3, 1.0]])
+    model = StateSpaceModel(A=A, B=B, C=C, D=np.zeros((2, 2)), K=K, noise_variance=Lam)
+    Ad, Bd, _, _, Kd = predictor_matrices(model, 0.1)
+    a, b, k = sample_innovations(A, B, C, K, Lam, 0.1)
+    np.testing.assert_allclose(a, Ad, atol=1e-12)
+    np.testing.assert_allclose(b, Bd, atol=1e-12)
+    np.testing.assert_allclose(k, Kd, atol=1e-10)
+
+
+def _order4_record(seed: int, N: int = 1500, x0_scale: float = 0.0):
+    rng = np.random.default_rng(seed)
+    A, B, C = random_stable_system(rng, 4, 1, 1)
+    u = rng.choice([-1.0, 1.0], size=(N, 1))
+    x0 = x0_scale * rng.normal(size=4)
+    _, yc, _ = dlsim((A, B, C, np.zeros((1, 1)), 1.0), u, x0=x0)
+    return IOData(u=u, y=yc.reshape(N, 1) + 0.05 * yc.std() * rng.normal(size=(N, 1)), Ts=1.0)
+
+
+def test_pem_budget_keeps_the_best_parameters_and_says_so():
+    from kf_estimator.identification.pem_ss import d2c, pem
+    data = _order4_record(5)
+    sm = Subspace(data.u, data.y, (10, 20, 20)).model(4)
+    Ac, Bc, Kc, _ = d2c(sm.A, sm.B, sm.K, 1.0)   # continuous start (units per second, Ts = 1 s)
+    args = (Ac, Bc, sm.C, sm.D, Kc, data.u, data.y, 1.0)
+    full = pem(*args, domain="continuous", noise_variance=sm.noise_variance, budget_seconds=None)
+    t0 = time.perf_counter()
+    cut = pem(*args, domain="continuous", noise_variance=sm.noise_variance, budget_seconds=0.05)
+    elapsed = time.perf_counter() - t0
+    assert cut.budget_hit and not full.budget_hit
+    assert any("stopped at budget" in n for n in cut.notes)
+    assert elapsed < 0.05 + 3.0   # the budget plus one Jacobian for the covariance
+    loss = lambda f: float(np.sum(f.residuals ** 2))  # noqa: E731
+    start = StateSpaceModel(A=Ac, B=Bc, C=sm.C, D=sm.D, K=Kc, noise_variance=sm.noise_variance)
+    assert loss(full) <= loss(cut) * (1 + 1e-9)
+    assert loss(cut) <= float(np.sum(residuals(start, data.u, data.y, Ts=1.0) ** 2)) * (1 + 1e-9)
+    assert np.all(np.isfinite(np.diag(cut.covariance)))
+
+
+def test_auto_initial_state_estimates_x0_only_for_a_record_that_starts_in_motion():
+    at_rest = ssest(_order4_record(6), 4)
+    moving = ssest(_order4_record(6, x0_scale=30.0), 4)
+    assert at_rest.model.provenance["initial_state"] == "zero"
+    assert moving.model.provenance["initial_state"] == "estimate"
+    assert moving.model.provenance["initial_state_option"] == "auto"
+    row = moving.criteria["orders"][0]
+    assert row["aic_estimated_x0"] < row["aic_zero_x0"]

@@ -107,3 +107,21 @@ def test_errors_name_what_is_missing():
         monte_carlo(IdentResult(model=res.model, theta=res.theta, covariance=res.covariance), n=2)
     with pytest.raises(IdentificationError, match="theta and its covariance"):
         draw_parameters(IdentResult(model=res.model), n=2)
+
+
+def test_bj_pole_zero_cloud_has_only_the_zeros_of_B():
+    """The innovations form of a BJ model has the noise poles D in A; the u -> y channel cannot
+    see them, so the pencil gives decoupling zeros on top of them: the cloud must not show them."""
+    import control
+    from kf_estimator.identification.polyss import Polynomials, poly_to_ss
+    from kf_estimator.identification.uncertainty import cancel_pairs
+    poly = Polynomials(A=[1.0], B=[0, 0.8549, -1.104, 0.4614, 0.3785, -0.5058], C=[1, 0.9427, 0.818, 0.2944],
+                       D=[1, -1.404, 1.054, -0.5757], F=[1, -1.781, 1.009, 0.3544, -0.987, 0.4076], Ts=0.005, nk=1)
+    model = poly_to_ss(poly, 1.0)
+    raw = control.ss(model.A, model.B, model.C, model.D, model.Ts).zeros()
+    assert len(raw) > 4                                           # the fake zeros are there before
+    zeros = pole_zero_cloud([model]).zeros[(0, 0)][0]
+    np.testing.assert_allclose(np.sort_complex(zeros), np.sort_complex(np.roots(poly.B[1:])), atol=1e-8)
+    z, p = cancel_pairs(np.array([0.5, 0.9 + 1e-9, 2.0]), np.array([0.9, 0.3]))
+    np.testing.assert_allclose(z, [0.5, 2.0])
+    np.testing.assert_allclose(p, [0.3])

@@ -2,19 +2,24 @@
 
 Steps (each a separate process where the story says so; progress on stderr)::
 
-    1  bags       check the demo bags (regenerate with make_demo_bags when missing);
-                  --quick: cut the first seconds of each into <results>/quick_bags
-    2  identify   seed 000 (robot arm): ss order 7 continuous and discrete (N4SID horizons
-                  15 39 39), BJ [5 3 3 5 1] (as state space), the robot_arm_flexible grey box;
-                  seed 001 (UAV): the uav_lateral grey box with coherence, order sweep and
-                  500 Monte-Carlo models; one ``identify`` process each, two at a time
-                  -> <results>/models/*.yaml and <results>/identification/<name>/ (report)
-    3  replay     the robot-arm validation bag, bag_player --rate 0 -> each estimator node
-                  (kalman, ekf, ukf, pf with 1000 particles, armax_rls) at correction_every
-                  1 and 10 -> bag_recorder; player, node and recorder are three processes
-    4  fits       read the recorded bags (rosbags) and compute MATLAB fit % per filter
-    5  uav        the seed-001 Kalman study (:mod:`kf_estimator.demo.uav_kalman`, core only)
-    6  report     PNG plots (:mod:`kf_estimator.demo.plots`) and <results>/summary.md
+    bags      check the demo bags (share/kf_estimator/bags or <repo>/bags; regenerated with
+              make_demo_bags into <results>/bags when missing); --quick: the first seconds
+              of each, cut into <results>/quick_bags
+    identify  seed 000 (robot arm): ss order 7 continuous and discrete (N4SID horizons
+              15 39 39), BJ [5 3 3 5 1] (as state space), the robot_arm_flexible grey box and
+              a batch ARMAX (initialises the recursive ARMAX node); seed 001 (UAV): the
+              uav_lateral grey box on PRBS 1 + 2 with coherence, order sweep and 500 Monte-Carlo
+              models; one ``identify`` process each, two at a time -> <results>/models/*.yaml,
+              <results>/identification/<name>/ (report)  [--skip-identification: earlier models]
+    replay    the robot-arm validation bag, bag_player --rate 0 -> each estimator node (kalman,
+              ekf, ukf, pf with 1000 particles, armax_rls) at correction_every 1 and 10 ->
+              bag_recorder; player, node and recorder are separate processes; two lanes, each
+              in its own ROS domain  [--skip-nodes]
+    fits      read the recorded bags (rosbags): MATLAB fit % per filter and rate, next to the
+              offline core (kf_estimator.estimators.multirate.run) on the same bag
+    uav       the seed-001 Kalman study (:mod:`kf_estimator.demo.uav_kalman`, core only)
+    report    PNG plots (:mod:`kf_estimator.demo.plots`); summary <results>/summary.md and
+              <results>/results.json (:mod:`kf_estimator.demo.summary`)
 
 Exit status: 0 when every step succeeded, 1 when one failed (its name and the tail of its
 log are printed), 2 for a bad command line. Logs of every process: <results>/logs/.
@@ -39,6 +44,7 @@ import yaml
 from ..data.bag_reader import read_series
 from ..identification.metrics import fit_percent
 from ..model.model_file import load_model
+from ..share import share_path
 
 REPO = Path(__file__).resolve().parents[2]
 PROG = "demo"
@@ -207,7 +213,7 @@ def ros_env(domain: int) -> dict[str, str]:
 # -- step 1: bags -------------------------------------------------------------------------
 def step_bags(job: Job) -> None:
     """Locate the demo bags (regenerating missing ones); --quick: trimmed copies."""
-    src = REPO / "bags"
+    src = share_path("bags")
     missing = [n for n in BAG_NAMES if not (src / n / "metadata.yaml").is_file()]
     if missing:
         out = job.results / "bags"
@@ -333,7 +339,7 @@ def shipped_models(job: Job) -> None:
         if mine.is_file():
             job.models[ident.name] = mine
         elif _SHIPPED[ident.name]:
-            job.models[ident.name] = REPO / "config" / "models" / _SHIPPED[ident.name]
+            job.models[ident.name] = share_path("config", "models", _SHIPPED[ident.name])
         else:
             raise StepFailed("models", f"no model '{ident.name}' in {job.results / 'models'} and none shipped: "
                                        "run without --skip-identification once")
@@ -689,12 +695,18 @@ def step_uav(job: Job) -> None:
 
 
 # -- runner -------------------------------------------------------------------------------------
+def default_results() -> Path:
+    """<repo>/results when running from a source tree (setup.py next to the package), else ./results."""
+    return REPO / "results" if (REPO / "setup.py").is_file() else Path.cwd() / "results"
+
+
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     ap = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter,
                                  epilog="\n".join(__doc__.splitlines()[2:]))
-    ap.add_argument("--results", type=Path, default=REPO / "results", metavar="DIR",
-                    help="folder for models, reports, recorded bags, plots and summary.md (default: <repo>/results)")
+    ap.add_argument("--results", type=Path, default=default_results(), metavar="DIR",
+                    help="folder for models, reports, recorded bags, plots and summary.md "
+                         "(default: <repo>/results in a source tree, else ./results)")
     ap.add_argument("--quick", action="store_true",
                     help="shortened run: the first seconds of each bag, fewer Monte-Carlo models (for the test)")
     ap.add_argument("--skip-identification", action="store_true",
@@ -703,11 +715,12 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
                     help="no node replays (the seed-000 table then has the offline core's fits only)")
     ap.add_argument("--parallel", type=int, default=2, metavar="N",
                     help="identify runs at a time (default 2, one per core)")
-    ap.add_argument("--replay-parallel", type=int, default=1, metavar="N",
-                    help="node replays at a time, each in its own ROS domain (default 1)")
+    ap.add_argument("--replay-parallel", type=int, default=2, metavar="N",
+                    help="node replay lanes at a time, each in its own ROS domain with its own recorder "
+                         "(default 2: measured 98 s -> 51 s for the quick run's ten replays on 2 cores)")
     args = ap.parse_args(list(argv))
     results = args.results.resolve()
-    shipped = (REPO / "config").resolve()
+    shipped = share_path("config").resolve()
     if results == shipped or shipped in results.parents or results in shipped.parents:
         ap.error(f"--results {args.results}: must not be or contain the shipped config folder {shipped}")
     if args.parallel < 1 or args.replay_parallel < 1:
@@ -734,7 +747,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     steps.append(("fits", lambda: recorded.update(step_fits(job))))
     steps.append(("uav", lambda: step_uav(job)))
     steps.append(("report", lambda: plots.write_all(job, recorded)))
-    steps.append(("summary", lambda: summary.write_summary(job)))
+    printed: list[str] = []
+    steps.append(("summary", lambda: (summary.write_summary(job), printed.append(summary.printed_report(job)))))
     job.say(f"main job{' (quick)' if job.quick else ''}: results in {job.results}")
     for i, (name, fn) in enumerate(steps, 1):
         job.say(f"step {i}/{len(steps)}: {name}")
@@ -749,7 +763,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 1
         job.timings[name] = time.monotonic() - t0
         job.say(f"step {name}: done in {job.timings[name]:.1f} s")
-    print(summary.printed_report(job))
+    print(printed[0])
     job.say(f"main job done in {time.monotonic() - job.started:.1f} s; summary: {job.results / 'summary.md'}")
     return 0
 

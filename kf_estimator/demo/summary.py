@@ -12,6 +12,8 @@ import os
 from pathlib import Path
 from typing import Any, Mapping
 
+import numpy as np
+
 _FIGURES = ("compare_validation.png", "bode.png", "pole_zero.png", "coherence.png", "order_sweep.png")
 
 
@@ -37,6 +39,25 @@ def identification_table(ident: Mapping[str, Mapping[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def identify_printout(job: Any, name: str) -> str:
+    """What ``identify`` printed for model ``name`` (fit table, parameters with std, Monte-Carlo,
+    order sweep), from its log, plus the coherence summary of its report; '' when absent."""
+    log = job.logs / f"identify_{name}.log"
+    if not log.is_file():
+        return ""
+    lines = log.read_text(encoding="utf-8", errors="replace").splitlines()
+    start = next((i for i, line in enumerate(lines) if line.startswith("method ")), None)
+    if start is None:
+        return ""
+    out = [line for line in lines[start:] if not line.startswith(("model: ", "["))]
+    coh = (job.identification.get(name) or {}).get("coherence")
+    if coh:
+        mean = ", ".join(f"{float(v):.3f}" for v in np.ravel(coh.get("mean", [])))
+        out.append(f"coherence (Welch, Hamming, segments of {coh.get('nperseg')} samples, 50 % overlap): "
+                   f"mean gamma^2 per output {mean}")
+    return "\n".join(out)
+
+
 def printed_report(job: Any) -> str:
     """What the demo prints on stdout at the end: the seed-000 table and the seed-001 results."""
     from .main import seed000_table
@@ -49,6 +70,9 @@ def printed_report(job: Any) -> str:
     if job.table:
         parts += ["Seed 000 - robot arm validation bag replayed into each node (bag_player -> node -> bag_recorder),",
                   "fit % (MATLAB compare) of the published predictions:", "", seed000_table(job.table), ""]
+    uav_ident = identify_printout(job, "seed001_uav_lateral")
+    if uav_ident:
+        parts += ["Seed 001 - identify's summary of the uav_lateral grey box:", uav_ident, ""]
     if job.uav is not None:
         parts += [report_tables(job.uav), ""]
     for note in job.notes:
@@ -128,7 +152,12 @@ def write_summary(job: Any) -> Path:
         if "seed000_kf" in job.plots:
             lines += [_image(job.plots["seed000_kf"], base, "KF measured vs predicted"), ""]
     if job.uav is not None:
-        lines += ["## 3. Seed 001: Kalman filter on the identified UAV model", "", report_tables(job.uav), ""]
+        lines += ["## 3. Seed 001: Kalman filter on the identified UAV model", ""]
+        uav_ident = identify_printout(job, "seed001_uav_lateral")
+        if uav_ident:
+            lines += ["Identification (uav_lateral grey box, PRBS 1 + 2; validation PRBS 3):", "", "```",
+                      uav_ident, "```", ""]
+        lines += [report_tables(job.uav), ""]
         for key in ("seed001_outputs", "seed001_innovations", "seed001_q_sweep", "seed001_P_convergence",
                     "seed001_states"):
             if key in job.plots:

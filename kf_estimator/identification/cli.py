@@ -14,6 +14,7 @@ import argparse
 import sys
 import time
 import warnings
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -32,8 +33,14 @@ from ..model.model_file import ModelFileError, save_model
 from ..model.statespace import Signal, StateSpaceModel
 from . import metrics
 from .errors import IdentificationError
+from .pem_ss import BUDGET_SECONDS as PEM_BUDGET_SECONDS
 from .result import IdentResult
 from .validation import Comparison, ResidualAnalysis, coherence, compare, merge_comparisons, resid, stability
+
+try:  # optional, as in ssest
+    from threadpoolctl import threadpool_limits
+except ImportError:  # pragma: no cover - depends on the environment
+    threadpool_limits = None
 
 #: errors a user can act on: printed as one line, exit code 2
 USER_ERRORS = (DataError, IdentificationError, ModelFileError, ChannelError, ValueError, OSError)
@@ -183,8 +190,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--horizon", type=int, nargs=3, metavar=("R", "SY", "SU"),
                    help="ss only: subspace horizons (MATLAB N4Horizon), e.g. 15 39 39. Default: automatic")
     g.add_argument("--feedthrough", action="store_true", help="ss only: estimate the feedthrough D")
-    g.add_argument("--initial-state", choices=("zero", "estimate"), default="zero",
-                   help="ss only: initial state of the estimation record. Default: zero")
+    g.add_argument("--initial-state", choices=("auto", "zero", "estimate"), default="auto",
+                   help="ss only: initial state of the estimation record: estimated, zero, or auto (MATLAB's "
+                        "'auto': estimated when it lowers the AIC, i.e. the record starts in motion). Default: auto")
+    g.add_argument("--pem-budget", type=_positive(float), default=PEM_BUDGET_SECONDS, metavar="SECONDS",
+                   help="ss only: wall-clock budget of the prediction-error search; when it is spent the best "
+                        f"parameters found are kept and the provenance says 'stopped at budget'. Default: "
+                        f"{PEM_BUDGET_SECONDS:g}")
     g.add_argument("--no-pem", action="store_true",
                    help="ss only: keep the subspace estimate, skip the prediction-error refinement")
     g.add_argument("--orders", type=int, nargs="+", metavar="N",
@@ -408,7 +420,7 @@ def estimate(args: argparse.Namespace, rec: Records, say: Progress) -> IdentResu
         orders = args.order or list(range(1, 11))
         return ssest(est, orders, domain=args.domain, horizons=tuple(args.horizon) if args.horizon else None,
                      feedthrough=args.feedthrough, initial_state=args.initial_state, pem=not args.no_pem,
-                     progress=say)
+                     progress=say, pem_budget=args.pem_budget)
     if args.method == "grey":
         from .greybox import greyest
         if not args.structure:
@@ -769,7 +781,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                 for t in list_topics(path):
                     print(f"{t.name}  {t.msgtype}  {t.count} messages")
             return 0
-        run(args, say)
+        # single-threaded BLAS for the whole run: the matrices are thin, and threads only contend
+        # with the other processes of a loaded machine (the demo runs two identify at a time)
+        with threadpool_limits(1, user_api="blas") if threadpool_limits else nullcontext():
+            run(args, say)
     except USER_ERRORS as err:
         print(f"identify: error: {_one_line(err)}", file=sys.stderr)
         return 2

@@ -7,7 +7,7 @@ returning either
 * ``(A, B, C, D, K)``: the innovations form directly, or
 * ``(A, B, C, D, Rw, Ry)``: process noise covariance Rw (n, n, entering every state) and
   measurement noise covariance Ry (p, p); K is then the stationary Kalman gain
-  (``control.lqe``, the CARE, for continuous structures; ``control.dlqe``, the DARE, for
+  (CARE via ``care_design`` for continuous structures; DARE via ``dare_design`` for
   discrete ones), and K = 0 when ``norm(Rw, inf) < 1e-12`` (MATLAB's robot-arm ODE file).
 
 :func:`greyest` minimises the weighted one-step prediction errors
@@ -31,10 +31,10 @@ from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
-from control import dlqe, lqe
 from scipy.optimize import least_squares
 
 from ..data.dataset import IOData
+from ..estimators.design import care_design, dare_design
 from ..model.statespace import Parameter, Signal, StateSpaceModel
 from .errors import IdentificationError
 from .metrics import aic, fit_percent, fpe
@@ -128,19 +128,18 @@ def kalman_innovations(A: np.ndarray, C: np.ndarray, Rw: np.ndarray, Ry: np.ndar
                        domain: str) -> tuple[np.ndarray, np.ndarray]:
     """(K (n, p), innovation covariance (p, p)) of the stationary Kalman filter for noise Rw, Ry.
 
-    Continuous: K = P C' Ry^-1 from the CARE (``control.lqe``), innovation spectral density Ry.
-    Discrete: predictor gain K = A P C' (C P C' + Ry)^-1 from the DARE (``control.dlqe``),
-    innovation covariance C P C' + Ry. K = 0 when norm(Rw, inf) < 1e-12.
+    Continuous: K = P C' Ry^-1 from the CARE (:func:`~kf_estimator.estimators.design.care_design`),
+    innovation spectral density Ry. Discrete: predictor gain K = A P C' (C P C' + Ry)^-1 from the
+    DARE (:func:`~kf_estimator.estimators.design.dare_design`), innovation covariance C P C' + Ry.
+    K = 0 when norm(Rw, inf) < 1e-12.
     """
     n, p = A.shape[0], C.shape[0]
     if np.max(np.abs(Rw)) < 1e-12:
         return np.zeros((n, p)), Ry.copy()
-    G = np.eye(n)
     if domain == "continuous":
-        K, _, _ = lqe(A, G, C, Rw, Ry)
-        return np.asarray(K), Ry.copy()
-    K, P, _ = dlqe(A, G, C, Rw, Ry)
-    return np.asarray(K), C @ np.asarray(P) @ C.T + Ry
+        return care_design(A, C, np.eye(n), Rw, Ry).predictor_gain, Ry.copy()
+    design = dare_design(A, C, np.eye(n), Rw, Ry)
+    return design.predictor_gain, design.S
 
 
 def _records(data: IOData | Sequence[IOData]) -> list[IOData]:

@@ -6,6 +6,8 @@ estimated by :func:`~kf_estimator.identification.greybox.greyest` from the Steig
 least-squares start, simulated on the evaluation data, and scored per output with the seed's
 FIT (``metrics.fit_energy_percent``) and MATLAB's NRMSE fit. Combinations with a numerator order
 above the denominator order are improper and reported as ``"n/a"`` (the seed's N/A cells).
+A model whose simulation diverges -- not finite, or finite but from an unstable model (a FIT
+of -8e7 % is not a fit) -- is reported as ``"failed: ... unstable ..."``, never ``"ok"``.
 The table is a list of plain dict rows; plotting the heat map is the report's job.
 """
 from __future__ import annotations
@@ -20,6 +22,7 @@ from .errors import IdentificationError
 from .greybox import greyest
 from .metrics import fit_energy_percent, fit_percent
 from .simulate import simulate
+from .validation import stability
 from .structures import shared_tf
 
 SEED_DEN_ORDERS = (1, 2, 3, 4)
@@ -64,8 +67,11 @@ def order_sweep(data: IOData | Sequence[IOData], den_orders: Sequence[int] = SEE
                 res = greyest(recs, st)
                 y = np.vstack([d.y for d in evals])
                 ysim = np.vstack([simulate(res.model, d.u) for d in evals])
-                if not np.all(np.isfinite(ysim)):
-                    raise IdentificationError("the estimated model is unstable (simulation diverges)")
+                stab = stability(res.model)
+                if not stab.stable or not np.all(np.isfinite(ysim)):
+                    raise IdentificationError(
+                        f"the estimated model is unstable (stability margin {stab.margin:.3g}; "
+                        "its simulation diverges)")
                 row.update(status="ok", fit_energy_percent=fit_energy_percent(y, ysim).tolist(),
                            fit_percent=fit_percent(y, ysim).tolist(), fpe=float(res.criteria["fpe"]),
                            theta=res.theta.tolist())

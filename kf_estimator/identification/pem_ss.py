@@ -15,7 +15,12 @@ non-identifiable similarity directions (the pseudo-inverse of the full parameter
 
 Continuous models (``domain="continuous"``) are parameterised in continuous time (A, B, K in
 units of the sample time, i.e. A_c Ts) and the predictor is the discrete Kalman predictor of
-their ZOH / Van Loan sampling (:func:`kf_estimator.identification.simulate.predictor_matrices`).
+their ZOH / Van Loan sampling, the same as :func:`kf_estimator.model.discretise.discretise`
+followed by the DARE, but from one matrix exponential per evaluation (:func:`sample_innovations`).
+
+Budget: every call has a wall-clock budget (``budget_seconds``); when it runs out the best
+parameters evaluated so far are kept, the covariance is computed there, and ``budget_hit``
+is set (noted "stopped at budget").
 
 The predictor A - K C is kept stable (parameter sets outside are rejected by the trust region)
 and its spectral radius below max(``F_MAX``, the start's) by a penalty; when the start model is
@@ -24,16 +29,17 @@ evaluation (variable projection).
 """
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
-from scipy.linalg import logm
-from scipy.optimize import least_squares
+from scipy.linalg import expm, logm
+from scipy.optimize import approx_fprime, least_squares
 
-from ..model.statespace import StateSpaceModel
+from ..estimators.design import dare_design
 from .errors import IdentificationError
-from .simulate import filter_states, free_response, predictor_matrices
+from .simulate import filter_states, free_response
 from .subspace import MAX_RADIUS
 
 #: predictor spectral radius allowed without penalty (or the start model's, if larger)
@@ -41,6 +47,8 @@ F_MAX = 0.995
 #: default cap on trust-region iterations (each costs one Jacobian of d evaluations)
 MAX_ITERATIONS = 60
 METHOD = "trf"  # or "lm" (MINPACK)
+#: default wall-clock budget of one PEM call (seconds); the best parameters so far are kept
+BUDGET_SECONDS = 20.0
 
 Matrices = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
@@ -72,6 +80,12 @@ class PemFit:
     iterations: int = 0
     message: str = ""
     notes: list[str] = field(default_factory=list)
+    budget_hit: bool = False
+    evaluations: int = 0
+
+
+class _BudgetExhausted(Exception):
+    """Raised inside the residual function when the wall-clock budget is spent."""
 
 
 def _layout(n: int, m: int, p: int, feedthrough: bool) -> list[tuple[str, tuple[int, int]]]:
@@ -142,6 +156,32 @@ def d2c(A: np.ndarray, B: np.ndarray, K: np.ndarray, Ts: float) -> tuple[np.ndar
     return L[:n, :n], L[:n, n:n + m], L[:n, n + m:], notes
 
 
+def sample_innovations(A: np.ndarray, B: np.ndarray, C: np.ndarray, K: np.ndarray, Lam: np.ndarray,
+                       Ts: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A_d, B_d, K_d): discrete predictor of the continuous innovations model sampled every Ts.
+
+    The model ``dx = A x dt + B u dt + K de``, ``y = C x + e`` with innovation spectral density
+    Lam (p, p) is sampled as :func:`kf_estimator.model.discretise.discretise` does (ZOH for u;
+    Van Loan Q_d of K Lam K'; R_d = Lam / Ts; N_d = Gamma K Lam / Ts, Gamma = int_0^Ts e^{At} dt),
+    here from ONE exponential of the block matrix [[-A, K Lam K', 0], [0, A', 0], [0, [B K]', 0]]
+    (its blocks hold Van Loan's integral, e^{A' Ts} and ([B K]' integrated)); K_d from the DARE
+    (:func:`kf_estimator.estimators.design.dare_design`).
+    """
+    n, m, p = A.shape[0], B.shape[1], C.shape[0]
+    M = np.zeros((2 * n + m + p, 2 * n + m + p))
+    M[:n, :n] = -A
+    M[:n, n:2 * n] = K @ Lam @ K.T
+    M[n:2 * n, n:2 * n] = A.T
+    M[2 * n:, n:2 * n] = np.hstack([B, K]).T
+    E = expm(M * Ts)
+    Ad = E[n:2 * n, n:2 * n].T
+    Qd = Ad @ E[:n, n:2 * n]
+    GBK = E[2 * n:, n:2 * n].T  # int_0^Ts e^{At} dt [B K]
+    Bd, GK = GBK[:, :m], GBK[:, m:]
+    design = dare_design(Ad, C, np.eye(n), 0.5 * (Qd + Qd.T), Lam / Ts, GK @ Lam / Ts)
+    return Ad, Bd, design.predictor_gain
+
+
 def _whitener(Lam: np.ndarray) -> np.ndarray:
     w, V = np.linalg.eigh(0.5 * (Lam + Lam.T))
     w = np.maximum(w, 1e-12 * max(w.max(), 1e-300))
@@ -151,11 +191,12 @@ def _whitener(Lam: np.ndarray) -> np.ndarray:
 def pem(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, K: np.ndarray,
         u: np.ndarray, y: np.ndarray, Ts: float, domain: str = "discrete", feedthrough: bool = False,
         initial_state: str = "zero", max_nfev: int | None = None, noise_variance: np.ndarray | None = None,
-        ) -> PemFit:
+        budget_seconds: float | None = BUDGET_SECONDS) -> PemFit:
     """Refine (A, B, C, D, K) (in the domain's own time; continuous per second) on u (N, m), y (N, p).
 
     Ts (s) is the data sample time. ``noise_variance`` (p, p) is the start innovation covariance
     in the domain's own convention (only used to whiten several outputs; estimated if None).
+    ``budget_seconds``: wall-clock limit of the search (None: no limit; see module docstring).
     """
     if domain not in ("discrete", "continuous"):
         raise IdentificationError(f"domain must be 'discrete' or 'continuous', found {domain!r}")
@@ -176,8 +217,8 @@ def pem(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, K: np.ndarra
     def predictor(Am, Bm, Cm, Dm, Km):
         if not cont:
             return Am, Bm, Cm, Dm, Km
-        mc = StateSpaceModel(Am, Bm, Cm, Dm, K=Km, noise_variance=Lam_c)
-        return predictor_matrices(mc, 1.0)
+        Ad, Bd, Kd = sample_innovations(Am, Bm, Cm, Km, Lam_c, 1.0)
+        return Ad, Bd, Cm, Dm, Kd
 
     def errors(mats):
         Ad, Bd, Cd, Dd, Kd = predictor(*mats)
@@ -222,6 +263,9 @@ def pem(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, K: np.ndarra
     F_max = max(F_MAX, rho_F0)
     total_nfev, total_iter, message, sol, Qb = 0, 0, "", None, None
     passes = 2 if p > 1 else 1
+    deadline = None if budget_seconds is None else time.perf_counter() + float(budget_seconds)
+    budget_hit, count = False, [0]
+    J_final = r_final = None
     for _ in range(passes):
         Wh = _whitener(Lam_d)
         M = similarity_directions(*unpack(theta0)[:3], unpack(theta0)[4], feedthrough)
@@ -230,7 +274,8 @@ def pem(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, K: np.ndarra
         Qb = U[:, rank:]
         bad = np.full(N * p + 1, 1e3)
 
-        def fun(zeta, theta0=theta0, Qb=Qb, Wh=Wh):
+        def residual(zeta, theta0=theta0, Qb=Qb, Wh=Wh):
+            count[0] += 1
             mats = unpack(theta0 + Qb @ zeta)
             E, _, Ad, rho_F = errors(mats)
             if E is None or not np.all(np.isfinite(E)):
@@ -241,26 +286,51 @@ def pem(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, K: np.ndarra
             return np.append(r, 1e3 * np.sqrt(N) * excess)
 
         dz = Qb.shape[1]
-        if METHOD == "lm":  # MINPACK: own QR (no threaded BLAS); its nfev counts Jacobian columns
-            sol = least_squares(fun, np.zeros(dz), method="lm", ftol=1e-9, xtol=1e-9, gtol=1e-9,
-                                max_nfev=(max_nfev or MAX_ITERATIONS) * (dz + 1))
-        else:
-            sol = least_squares(fun, np.zeros(dz), method="trf", ftol=1e-9, xtol=1e-9, gtol=1e-9,
-                                max_nfev=max_nfev or MAX_ITERATIONS)
+        best = {"cost": float(np.sum(residual(np.zeros(dz)) ** 2)), "zeta": np.zeros(dz)}
+
+        def fun(zeta, best=best, residual=residual):
+            if deadline is not None and time.perf_counter() > deadline:
+                raise _BudgetExhausted
+            r = residual(zeta)
+            cost = float(r @ r)
+            if cost < best["cost"]:
+                best["cost"], best["zeta"] = cost, np.array(zeta, dtype=float)
+            return r
+
+        try:
+            if METHOD == "lm":  # MINPACK: own QR (no threaded BLAS); its nfev counts Jacobian columns
+                sol = least_squares(fun, np.zeros(dz), method="lm", ftol=1e-9, xtol=1e-9, gtol=1e-9,
+                                    max_nfev=(max_nfev or MAX_ITERATIONS) * (dz + 1))
+            else:
+                sol = least_squares(fun, np.zeros(dz), method="trf", ftol=1e-9, xtol=1e-9, gtol=1e-9,
+                                    max_nfev=max_nfev or MAX_ITERATIONS)
+        except _BudgetExhausted:
+            budget_hit = True
+            zeta = best["zeta"]
+            # the covariance needs the Jacobian at the kept point (outside the budget: d + 1 evaluations)
+            J_final = np.atleast_2d(approx_fprime(zeta, residual, 1.49e-8 * np.maximum(1.0, np.abs(zeta))))
+            r_final = residual(zeta)
+            notes.append(f"PEM stopped at budget ({budget_seconds:g} s wall clock, {count[0]} evaluations): "
+                         "the best parameters evaluated so far are kept")
+            message = "stopped at budget"
+            theta0 = theta0 + Qb @ zeta
+            E, _, _, _ = errors(unpack(theta0))
+            break
         total_nfev += sol.nfev
         if sol.status == 0:
             notes.append(f"PEM stopped at the iteration limit ({sol.nfev} evaluations) before converging")
         total_iter += getattr(sol, "njev", 0) or 0
         message = sol.message
+        J_final, r_final = sol.jac, sol.fun
         theta0 = theta0 + Qb @ sol.x
         E, _, _, _ = errors(unpack(theta0))
         Lam_d = E.T @ E / N
         if cont and noise_variance is None:
             Lam_c = Lam_d
     # covariance of the scaled full parameter vector
-    J = sol.jac[:-1]
+    J = J_final[:-1]
     dz = J.shape[1]
-    r = sol.fun[:-1]
+    r = r_final[:-1]
     s2 = float(r @ r) / max(N * p - dz, 1)
     cov_z = s2 * np.linalg.pinv(J.T @ J)
     cov_s = Qb @ cov_z @ Qb.T
@@ -282,7 +352,8 @@ def pem(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, K: np.ndarra
     return PemFit(A=A_, B=B_, C=C_, D=D_, K=K_, noise_variance=Lam, theta=theta,
                   theta_names=theta_names(n, m, p, feedthrough), covariance=0.5 * (cov + cov.T),
                   residuals=E * sy[None, :], x0=x0, unpack=unpack, nfev=total_nfev,
-                  iterations=total_iter, message=str(message), notes=notes)
+                  iterations=total_iter, message=str(message), notes=notes, budget_hit=budget_hit,
+                  evaluations=count[0])
 
 
 def _radius(A: np.ndarray, cont: bool) -> float:

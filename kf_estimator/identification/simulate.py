@@ -12,21 +12,21 @@ The predictor is the steady-state Kalman (innovations) predictor of the sampled 
 
 with the model's identified ``K`` when it has one (discrete innovations form), otherwise the
 gain of its process / measurement noise from the discrete algebraic Riccati equation
-(``scipy.linalg.solve_discrete_are``), otherwise K = 0 (pure simulation).
+(:func:`kf_estimator.estimators.design.dare_design`), otherwise K = 0 (pure simulation).
 
 Functions: :func:`simulate` (y (N, p)), :func:`predict` (k-step-ahead yhat (N, p)),
 :func:`residuals` (one-step errors e (N, p)), :func:`estimate_initial_state` (x0 (n,) as
 MATLAB ``compare`` estimates it), plus the building blocks :func:`predictor_matrices`,
-:func:`predictor_gain`, :func:`filter_states` and :func:`free_response`.
+:func:`filter_states` and :func:`free_response`.
 """
 from __future__ import annotations
 
 import math
 
 import numpy as np
-from scipy.linalg import solve_discrete_are
 from scipy.signal import lfilter
 
+from ..estimators.design import dare_design
 from ..model.discretise import discretise
 from ..model.statespace import StateSpaceModel
 
@@ -59,21 +59,6 @@ def as_discrete(model: StateSpaceModel, Ts: float | None = None) -> StateSpaceMo
     return discretise(model, Ts)
 
 
-def predictor_gain(A: np.ndarray, C: np.ndarray, Q: np.ndarray, R: np.ndarray,
-                   N: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """(K (n, p), S (p, p)): steady-state one-step Kalman predictor gain and innovation covariance.
-
-    For ``x+ = A x + w``, ``y = C x + v`` with E[w w'] = Q (n, n), E[v v'] = R (p, p),
-    E[w v'] = N (n, p): ``K = (A P C' + N) S^-1``, ``S = C P C' + R`` with P from the DARE.
-    """
-    n, p = A.shape[0], C.shape[0]
-    N = np.zeros((n, p)) if N is None else N
-    P = solve_discrete_are(A.T, C.T, 0.5 * (Q + Q.T), 0.5 * (R + R.T), s=N)
-    S = C @ P @ C.T + R
-    K = np.linalg.solve(S.T, (A @ P @ C.T + N).T).T
-    return K, 0.5 * (S + S.T)
-
-
 def predictor_matrices(model: StateSpaceModel, Ts: float | None = None
                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(A, B, C, D, K) of the discrete innovations predictor of ``model`` sampled at ``Ts``."""
@@ -86,8 +71,7 @@ def predictor_matrices(model: StateSpaceModel, Ts: float | None = None
         except ValueError:
             K = np.zeros((md.n, md.p))
         else:
-            G = noise.G
-            K, _ = predictor_gain(md.A, md.C, G @ noise.Q @ G.T, noise.R, G @ noise.N)
+            K = dare_design(md.A, md.C, noise.G, noise.Q, noise.R, noise.N).predictor_gain
     return md.A, md.B, md.C, md.D, K
 
 

@@ -3,7 +3,10 @@
 1. checks the record (finite values, enough samples for every order, persistently exciting input);
 2. CVA subspace estimate (:mod:`.subspace`) for every order in ``orders``; each is scored on the
    estimation data by its one-step prediction errors: loss det(E'E/N), FPE, AIC with
-   d = n (m + 2 p) [+ p m with feedthrough] [+ n estimated initial states] free parameters;
+   d = n (m + 2 p) [+ p m with feedthrough] [+ n estimated initial states] free parameters.
+   ``initial_state="auto"`` (the default, as MATLAB's 'auto') scores each order both ways and
+   estimates x0 where that lowers the AIC, i.e. where the n extra parameters pay for
+   themselves (a record that starts in motion); the chosen order's choice goes to the PEM;
 3. order choice (non-interactive): the minimum AIC over the stable candidates, then the smallest
    order whose AIC is within one order's worth of AIC penalty (2 (m + 2 p)) of that minimum
    (parsimony rule against the flat AIC tail of over-fitted orders);
@@ -28,7 +31,7 @@ from ..data.dataset import IOData
 from ..model.statespace import Signal, StateSpaceModel
 from . import metrics
 from .errors import IdentificationError
-from .pem_ss import unpacker, d2c, theta_names
+from .pem_ss import BUDGET_SECONDS, unpacker, d2c, theta_names
 from .pem_ss import pem as pem_refine
 from .result import IdentResult
 from .simulate import free_response, predictor_matrices, residuals
@@ -129,32 +132,33 @@ def _score(model: StateSpaceModel, data: IOData, estimate_x0: bool, Ts: float | 
 
 def ssest(data: IOData, orders: int | Sequence[int], domain: str = "discrete",
           horizons: tuple[int, int, int] | None = None, feedthrough: bool = False,
-          initial_state: str = "zero", pem: bool = True,
-          progress: Callable[[str], None] | None = None) -> IdentResult:
+          initial_state: str = "auto", pem: bool = True,
+          progress: Callable[[str], None] | None = None,
+          pem_budget: float | None = BUDGET_SECONDS) -> IdentResult:
     """Identify an innovations state-space model of the best order in ``orders`` from ``data``.
 
     domain "discrete" (model Ts = data.Ts) or "continuous"; horizons (r, sy, su) as MATLAB's
-    N4Horizon (default :func:`default_horizons`); initial_state "zero" or "estimate".
+    N4Horizon (default :func:`default_horizons`); initial_state "auto" (see module docstring),
+    "zero" or "estimate"; pem_budget: wall-clock seconds of the PEM search (None: unlimited).
     Returns an :class:`IdentResult` whose ``criteria["orders"]`` has one row per order tried.
     BLAS runs single-threaded meanwhile when ``threadpoolctl`` is installed.
     """
     with threadpool_limits(1, user_api="blas") if threadpool_limits else nullcontext():
-        return _ssest(data, orders, domain, horizons, feedthrough, initial_state, pem, progress)
+        return _ssest(data, orders, domain, horizons, feedthrough, initial_state, pem, progress, pem_budget)
 
 
 def _ssest(data: IOData, orders, domain: str, horizons, feedthrough: bool, initial_state: str,
-           pem: bool, progress: Callable[[str], None] | None) -> IdentResult:
+           pem: bool, progress: Callable[[str], None] | None, pem_budget: float | None) -> IdentResult:
     t_start = time.perf_counter()
     say = progress or (lambda _msg: None)
     if domain not in ("discrete", "continuous"):
         raise IdentificationError(f"domain must be 'discrete' or 'continuous', found {domain!r}")
-    if initial_state not in ("zero", "estimate"):
-        raise IdentificationError(f"initial_state must be 'zero' or 'estimate', found {initial_state!r}")
+    if initial_state not in ("auto", "zero", "estimate"):
+        raise IdentificationError(f"initial_state must be 'auto', 'zero' or 'estimate', found {initial_state!r}")
     order_list = sorted({int(orders)} if np.isscalar(orders) else {int(o) for o in orders})
     if not order_list:
         raise IdentificationError("orders is empty: give one order or a range such as 1:10")
-    estimate_x0 = initial_state == "estimate"
-    _check_data(data, order_list, feedthrough, estimate_x0)
+    _check_data(data, order_list, feedthrough, initial_state == "estimate")
     m, p, Ts = data.m, data.p, data.Ts
     hz = tuple(int(h) for h in horizons) if horizons is not None else default_horizons(
         data.N, m, p, max(order_list))
@@ -173,14 +177,22 @@ def _ssest(data: IOData, orders, domain: str, horizons, feedthrough: bool, initi
     for n in order_list:
         sm = sub.model(n, feedthrough)
         mod = _model(sm.A, sm.B, sm.C, sm.D, sm.K, sm.noise_variance, Ts, data, f"n4sid{n}")
-        d = n_parameters(n, m, p, feedthrough, estimate_x0)
-        E, x0 = _score(mod, data, estimate_x0, None)
+        options = {"zero": [False], "estimate": [True], "auto": [False, True]}[initial_state]
+        scored = []
+        for est_x0 in options:
+            d = n_parameters(n, m, p, feedthrough, est_x0)
+            E, x0 = _score(mod, data, est_x0, None)
+            scored.append((metrics.aic(E, d), est_x0, d, E, x0))
+        _, est_x0, d, E, x0 = min(scored, key=lambda s_: s_[0])
         row = {
             "order": n, "hankel_sv": float(sub.singular_values[n - 1]),
             "loss": metrics.loss_function(E), "aic": metrics.aic(E, d), "fpe": metrics.fpe(E, d),
             "n_parameters": d, "fit_prediction": [float(f) for f in metrics.fit_percent(data.y, data.y - E)],
             "stable": _stable(sm.A, False), "stabilised": sm.stabilised,
+            "initial_state": "estimate" if est_x0 else "zero",
         }
+        if len(scored) == 2:
+            row["aic_zero_x0"], row["aic_estimated_x0"] = float(scored[0][0]), float(scored[1][0])
         rows.append(row)
         cands[n] = (sm, E, x0)
         say(f"order {n}: AIC {row['aic']:.1f}, FPE {row['fpe']:.4g}, loss {row['loss']:.4g}"
@@ -191,6 +203,10 @@ def _ssest(data: IOData, orders, domain: str, horizons, feedthrough: bool, initi
     say(f"chosen order {chosen} ({rule})")
 
     sm, E_sub, x0_sub = cands[chosen]
+    resolved = next(r["initial_state"] for r in rows if r["order"] == chosen)
+    estimate_x0 = resolved == "estimate"
+    if initial_state == "auto":
+        say(f"initial state (auto): {'estimated' if estimate_x0 else 'zero'} at order {chosen} (lower AIC)")
     notes = list(sm.notes)
     theta = cov = rebuild = None
     names: list[str] = []
@@ -210,8 +226,10 @@ def _ssest(data: IOData, orders, domain: str, horizons, feedthrough: bool, initi
     if pem:
         t0 = time.perf_counter()
         fit = pem_refine(*start[:5], data.u, data.y, Ts, domain=domain, feedthrough=feedthrough,
-                         initial_state=initial_state, noise_variance=start[5])
-        pem_info = {"nfev": fit.nfev, "message": fit.message, "seconds": time.perf_counter() - t0}
+                         initial_state=resolved, noise_variance=start[5], budget_seconds=pem_budget)
+        pem_info = {"nfev": fit.nfev, "evaluations": fit.evaluations, "message": fit.message,
+                    "seconds": time.perf_counter() - t0, "budget_seconds": pem_budget,
+                    "stopped_at_budget": fit.budget_hit}
         cand = _model(fit.A, fit.B, fit.C, fit.D, fit.K, fit.noise_variance, model_ts, data, "ssest")
         keep = metrics.loss_function(fit.residuals) <= metrics.loss_function(E) * (1 + 1e-9)
         if keep and not _stable(fit.A, cont) and _stable(model.A, cont):
@@ -223,7 +241,8 @@ def _ssest(data: IOData, orders, domain: str, horizons, feedthrough: bool, initi
             theta, cov, names = fit.theta, fit.covariance, fit.theta_names
         else:
             notes.append("PEM did not improve the prediction error: subspace estimate kept")
-        say(f"PEM: {fit.nfev} evaluations, {pem_info['seconds']:.2f} s, kept={keep}")
+        say(f"PEM: {fit.nfev} iterations, {fit.evaluations} evaluations, {pem_info['seconds']:.2f} s, kept={keep}"
+            + (f" (stopped at budget {pem_budget:g} s)" if fit.budget_hit else ""))
     base = model
     unpack = unpacker(base.n, m, p, feedthrough)
     if theta is None:
@@ -249,7 +268,8 @@ def _ssest(data: IOData, orders, domain: str, horizons, feedthrough: bool, initi
         "fit_estimation_percent": [float(f) for f in metrics.fit_percent(data.y, yhat)],
         "fit_focus": "prediction", "fpe": metrics.fpe(E, d), "mse": [float(v) for v in metrics.mse(data.y, yhat)],
         "loss": metrics.loss_function(E), "aic": metrics.aic(E, d), "n_parameters": d,
-        "initial_state": initial_state, "feedthrough": feedthrough, "stable": stable,
+        "initial_state": resolved, "initial_state_option": initial_state, "feedthrough": feedthrough,
+        "stable": stable, "pem": pem_info,
         "warnings": notes, "seconds": time.perf_counter() - t_start,
     }
     if estimate_x0:

@@ -21,7 +21,7 @@ Steps, with past horizons ``sy`` (outputs), ``su`` (inputs) and future horizon `
 5. [X(t+1); y(t)] = [A B; C D] [X(t); u(t)] + [w; v] by least squares; Q, R, S of (w, v);
 6. if A has poles on or outside radius ``MAX_RADIUS`` they are reflected into the unit disc
    (:func:`reflect_unstable`) and B is re-estimated from the state equation with A fixed;
-7. K and the innovation covariance from ``predictor_gain`` (scipy DARE).
+7. K and the innovation covariance from the DARE (:func:`kf_estimator.estimators.design.dare_design`).
 """
 from __future__ import annotations
 
@@ -30,8 +30,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.linalg import qr, svd
 
+from ..estimators.design import dare_design
 from .errors import IdentificationError
-from .simulate import predictor_gain
 
 #: eigenvalue radius the stabilisation pulls unstable poles to
 MAX_RADIUS = 0.9999
@@ -146,7 +146,8 @@ class Subspace:
         T = W.shape[1]
         Q, R, S = W @ W.T / T, V @ V.T / T, W @ V.T / T
         try:
-            K, Lam = predictor_gain(A, C, Q, R, S)
+            design = dare_design(A, C, np.eye(n), Q, R, S)
+            K, Lam = design.predictor_gain, design.S
             if np.max(np.abs(np.linalg.eigvals(A - K @ C))) >= 1.0:
                 raise np.linalg.LinAlgError("predictor not stable")
         except (np.linalg.LinAlgError, ValueError):

@@ -20,6 +20,8 @@ from .errors import IdentificationError
 from .result import IdentResult
 
 SIGNIFICANT_STD_PERCENT = 20.0
+#: a zero within this relative distance of a pole of its channel cancels it (minimal realisation)
+CANCEL_TOLERANCE = 1e-6
 
 
 def parameter_table(result: IdentResult, threshold: float = SIGNIFICANT_STD_PERCENT) -> list[dict[str, Any]]:
@@ -72,16 +74,48 @@ class PoleZeroCloud:
     zeros: dict[tuple[int, int], list[np.ndarray]]
 
 
-def pole_zero_cloud(models: Sequence[StateSpaceModel]) -> PoleZeroCloud:
-    """Poles of each model and the zeros of each input j -> output i channel (python-control)."""
+def cancel_pairs(zeros: np.ndarray, poles: np.ndarray, tol: float = CANCEL_TOLERANCE
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(zeros, poles) of the minimal realisation: each zero within tol * max(1, |pole|) of a
+    not yet used pole is removed with that pole (nearest pairs first)."""
+    zeros, poles = np.asarray(zeros, dtype=complex), np.asarray(poles, dtype=complex)
+    if not zeros.size or not poles.size:
+        return zeros, poles
+    dist = np.abs(zeros[:, None] - poles[None, :]) / np.maximum(1.0, np.abs(poles))[None, :]
+    keep_z, keep_p = np.ones(len(zeros), bool), np.ones(len(poles), bool)
+    for flat in np.argsort(dist, axis=None):
+        i, j = np.unravel_index(flat, dist.shape)
+        if dist[i, j] > tol:
+            break
+        if keep_z[i] and keep_p[j]:
+            keep_z[i] = keep_p[j] = False
+    return zeros[keep_z], poles[keep_p]
+
+
+def channel_zeros(model: StateSpaceModel, i: int, j: int, tol: float = CANCEL_TOLERANCE) -> np.ndarray:
+    """Zeros (sorted) of the minimal realisation of the input j -> output i channel.
+
+    Invariant zeros of the channel's (A, b_j, c_i, d_ij) (python-control, from the system pencil;
+    ``scipy.signal.ss2zpk`` goes through polynomial coefficients and invents large zeros when a
+    numerator's leading coefficients are round-off), less those that cancel a pole
+    (:func:`cancel_pairs`): the decoupling zeros of modes the channel cannot see, e.g. the
+    noise-model poles of a Box-Jenkins model in its innovations form.
+    """
+    sub = control.ss(model.A, model.B[:, j:j + 1], model.C[i:i + 1], model.D[i:i + 1, j:j + 1],
+                     model.Ts if model.is_discrete else 0)
+    poles = np.linalg.eigvals(model.A) if model.n else np.zeros(0, dtype=complex)
+    return np.sort_complex(cancel_pairs(sub.zeros(), poles, tol)[0])
+
+
+def pole_zero_cloud(models: Sequence[StateSpaceModel], tol: float = CANCEL_TOLERANCE) -> PoleZeroCloud:
+    """Poles of each model (python-control) and the zeros of each input j -> output i channel's
+    minimal realisation (:func:`channel_zeros`)."""
     poles, zeros = [], {}
     for m in models:
-        sys = _lti(m)
-        poles.append(np.sort_complex(sys.poles()))
+        poles.append(np.sort_complex(_lti(m).poles()))
         for i in range(m.p):
             for j in range(m.m):
-                sub = control.ss(m.A, m.B[:, j:j + 1], m.C[i:i + 1], m.D[i:i + 1, j:j + 1], sys.dt)
-                zeros.setdefault((i, j), []).append(np.sort_complex(sub.zeros()))
+                zeros.setdefault((i, j), []).append(channel_zeros(m, i, j, tol))
     return PoleZeroCloud(poles=np.array(poles), zeros=zeros)
 
 

@@ -1,0 +1,25 @@
+"""Short soak (issue 8): 1 kHz data replayed as fast as possible through kalman_node and pf_node.
+
+The shortened version of ``bench/soak.py`` (same code, :mod:`soak_run`): a few seconds of 1 kHz
+known-truth data of the continuous seed-000 grey-box model. Nothing lost (every message sent is
+received and processed, every step published), /diagnostics stays OK (NIS in band, no sensor
+timeout), no reset, and the resident memory after warm-up stays flat.
+"""
+from __future__ import annotations
+
+import pytest
+
+from soak_run import soak
+
+
+@pytest.mark.parametrize("node,seconds", [("kalman", 4.0), ("pf", 2.0)])
+def test_short_soak_loses_nothing_and_stays_green(node, seconds):
+    r = soak(node, data_seconds=seconds, particles=100, warmup=0.3)
+    sent = int(2 * seconds * 1000)
+    assert r.sent == sent and r.received == sent and r.processed == sent
+    assert r.late == 0 and r.rejected == 0 and r.buffered == 0 and r.lost == 0
+    assert r.steps == seconds * 1000 and r.predictions_received == r.steps
+    assert r.diagnostics_received >= 2 and r.diagnostics_not_ok == 0, r.diagnostics_messages
+    assert r.resets == 0
+    assert r.nis_band[0] <= r.nis_mean <= r.nis_band[1]
+    assert r.rss_growth_mb < 4.0, r.rss_trace

@@ -1,0 +1,234 @@
+"""Time faults and QoS faults against a running node, in-process on real rclpy (issue 8).
+
+A bag looped by ``bag_player --loop`` (a backward stamp jump every loop) resets the filter and
+every loop's predictions equal the core's on the bag; /clock paused then resumed (timer mode,
+sim time) neither resets nor loses the timeline, a restarted /clock resets; a measurement
+topic silent for longer than sensor_timeout gives predict-only steps reported on /diagnostics
+and the filter resumes on its return; a publisher destroyed and recreated mid-stream loses
+nothing; a publisher with incompatible QoS is reported. Every wait is bounded.
+"""
+from __future__ import annotations
+
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from conftest import JOINTS, TORQUE, Harness, simulate_linsys2, spin_for, spin_until, write_arm_bag
+
+from kf_estimator.estimators.factory import build_estimator
+from kf_estimator.estimators.multirate import run
+from kf_estimator.model.model_file import load_model
+from kf_estimator.nodes.kalman_node import KalmanNode
+
+from conftest import REPO
+
+MODEL = REPO / "config/models/seed000_linsys2.yaml"
+TS_NS = 5_000_000
+
+
+def core(u: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return run(build_estimator("kalman", load_model(MODEL)), u, y).y_pred[:, 0]
+
+
+def segments(stamped: list[tuple[int, float]]) -> list[list[tuple[int, float]]]:
+    """Split (stamp, value) pairs where the stamp goes backwards."""
+    out: list[list[tuple[int, float]]] = [[]]
+    for t, v in stamped:
+        if out[-1] and t < out[-1][-1][0]:
+            out.append([])
+        out[-1].append((t, v))
+    return out
+
+
+class StatusLog:
+    """Every DiagnosticStatus of one node on /diagnostics: (level, message, values)."""
+
+    def __init__(self, h: Harness) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+
+        self.items: list[tuple[int, str, dict[str, str]]] = []
+        name = f"/{h.node.get_name()}"
+        h.tester.create_subscription(DiagnosticArray, "/diagnostics", lambda m: self.items.extend(
+            (int.from_bytes(s.level, "little") if isinstance(s.level, bytes) else int(s.level), s.message,
+             {kv.key: kv.value for kv in s.values}) for s in m.status if s.name.startswith(name)), 50)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "time jumps are judged against the newest stamp of ANY topic: when the torque and joint-state streams "
+    "straddle a loop boundary (separate DDS writers; at --rate 0 always, at rate 1 on a loaded machine), a "
+    "message of the old loop arriving after one of the new loop is taken as a FORWARD jump, so the node "
+    "resets back and forth (11-118 resets and 5-300 late messages in two loops) instead of once per loop"))
+def test_bag_looped_by_bag_player_resets_and_every_loop_is_predicted_right(ros_context, executor, tmp_path):
+    N = 300                                        # 1.5 s: each loop jumps back 1.5 s > time_jump_threshold 1 s
+    u, y, _ = simulate_linsys2(N, seed=31)
+    bag = tmp_path / "loop"
+    write_arm_bag(bag, u, y, 0.005)
+    per_loop = 2 * N
+    h = Harness(ros_context, executor, KalmanNode)
+    player = subprocess.Popen([sys.executable, "-m", "kf_estimator.tools.bag_player", str(bag), "--loop",
+                               "--rate", "0", "-w", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert spin_until(executor, lambda: h.node.counters.received >= 2 * per_loop + 20
+                          and h.node.counters.time_jumps >= 2, 90.0), h.node.summary()
+    finally:
+        player.send_signal(signal.SIGINT)
+        try:
+            player.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            player.kill()
+            player.communicate(timeout=5)
+    spin_for(executor, 0.5)
+    h.node.flush()
+    spin_for(executor, 0.3)
+    c = h.node.counters
+    assert c.time_jumps >= 2 and c.resets == c.time_jumps and c.late == 0 and c.rejected_total == 0
+    assert c.received == c.processed + len(h.node.buffer)
+    loops = segments(h.out["predicted"])
+    assert len(loops) >= 3, [len(s) for s in loops]
+    want = core(u, y)
+    for seg in loops[:2]:                          # two complete loops, each from a fresh filter
+        assert [t for t, _ in seg] == [100_000_000_000 + k * TS_NS for k in range(N)]
+        np.testing.assert_allclose([v for _, v in seg], want, rtol=0, atol=1e-12)
+    tail = loops[-1]                               # the interrupted loop: a prefix of the same numbers
+    np.testing.assert_allclose([v for _, v in tail], want[:len(tail)], rtol=0, atol=1e-12)
+    h.close()
+
+
+def _clock(pub, t_ns: int) -> None:
+    from rosgraph_msgs.msg import Clock
+
+    msg = Clock()
+    msg.clock.sec, msg.clock.nanosec = divmod(int(t_ns), 1_000_000_000)
+    pub.publish(msg)
+
+
+def _tick(h: Harness, pub, t_ns: int, ticks: int, start: int) -> int:
+    """``ticks`` /clock steps of 5 ms from ``t_ns`` with torque and joint messages; returns the new time."""
+    for i in range(ticks):
+        t_ns += TS_NS
+        _clock(pub, t_ns)
+        h.torque(t_ns, 0.01)
+        h.joints(t_ns, 0.1 * np.sin(0.01 * (start + i)))
+        h.executor.spin_once(timeout_sec=0.002)
+        h.executor.spin_once(timeout_sec=0.0)
+    spin_for(h.executor, 0.05)
+    return t_ns
+
+
+def test_clock_paused_resumed_and_restarted(ros_context, executor):
+    """Timer mode on sim time: no steps while /clock is paused, no reset on resume, a reset when it restarts."""
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rosgraph_msgs.msg import Clock
+
+    h = Harness(ros_context, executor, KalmanNode, mode="timer", prediction_period=0.005, use_sim_time=True)
+    clock = h.tester.create_publisher(Clock, "/clock", QoSProfile(depth=100, reliability=ReliabilityPolicy.RELIABLE))
+    assert spin_until(executor, lambda: clock.get_subscription_count() > 0, 10.0)
+    t = _tick(h, clock, 1_000 * 1_000_000_000, 60, 0)
+    n_run = len(h.out["predicted"])
+    assert n_run >= 20, n_run
+    spin_for(executor, 0.6)                        # /clock paused for 0.6 s of wall time
+    assert len(h.out["predicted"]) <= n_run + 1
+    t = _tick(h, clock, t, 60, 60)                 # resumed where it stopped
+    n_resumed = len(h.out["predicted"])
+    assert n_resumed >= n_run + 20
+    stamps = [s for s, _ in h.out["predicted"]]
+    assert all(b > a for a, b in zip(stamps, stamps[1:])) and stamps[-1] <= t
+    assert h.node.counters.time_jumps == 0 and h.node.counters.resets == 0
+    _tick(h, clock, 10 * 1_000_000_000, 60, 120)   # the clock restarts 990 s earlier
+    assert spin_until(executor, lambda: h.node.counters.time_jumps == 1, 5.0), h.node.summary()
+    assert h.node.counters.resets == 1
+    assert len(h.out["predicted"]) >= n_resumed + 20, "no predictions after the clock restarted"
+    h.close()
+
+
+def test_silent_sensor_predicts_only_is_reported_and_recovers(ros_context, executor):
+    u, y, _ = simulate_linsys2(240, seed=32)
+    h = Harness(ros_context, executor, KalmanNode, sensor_timeout=0.2)
+    log = StatusLog(h)
+    gap = range(100, 180)                          # 0.4 s without joint states (> sensor_timeout)
+    order = [(i, k) for k in range(240) for i in (0, 1) if not (i == 1 and k in gap)]
+    first = [(i, k) for i, k in order if k < 170]
+    h.send(u, y, order=first)
+    assert spin_until(executor, lambda: h.node.counters.received == len(first) and h.node.counters.steps >= 160, 20.0)
+    h.node.publish_diagnostics()
+    assert spin_until(executor, lambda: any(v.get("sensor_timeout") == JOINTS for _, _, v in log.items), 5.0)
+    level, message, _ = next(x for x in log.items if x[2].get("sensor_timeout") == JOINTS)
+    assert level == 1 and "sensor timeout" in message and JOINTS in message and "predicting only" in message
+    h.send(u, y, order=[(i, k) for i, k in order if k >= 170])
+    h.wait_predicted(240)
+    spin_for(executor, 0.1)
+    h.node.publish_diagnostics()
+    assert spin_until(executor, lambda: log.items[-1][2].get("sensor_timeout") == "none", 5.0)
+    y_gap = y.copy()
+    y_gap[list(gap), 0] = np.nan
+    np.testing.assert_allclose(h.values("predicted"), core(u, y_gap), rtol=0, atol=1e-12)
+    assert len(h.out["innovation"]) == 240 - len(gap)
+    assert h.node.counters.resets == 0
+    h.close()
+
+
+def test_publisher_destroyed_and_recreated_mid_stream_loses_nothing(ros_context, executor):
+    from geometry_msgs.msg import WrenchStamped
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    u, y, _ = simulate_linsys2(200, seed=33)
+    h = Harness(ros_context, executor, KalmanNode)
+    h.send(u[:100], y[:100])
+    assert spin_until(executor, lambda: h.node.counters.received == 200, 20.0)
+    h.tester.destroy_publisher(h.pub_u)
+    h.tester.destroy_publisher(h.pub_y)
+    spin_for(executor, 0.3)
+    qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+    h.pub_u = h.tester.create_publisher(WrenchStamped, TORQUE, qos)
+    h.pub_y = h.tester.create_publisher(JointState, JOINTS, qos)
+    assert spin_until(executor, lambda: h.pub_u.get_subscription_count() > 0 and h.pub_y.get_subscription_count() > 0,
+                      10.0)
+    h.send(u[100:], y[100:], t0=100.0 + 100 * 0.005)
+    h.wait_predicted(200)
+    spin_for(executor, 0.1)
+    c = h.node.counters
+    assert c.received == c.processed == 400 and c.late == 0 and c.rejected_total == 0 and c.resets == 0
+    np.testing.assert_allclose(h.values("predicted"), core(u, y), rtol=0, atol=1e-12)
+    h.close()
+
+
+def _best_effort_publisher(h: Harness):
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    pub = h.tester.create_publisher(JointState, JOINTS, QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT))
+    deadline = time.monotonic() + 3.0
+    while time.monotonic() < deadline:
+        h.executor.spin_once(timeout_sec=0.05)
+    return pub
+
+
+def test_incompatible_qos_publisher_is_logged(ros_context, executor, capfd):
+    """A best-effort publisher cannot feed the node's reliable subscription: rclpy's incompatible-QoS
+    event is raised and logged (not silent)."""
+    h = Harness(ros_context, executor, KalmanNode, qos="reliable")
+    capfd.readouterr()
+    _best_effort_publisher(h)
+    err = capfd.readouterr().err
+    assert "incompatible QoS" in err and JOINTS in err and "RELIABILITY" in err, err
+    h.close()
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "EstimatorNode._subscribe passes no event_callbacks: the incompatible-QoS event is only logged by "
+    "rclpy's default handler, not counted in diagnostics nor shown in the /diagnostics status"))
+def test_incompatible_qos_publisher_is_reported_on_diagnostics(ros_context, executor):
+    h = Harness(ros_context, executor, KalmanNode, qos="reliable")
+    log = StatusLog(h)
+    _best_effort_publisher(h)
+    h.node.publish_diagnostics()
+    try:
+        assert spin_until(executor, lambda: bool(log.items), 5.0)
+        level, message, values = log.items[-1]
+        assert int(values.get("incompatible_qos", "0")) >= 1 and level >= 1 and "QoS" in message
+    finally:
+        h.close()
