@@ -210,6 +210,12 @@ def _steps(res: dict) -> np.ndarray:
     return np.array(res["steps"], dtype=float)
 
 
+def _late(res: dict) -> int | None:
+    """Late messages (dropped by the node's reorder buffer) of one run."""
+    c = dict(kv.split("=", 1) for kv in res.get("summary", "").split())
+    return int(c["late"]) if "late" in c else None
+
+
 def _full(res: dict) -> dict:
     """The replay figures of one full rate-0 run (or its failure)."""
     if "failed" in res:
@@ -236,15 +242,20 @@ def replay_speed() -> dict:
                    "real": _full(replay(node, bag, 0.0, params)),
                    "fixed": _full(replay(node, bag, 0.0, params, player="fixed")), "identical_to_rate1": None}
             if node != "echo":
-                fast = replay(node, seg, 0.0, params, record=True)
                 slow = replay(node, seg, 1.0, params, record=True)
-                a, b = _steps(fast), _steps(slow)
-                same_shape = a.shape == b.shape
-                diff = float(np.nanmax(np.abs(a - b))) if same_shape and a.size else None
-                nan_same = bool(same_shape and np.array_equal(np.isnan(a), np.isnan(b)))
-                row.update(segment_s=seg_s, segment_steps_rate0=int(a.shape[0]) if a.size else 0,
-                           segment_steps_rate1=int(b.shape[0]) if b.size else 0, max_abs_diff=diff,
-                           identical_to_rate1=bool(same_shape and nan_same and diff == 0.0))
+                b = _steps(slow)
+                row.update(segment_s=seg_s, segment_steps_rate1=int(b.shape[0]) if b.size else 0,
+                           segment_late_rate1=_late(slow))
+                for player in ("real", "fixed"):
+                    fast = replay(node, seg, 0.0, params, record=True, player=player)
+                    a = _steps(fast)
+                    same_shape = a.shape == b.shape
+                    diff = float(np.nanmax(np.abs(a - b))) if same_shape and a.size else None
+                    nan_same = bool(same_shape and np.array_equal(np.isnan(a), np.isnan(b)))
+                    row[f"segment_{player}"] = {"steps": int(a.shape[0]) if a.size else 0, "late": _late(fast),
+                                                "max_abs_diff": diff,
+                                                "identical": bool(same_shape and nan_same and diff == 0.0)}
+                row["identical_to_rate1"] = all(row[f"segment_{p}"]["identical"] for p in ("real", "fixed"))
             rows.append(row)
     ours = [r for r in rows if r["identical_to_rate1"] is not None]
     goals = {}
@@ -276,7 +287,8 @@ def memory() -> dict:
         half = next((v for n, v in s if n >= 0.55 * r["received"]), None)
         rows.append({"node": node, "messages": r["received"], "expected": r["expected"],
                      "data_s": r["bag_seconds"], "wall_s": r["span_s"], "msgs_per_s": r["msgs_per_s"],
-                     "rss_ready_mb": r["rss_mb"]["ready"], "rss_after_warmup_mb": warm,
+                     "rss_ready_mb": r["rss_mb"]["ready"], "peak_rss_at_ready_mb": r["rss_mb"]["peak_at_ready"],
+                     "rss_after_warmup_mb": warm,
                      "rss_mid_mb": half, "rss_end_mb": end, "peak_rss_mb": r["rss_mb"]["peak"],
                      "growth_after_warmup_mb": (end - warm) if end is not None and warm is not None else None,
                      "rss_samples": s[::10]})
@@ -302,8 +314,14 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
     if rep:
         rows = []
         for r in rep["rows"]:
-            same = "-" if r["identical_to_rate1"] is None else (
-                f"{'yes' if r['identical_to_rate1'] else 'NO'} ({r['segment_steps_rate0']} steps, {r['segment_s']:g} s)")
+            if r["identical_to_rate1"] is None:
+                same = "-"
+            else:
+                same = f"{r['segment_s']:g} s, {r['segment_steps_rate1']} steps: " + "; ".join(
+                    f"{'fix' if p == 'fixed' else 'bag_player'} "
+                    + ("yes" if r[f"segment_{p}"]["identical"] else
+                       f"NO (max diff {fmt(r[f'segment_{p}']['max_abs_diff'])}, {r[f'segment_{p}']['late']} late)")
+                    for p in ("real", "fixed"))
             cells = [r["bag"], r["node"]]
             for player in ("real", "fixed"):
                 f = r[player]
@@ -316,10 +334,11 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
             rows.append(cells + [same])
         parts.append("### 3. Replay at --rate 0 (x real time = data s / node wall s)\n\n" + table(
             ["bag", "node", "bag_player", "messages (late, corrected steps)", "bag_player + proposed fix",
-             "messages (late, corrected steps)", "segment identical to rate 1"], rows))
+             "messages (late, corrected steps)", "segment at rate 0 identical to rate 1"], rows))
     if mem:
         rows = [[r["node"], f"{r['messages']:,}", fmt(r["data_s"]), fmt(r["msgs_per_s"]), fmt(r["rss_ready_mb"]),
-                 fmt(r["rss_after_warmup_mb"]), fmt(r["rss_end_mb"]), fmt(r["peak_rss_mb"]),
+                 fmt(r["rss_after_warmup_mb"]), fmt(r["rss_end_mb"]),
+                 f"{fmt(r['peak_rss_mb'])} ({fmt(r['peak_rss_at_ready_mb'])} at start-up)",
                  fmt(r["growth_after_warmup_mb"])] for r in mem["rows"]]
         parts.append(f"### 5. Memory ({mem['bag']}: 10 minutes of data at --rate 0, bag_player + proposed fix)\n\n"
                      + table(

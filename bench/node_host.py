@@ -23,6 +23,7 @@ import sys
 import time
 from typing import Any
 
+import numpy as np
 import yaml
 
 PAGE = os.sysconf("SC_PAGE_SIZE")
@@ -38,14 +39,15 @@ def rss_mb() -> float:
 class Probe:
     """Callback times, latencies, RSS samples and (optionally) the published values."""
 
-    def __init__(self, record: bool) -> None:
+    def __init__(self, record: bool, expect: int) -> None:
         self.n = 0
         self.first: int | None = None
         self.last_end = 0
         self.busy = 0
         self.t_in: int | None = None
-        self.latency: list[int] = []
-        self.rss: list[tuple[int, float]] = []
+        self.latency = np.full(expect, -1, dtype=np.int64)   # written now: the probe must not grow the RSS
+        self.n_lat = 0
+        self.rss: list[tuple[int, float]] = []   # one entry per RSS_EVERY messages (240 for 240,000)
         self.record = record
         self.steps: list[list[float]] = []
 
@@ -65,8 +67,9 @@ class Probe:
             self.rss.append((self.n, rss_mb()))
 
     def published(self) -> None:
-        if self.t_in is not None:
-            self.latency.append(time.perf_counter_ns() - self.t_in)
+        if self.t_in is not None and self.n_lat < self.latency.size:
+            self.latency[self.n_lat] = time.perf_counter_ns() - self.t_in
+            self.n_lat += 1
 
 
 def echo_node(topics: list[tuple[str, str]], probe: Probe, context: Any) -> Any:
@@ -135,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
 
-    probe = Probe(args.record)
+    probe = Probe(args.record, args.expect)
     ctx = Context()
     rclpy.init(context=ctx)
     rss0 = rss_mb()
@@ -150,6 +153,7 @@ def main(argv: list[str] | None = None) -> int:
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     rss_ready = rss_mb()
+    peak_ready = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
     if args.ready:
         open(args.ready, "w").close()
     deadline = time.monotonic() + args.timeout
@@ -166,18 +170,18 @@ def main(argv: list[str] | None = None) -> int:
         node.flush()
     summary = node.summary() if args.node != "echo" else ""
     ns = max(probe.last_end - (probe.first or 0), 1)
-    lat = sorted(probe.latency)
+    lat = np.sort(probe.latency[:probe.n_lat])
 
     def pct(q: float) -> float | None:
-        return lat[min(len(lat) - 1, int(q * len(lat)))] / 1e3 if lat else None
+        return float(lat[min(len(lat) - 1, int(q * len(lat)))]) / 1e3 if len(lat) else None
 
     out = {
         "node": args.node, "received": probe.n, "expected": args.expect, "timed_out": timed_out,
         "span_s": ns / 1e9, "msgs_per_s": probe.n / (ns / 1e9), "busy_fraction": probe.busy / ns,
         "idle_fraction": idle / ns,
-        "latency_us": {"p50": pct(0.5), "p99": pct(0.99), "max": lat[-1] / 1e3 if lat else None,
+        "latency_us": {"p50": pct(0.5), "p99": pct(0.99), "max": float(lat[-1]) / 1e3 if len(lat) else None,
                        "count": len(lat)},
-        "rss_mb": {"start": rss0, "ready": rss_ready, "samples": probe.rss,
+        "rss_mb": {"start": rss0, "ready": rss_ready, "peak_at_ready": peak_ready, "samples": probe.rss,
                    "peak": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3},
         "summary": summary, "steps": probe.steps if args.record else None,
     }

@@ -4,7 +4,12 @@
 # bench/out/results.json and bench/out/results.md (and copies the full run's table to bench/RESULTS.md).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
-bash "$root/bench/setup.sh"
+mkdir -p "$root/bench/out"
+if ! bash "$root/bench/setup.sh" > "$root/bench/out/setup.log" 2>&1; then
+  tail -20 "$root/bench/out/setup.log" >&2
+  echo "bench/setup.sh failed (full log: bench/out/setup.log)" >&2
+  exit 1
+fi
 export OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1 MKL_NUM_THREADS=1 MPLBACKEND=Agg
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
 cd "$root/bench"

@@ -284,3 +284,11 @@ def test_excitation_order_of_sums_of_sinusoids():
     d2 = IOData(u=one[:, None], y=np.zeros((2000, 1)), Ts=1.0, input_names=["torque"], name="d")
     with pytest.raises(DataError, match="order 2 only"):
         check_excitation(d2, 4)
+
+
+def test_package_exports_the_readers():
+    import kf_estimator.data as data
+    from kf_estimator.data import bag_reader, csv_reader, errors
+    assert data.read_csv is csv_reader.read_csv and data.read_bag is bag_reader.read_bag
+    assert data.list_topics is bag_reader.list_topics and data.DataError is errors.DataError
+    assert {"read_csv", "read_bag", "list_topics", "DataError"} <= set(data.__all__)

@@ -11,7 +11,9 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import pytest
@@ -29,13 +31,15 @@ def _demo(*args: str, timeout: float) -> subprocess.CompletedProcess:
 
 
 @pytest.fixture(scope="module")
-def quick(tmp_path_factory: pytest.TempPathFactory) -> tuple[subprocess.CompletedProcess, dict, Path]:
+def quick() -> Iterator[tuple[subprocess.CompletedProcess, dict, Path]]:
     if not (BAGS / "robot_arm_validation" / "metadata.yaml").is_file():
         pytest.skip("demo bags not in bags/ (regenerate with make_demo_bags)")
-    out = tmp_path_factory.mktemp("demo")
-    proc = _demo("--quick", "--results", str(out), timeout=280)
-    assert proc.returncode == 0, f"demo --quick failed:\n{proc.stderr[-4000:]}"
-    return proc, json.loads((out / "results.json").read_text()), out
+    # own temporary folder: pytest's numbered basetemp folders are pruned by concurrent sessions
+    with tempfile.TemporaryDirectory(prefix="kf_estimator_demo_") as tmp:
+        out = Path(tmp)
+        proc = _demo("--quick", "--results", str(out), timeout=280)
+        assert proc.returncode == 0, f"demo --quick failed:\n{proc.stderr[-4000:]}"
+        yield proc, json.loads((out / "results.json").read_text()), out
 
 
 @pytest.mark.timeout(300)

@@ -140,6 +140,9 @@ def test_daisy_robot_arm_ss_order_selection(tmp_path, capsys):
     prov = model.provenance
     assert prov["method"] == "ssest" and prov["tool_version"] and prov["created"].endswith("+00:00")
     assert prov["fit_percent"]["validation"]["simulation"][0] == pytest.approx(val["simulation"][0])
+    # default --initial-state auto: the record is a steady periodic run, so x0 is estimated
+    assert summary["stable"] and prov["initial_state"] == "estimate" and prov["initial_state_option"] == "auto"
+    assert not prov["pem"]["stopped_at_budget"]
     for png in ("compare_estimation", "compare_validation", "residuals_validation", "coherence",
                 "order_selection", "bode", "pole_zero"):
         assert (report / f"{png}.png").stat().st_size > 5000

@@ -1,7 +1,8 @@
 """ssest on the DaISy flexible robot arm (96-009): real data, first half estimation, second half validation.
 
 The record is one period of a periodic excitation in steady state, so the estimation data
-start from a non-zero state: ``initial_state="estimate"`` (what MATLAB's 'auto' does here).
+start from a non-zero state: the default ``initial_state="auto"`` estimates x0 (as MATLAB's 'auto'
+does here), because the n extra parameters lower the AIC by far more than their penalty.
 Validation is MATLAB ``compare``: simulation from the initial state that best fits the
 validation record, fit = NRMSE per output.
 """
@@ -43,8 +44,9 @@ def _stable(A: np.ndarray) -> bool:
 
 def test_robot_arm_order_sweep_is_stable_and_fits_validation(robot_arm):
     est, val = robot_arm
-    res = ssest(est, range(1, 11), initial_state="estimate")
+    res = ssest(est, range(1, 11))
     model = res.model
+    assert model.provenance["initial_state"] == "estimate"
     rows = res.criteria["orders"]
     assert [r["order"] for r in rows] == list(range(1, 11))
     assert all(r["stable"] for r in rows), [(r["order"], r["stable"]) for r in rows]

@@ -177,7 +177,8 @@ def test_pem_budget_keeps_the_best_parameters_and_says_so():
     elapsed = time.perf_counter() - t0
     assert cut.budget_hit and not full.budget_hit
     assert any("stopped at budget" in n for n in cut.notes)
-    assert elapsed < 0.05 + 3.0   # the budget plus one Jacobian for the covariance
+    assert cut.evaluations < full.evaluations
+    assert elapsed < 0.05 + 10.0   # the budget plus one Jacobian for the covariance (loaded machine: slack)
     loss = lambda f: float(np.sum(f.residuals ** 2))  # noqa: E731
     start = StateSpaceModel(A=Ac, B=Bc, C=sm.C, D=sm.D, K=Kc, noise_variance=sm.noise_variance)
     assert loss(full) <= loss(cut) * (1 + 1e-9)

@@ -93,6 +93,9 @@ class Job:
     notes: list[str] = field(default_factory=list)
     plots: dict[str, Path] = field(default_factory=dict)
     started: float = field(default_factory=time.monotonic)
+    #: prefix of this run's ROS node names and topic namespaces (other ROS users on the machine
+    #: may share a domain id: measured, a test replaying the same bag on the same topics did)
+    tag: str = field(default_factory=lambda: f"kfdemo{os.getpid()}")
 
     @property
     def logs(self) -> Path:
@@ -411,9 +414,14 @@ def _noise_variance(path: Path) -> float:
     return float(model.noise().R[0, 0])
 
 
-def node_name(spec: FilterSpec, every: int) -> str:
-    """The ROS node name of one replay (``kf_every10``): every run has its own topics."""
-    return f"{spec.key}_every{every}"
+def node_name(job: Job, spec: FilterSpec, every: int) -> str:
+    """The ROS node name of one replay (``kfdemo<pid>_kf_every10``): every run has its own topics."""
+    return f"{job.tag}_{spec.key}_every{every}"
+
+
+def lane_namespace(job: Job, lane: int) -> str:
+    """Where a lane's player publishes the bag's topics (``/kfdemo<pid>_lane0/robot_arm/...``)."""
+    return f"/{job.tag}_lane{lane}"
 
 
 def node_topics(name: str) -> list[str]:
@@ -431,7 +439,7 @@ def bag_seconds(bag: Path) -> float:
         return reader.duration * 1e-9
 
 
-def write_params(job: Job, spec: FilterSpec, every: int) -> Path:
+def write_params(job: Job, spec: FilterSpec, every: int, ns: str) -> Path:
     """The node's ROS 2 params file for one replay.
 
     Lossless: reliable keep-all QoS. ``reorder_window`` longer than the bag: at --rate 0 the
@@ -444,7 +452,7 @@ def write_params(job: Job, spec: FilterSpec, every: int) -> Path:
     window = bag_seconds(job.bags["robot_arm_validation"]) + 1.0
     params: dict[str, Any] = {
         "model_file": str(job.models[spec.model]),
-        "inputs": [TORQUE], "outputs": [SPEED], "correction_every": every,
+        "inputs": [ns + TORQUE], "outputs": [ns + SPEED], "correction_every": every,
         "qos": "reliable", "qos_depth": 0, "diagnostics_period": 5.0,
         "reorder_window": window, "time_jump_threshold": window + 1.0, "flush_timeout": 0.5,
     }
@@ -496,15 +504,16 @@ def _summary_count(summary: str, key: str) -> int | None:
 
 
 def replay_once(job: Job, spec: FilterSpec, every: int, env: dict[str, str], rec: Background,
-                bag: Path) -> Replay:
+                bag: Path, ns: str) -> Replay:
     """Node + bag_player --rate 0 (two processes) on the robot-arm validation bag; the lane's
     bag_recorder ``rec`` (a third, long-lived process) records the node's topics into ``bag``.
 
     The player starts once the recorder subscribed to every topic of the node.
     """
     t0 = time.monotonic()
-    name = node_name(spec, every)
-    params = write_params(job, spec, every)
+    name = node_name(job, spec, every)
+    params = write_params(job, spec, every, ns)
+    remap = [f"{t}:={ns}{t}" for t in (TORQUE.split(":")[0], SPEED.split(":")[0])]
     phases: dict[str, float] = {}
 
     def phase(label: str) -> None:
@@ -518,7 +527,7 @@ def replay_once(job: Job, spec: FilterSpec, every: int, env: dict[str, str], rec
         phase("start")
         player_log = run_process(job, "replay", f"replay_{name}_player",
                                  [job.python, "-m", "kf_estimator.tools.bag_player", job.bags["robot_arm_validation"],
-                                  "--rate", "0", "--wait-timeout", "90"], timeout=300, env=env)
+                                  "--rate", "0", "--wait-timeout", "90", "--remap", *remap], timeout=300, env=env)
         phase("play")
         wait_idle([node], window=1.2)
         phase("drain")
@@ -551,7 +560,7 @@ def step_replay(job: Job, parallel: int = 1) -> None:
         if bag.exists():
             shutil.rmtree(bag)
         bag.parent.mkdir(parents=True, exist_ok=True)
-        topics = [t for spec, every in items for t in node_topics(node_name(spec, every))]
+        topics = [t for spec, every in items for t in node_topics(node_name(job, spec, every))]
         rec = start_process(job, f"replay_lane{i}_recorder",
                             [job.python, "-m", "kf_estimator.tools.bag_recorder", bag, "--topics", *topics], env)
         try:
@@ -562,7 +571,7 @@ def step_replay(job: Job, parallel: int = 1) -> None:
                     failures.append(f"bag_recorder of lane {i} exited early:\n{_tail(rec.log)}")
                     return
                 try:
-                    r = replay_once(job, spec, every, env, rec, bag)
+                    r = replay_once(job, spec, every, env, rec, bag, lane_namespace(job, i))
                 except (RuntimeError, TimeoutError, StepFailed) as exc:
                     failures.append(f"{spec.node} (correction_every {every}): {exc}")
                     continue

@@ -2,9 +2,11 @@
 
 A consistent filter's NIS over the last ``window`` corrections sums to a chi-square variable
 with D = sum of their measured entries degrees of freedom. The guard declares divergence when
-that sum exceeds ``chi2.isf(false_alarm, D)`` (default 1e-9: about one false alarm per 10^9
-windows on a correct model) - a state that is finite but far off (e.g. after a huge input)
-and no longer pulled back by the measurements. :func:`guarded_step` then resets the
+that sum is FAR outside its band: above both ``chi2.isf(false_alarm, D)`` (default 1e-9: about
+one false alarm per 10^9 windows on a correct model) and ``factor * D`` (default 100: a mean NIS
+a hundred times its expected value of 1, so the transient after a reset or a mis-tuned
+filter - reported, not reset, by the node's NIS band - does not trigger it): a state that is
+finite but far off (e.g. after a huge input) and no longer pulled back by the measurements. :func:`guarded_step` then resets the
 estimator and counts it in ``health.resets`` and ``health.extra["nis_resets"]``. (A
 non-finite state is each estimator's own guard; this one covers the finite divergence.)
 """
@@ -22,13 +24,14 @@ from .base import Estimator, StepResult
 class NISGuard:
     """Sliding sum of the last ``window`` NIS values and its chi-square alarm threshold."""
 
-    def __init__(self, window: int = 50, false_alarm: float = 1e-9) -> None:
+    def __init__(self, window: int = 50, false_alarm: float = 1e-9, factor: float = 100.0) -> None:
         if window < 1:
             raise ValueError(f"NIS guard window: expected an integer >= 1, found {window}")
         if not 0.0 < false_alarm < 1.0:
             raise ValueError(f"NIS guard false_alarm: expected a probability in (0, 1), found {false_alarm}")
         self.window = int(window)
         self.false_alarm = float(false_alarm)
+        self.factor = float(factor)
         self._values: deque[tuple[float, int]] = deque(maxlen=self.window)
         self._thresholds: dict[int, float] = {}
 
@@ -40,7 +43,7 @@ class NISGuard:
         """Alarm threshold of the NIS sum with ``dof`` degrees of freedom."""
         t = self._thresholds.get(dof)
         if t is None:
-            t = self._thresholds[dof] = float(chi2.isf(self.false_alarm, dof))
+            t = self._thresholds[dof] = max(float(chi2.isf(self.false_alarm, dof)), self.factor * dof)
         return t
 
     def update(self, nis: float, dof: int) -> bool:

@@ -3,7 +3,9 @@
 Criterion: the sum of squares of the one-step prediction errors, whitened by the current
 innovation covariance (for several outputs the covariance is re-estimated and the fit repeated
 once, which approaches MATLAB's det(E'E/N) criterion). Minimised by
-``scipy.optimize.least_squares`` (trust-region reflective, finite-difference Jacobian).
+``scipy.optimize.least_squares`` (trust-region reflective, finite-difference Jacobian), until
+an iteration lowers the loss by less than ``TOLERANCE`` (MATLAB's default 0.01 %) or after
+``MAX_ITERATIONS``.
 
 Parameterisation: all entries of (A, B, C, K[, D]) -- the full parameterisation -- in
 a well-conditioned realisation (signals scaled to unit standard deviation, states scaled to
@@ -49,6 +51,9 @@ MAX_ITERATIONS = 60
 METHOD = "trf"  # or "lm" (MINPACK)
 #: default wall-clock budget of one PEM call (seconds); the best parameters so far are kept
 BUDGET_SECONDS = 20.0
+#: stop when an iteration lowers the loss by less than this fraction: MATLAB's default
+#: SearchOptions.Tolerance of 0.01 %
+TOLERANCE = 1e-4
 
 Matrices = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
@@ -299,10 +304,10 @@ def pem(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, K: np.ndarra
 
         try:
             if METHOD == "lm":  # MINPACK: own QR (no threaded BLAS); its nfev counts Jacobian columns
-                sol = least_squares(fun, np.zeros(dz), method="lm", ftol=1e-9, xtol=1e-9, gtol=1e-9,
+                sol = least_squares(fun, np.zeros(dz), method="lm", ftol=TOLERANCE, xtol=1e-9, gtol=1e-9,
                                     max_nfev=(max_nfev or MAX_ITERATIONS) * (dz + 1))
             else:
-                sol = least_squares(fun, np.zeros(dz), method="trf", ftol=1e-9, xtol=1e-9, gtol=1e-9,
+                sol = least_squares(fun, np.zeros(dz), method="trf", ftol=TOLERANCE, xtol=1e-9, gtol=1e-9,
                                     max_nfev=max_nfev or MAX_ITERATIONS)
         except _BudgetExhausted:
             budget_hit = True

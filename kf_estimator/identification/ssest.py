@@ -8,11 +8,13 @@
    estimates x0 where that lowers the AIC, i.e. where the n extra parameters pay for
    themselves (a record that starts in motion); the chosen order's choice goes to the PEM;
 3. order choice (non-interactive): the minimum AIC over the stable candidates, then the smallest
-   order whose AIC is within one order's worth of AIC penalty (2 (m + 2 p)) of that minimum
+   order whose AIC is within one order's worth of AIC penalty (2 (m + 2 p [+ 1 with x0])) of that minimum
    (parsimony rule against the flat AIC tail of over-fitted orders);
 4. PEM refinement of the chosen order (:mod:`.pem_ss`), in discrete time or, for
-   ``domain="continuous"``, in continuous time after an inverse-ZOH conversion; the refined
-   model is kept only if it predicts better than the subspace start.
+   ``domain="continuous"``, first in discrete time (cheap evaluations) and then in continuous
+   time from the inverse-ZOH image of that fit (a warm start: few of the costly sampled
+   evaluations); the whole refinement shares one wall-clock budget (``pem_budget``) and the
+   refined model is kept only if it predicts better than the subspace start.
 
 The returned model is in innovations form: K (n, p) and noise_variance = innovation covariance
 (discrete) or innovation spectral density = discrete innovation covariance x Ts (continuous,
@@ -225,11 +227,36 @@ def _ssest(data: IOData, orders, domain: str, horizons, feedthrough: bool, initi
     method = "CVA subspace"
     if pem:
         t0 = time.perf_counter()
-        fit = pem_refine(*start[:5], data.u, data.y, Ts, domain=domain, feedthrough=feedthrough,
-                         initial_state=resolved, noise_variance=start[5], budget_seconds=pem_budget)
+        pem_start, warm = start, None
+        if cont:
+            # warm start: the discrete PEM (no sampling, no Riccati equation per evaluation) first,
+            # its inverse-ZOH image then starts the continuous PEM near its optimum (few iterations)
+            warm = pem_refine(sm.A, sm.B, sm.C, sm.D, sm.K, data.u, data.y, Ts, domain="discrete",
+                              feedthrough=feedthrough, initial_state=resolved, noise_variance=sm.noise_variance,
+                              budget_seconds=None if pem_budget is None else 0.5 * pem_budget)
+            try:
+                wAc, wBc, wKc, _ = d2c(warm.A, warm.B, warm.K, Ts)
+            except IdentificationError:
+                warm = None
+            else:
+                pem_start = (wAc, wBc, warm.C, warm.D, wKc, warm.noise_variance * Ts)
+                say(f"PEM (discrete warm start): {warm.evaluations} evaluations")
+        left = None if pem_budget is None else max(pem_budget - (time.perf_counter() - t0), 0.0)
+        try:
+            fit = pem_refine(*pem_start[:5], data.u, data.y, Ts, domain=domain, feedthrough=feedthrough,
+                             initial_state=resolved, noise_variance=pem_start[5], budget_seconds=left)
+        except IdentificationError:  # the warm start's sampled predictor is unstable: cold start
+            if warm is None:
+                raise
+            warm = None
+            fit = pem_refine(*start[:5], data.u, data.y, Ts, domain=domain, feedthrough=feedthrough,
+                             initial_state=resolved, noise_variance=start[5], budget_seconds=left)
         pem_info = {"nfev": fit.nfev, "evaluations": fit.evaluations, "message": fit.message,
                     "seconds": time.perf_counter() - t0, "budget_seconds": pem_budget,
-                    "stopped_at_budget": fit.budget_hit}
+                    "stopped_at_budget": fit.budget_hit or bool(warm is not None and warm.budget_hit),
+                    "discrete_warm_start_evaluations": None if warm is None else warm.evaluations}
+        budget_notes = [nt for nt in (warm.notes if warm is not None else []) + fit.notes if "stopped at budget" in nt]
+        notes += budget_notes  # said whether or not the refined model is kept
         cand = _model(fit.A, fit.B, fit.C, fit.D, fit.K, fit.noise_variance, model_ts, data, "ssest")
         keep = metrics.loss_function(fit.residuals) <= metrics.loss_function(E) * (1 + 1e-9)
         if keep and not _stable(fit.A, cont) and _stable(model.A, cont):
@@ -237,7 +264,7 @@ def _ssest(data: IOData, orders, domain: str, horizons, feedthrough: bool, initi
             notes.append("PEM optimum unstable: the stable subspace estimate is kept")
         if keep:
             model, E, x0, method = cand, fit.residuals, fit.x0, "CVA subspace + PEM"
-            notes += fit.notes
+            notes += [nt for nt in fit.notes if nt not in budget_notes]
             theta, cov, names = fit.theta, fit.covariance, fit.theta_names
         else:
             notes.append("PEM did not improve the prediction error: subspace estimate kept")
@@ -285,7 +312,8 @@ def _choose(rows: list[dict], m: int, p: int) -> tuple[int, str]:
     """Chosen order and the rule text (see module docstring, step 3)."""
     pool = [r for r in rows if r["stable"] and np.isfinite(r["aic"])] or rows
     best = min(pool, key=lambda r: r["aic"])
-    margin = 2.0 * (m + 2 * p)
+    # one order's worth of parameters: m + 2 p, plus one initial state when x0 is estimated
+    margin = 2.0 * (m + 2 * p + (1 if best.get("initial_state") == "estimate" else 0))
     near = [r for r in pool if r["aic"] <= best["aic"] + margin and r["order"] <= best["order"]]
     chosen = min(near, key=lambda r: r["order"])
     rule = (f"minimum AIC at order {best['order']}; smallest stable order within {margin:g} "
