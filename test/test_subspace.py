@@ -1,8 +1,6 @@
 """Simulation / prediction helpers, subspace step, PEM covariance and ssest input checks."""
 from __future__ import annotations
 
-import time
-
 import control as ct
 import numpy as np
 import pytest
@@ -165,20 +163,23 @@ def _order4_record(seed: int, N: int = 1500, x0_scale: float = 0.0):
     return IOData(u=u, y=yc.reshape(N, 1) + 0.05 * yc.std() * rng.normal(size=(N, 1)), Ts=1.0)
 
 
-def test_pem_budget_keeps_the_best_parameters_and_says_so():
-    from kf_estimator.identification.pem_ss import d2c, pem
+def test_pem_budget_keeps_the_best_parameters_and_says_so(monkeypatch):
+    import itertools
+    import types
+
+    from kf_estimator.identification import pem_ss
     data = _order4_record(5)
     sm = Subspace(data.u, data.y, (10, 20, 20)).model(4)
-    Ac, Bc, Kc, _ = d2c(sm.A, sm.B, sm.K, 1.0)   # continuous start (units per second, Ts = 1 s)
+    Ac, Bc, Kc, _ = pem_ss.d2c(sm.A, sm.B, sm.K, 1.0)   # continuous start (units per second, Ts = 1 s)
     args = (Ac, Bc, sm.C, sm.D, Kc, data.u, data.y, 1.0)
-    full = pem(*args, domain="continuous", noise_variance=sm.noise_variance, budget_seconds=None)
-    t0 = time.perf_counter()
-    cut = pem(*args, domain="continuous", noise_variance=sm.noise_variance, budget_seconds=0.05)
-    elapsed = time.perf_counter() - t0
+    full = pem_ss.pem(*args, domain="continuous", noise_variance=sm.noise_variance, budget_seconds=None)
+    clock = itertools.count(0.0, 1e-3)   # a fake wall clock: 1 ms per reading (deterministic)
+    monkeypatch.setattr(pem_ss, "time", types.SimpleNamespace(perf_counter=lambda: next(clock)))
+    cut = pem_ss.pem(*args, domain="continuous", noise_variance=sm.noise_variance, budget_seconds=0.02)
     assert cut.budget_hit and not full.budget_hit
     assert any("stopped at budget" in n for n in cut.notes)
+    # about 20 evaluations within the budget, then one Jacobian (d + 1) for the covariance
     assert cut.evaluations < full.evaluations
-    assert elapsed < 0.05 + 10.0   # the budget plus one Jacobian for the covariance (loaded machine: slack)
     loss = lambda f: float(np.sum(f.residuals ** 2))  # noqa: E731
     start = StateSpaceModel(A=Ac, B=Bc, C=sm.C, D=sm.D, K=Kc, noise_variance=sm.noise_variance)
     assert loss(full) <= loss(cut) * (1 + 1e-9)

@@ -56,23 +56,51 @@ class StatusLog:
              {kv.key: kv.value for kv in s.values}) for s in m.status if s.name.startswith(name)), 50)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "time jumps are judged against the newest stamp of ANY topic: when the torque and joint-state streams "
-    "straddle a loop boundary (separate DDS writers; at --rate 0 always, at rate 1 on a loaded machine), a "
-    "message of the old loop arriving after one of the new loop is taken as a FORWARD jump, so the node "
-    "resets back and forth (11-118 resets and 5-300 late messages in two loops) instead of once per loop"))
+def write_joint_bag(path, u: np.ndarray, y: np.ndarray, Ts: float, t0: float = 100.0) -> None:
+    """One-topic robot-arm bag: JointState effort[0] = torque u, velocity[0] = speed y at t0 + k Ts."""
+    from rosbags.rosbag2 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.LATEST)
+    T = ts.types
+    base, step = int(round(t0 * 1e9)), int(round(Ts * 1e9))
+    with Writer(path, version=8) as w:
+        conn = w.add_connection(JOINTS, T["sensor_msgs/msg/JointState"].__msgtype__, typestore=ts)
+        for k in range(len(y)):
+            t = base + k * step
+            header = T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](
+                sec=t // 1_000_000_000, nanosec=t % 1_000_000_000), frame_id="arm")
+            msg = T["sensor_msgs/msg/JointState"](header=header, name=["motor"], position=np.zeros(0),
+                                                  velocity=np.array([y[k, 0]]), effort=np.array([u[k, 0]]))
+            w.write(conn, t, ts.serialize_cdr(msg, msg.__msgtype__))
+
+
 def test_bag_looped_by_bag_player_resets_and_every_loop_is_predicted_right(ros_context, executor, tmp_path):
+    """``bag_player --loop --rate 0`` on a one-topic bag (torque in JointState.effort, speed in .velocity):
+    one reset per loop, and every complete loop's predictions equal the core's on the bag (exact)."""
     N = 300                                        # 1.5 s: each loop jumps back 1.5 s > time_jump_threshold 1 s
     u, y, _ = simulate_linsys2(N, seed=31)
     bag = tmp_path / "loop"
-    write_arm_bag(bag, u, y, 0.005)
-    per_loop = 2 * N
-    h = Harness(ros_context, executor, KalmanNode)
+    write_joint_bag(bag, u, y, 0.005)
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    params = {"qos": "reliable", "qos_depth": 0, "flush_timeout": 0.2, "inputs": [f"{JOINTS}:effort[0]"],
+              "outputs": [f"{JOINTS}:velocity[0]"]}
+    node = KalmanNode(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+    tester = rclpy.create_node("loop_tester", context=ros_context)
+    predicted: list[tuple[int, float]] = []
+    tester.create_subscription(JointState, "/kalman_node/predicted/joint_states_velocity_0", lambda m: predicted.append(
+        (m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec, m.velocity[0])),
+        QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE))
+    executor.add_node(node)
+    executor.add_node(tester)
     player = subprocess.Popen([sys.executable, "-m", "kf_estimator.tools.bag_player", str(bag), "--loop",
                                "--rate", "0", "-w", "1"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert spin_until(executor, lambda: h.node.counters.received >= 2 * per_loop + 20
-                          and h.node.counters.time_jumps >= 2, 90.0), h.node.summary()
+        assert spin_until(executor, lambda: node.counters.received >= 2 * N + 20, 90.0), node.summary()
     finally:
         player.send_signal(signal.SIGINT)
         try:
@@ -80,21 +108,55 @@ def test_bag_looped_by_bag_player_resets_and_every_loop_is_predicted_right(ros_c
         except subprocess.TimeoutExpired:
             player.kill()
             player.communicate(timeout=5)
-    spin_for(executor, 0.5)
-    h.node.flush()
+    last, deadline = -1, time.monotonic() + 20.0
+    while node.counters.received != last and time.monotonic() < deadline:   # until delivery has stopped
+        last = node.counters.received
+        spin_for(executor, 0.5)
+    node.flush()
     spin_for(executor, 0.3)
-    c = h.node.counters
-    assert c.time_jumps >= 2 and c.resets == c.time_jumps and c.late == 0 and c.rejected_total == 0
-    assert c.received == c.processed + len(h.node.buffer)
-    loops = segments(h.out["predicted"])
+    c = node.counters
+    loops = segments(predicted)
     assert len(loops) >= 3, [len(s) for s in loops]
+    assert c.time_jumps == c.resets == len(loops) - 1 and c.late == 0 and c.rejected_total == 0
+    assert c.received == c.processed and len(node.buffer) == 0
     want = core(u, y)
-    for seg in loops[:2]:                          # two complete loops, each from a fresh filter
+    for seg in loops[:-1]:                         # complete loops, each from a fresh filter
         assert [t for t, _ in seg] == [100_000_000_000 + k * TS_NS for k in range(N)]
         np.testing.assert_allclose([v for _, v in seg], want, rtol=0, atol=1e-12)
     tail = loops[-1]                               # the interrupted loop: a prefix of the same numbers
     np.testing.assert_allclose([v for _, v in tail], want[:len(tail)], rtol=0, atol=1e-12)
-    h.close()
+    for n in (node, tester):
+        executor.remove_node(n)
+        n.destroy_node()
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "ReorderBuffer.push judges time jumps against the newest stamp of ANY topic: a message of the old loop "
+    "arriving just after the first message of the new loop on another topic (two DDS writers straddling the "
+    "loop boundary; seen with bag_player --loop at rate 0 and at rate 1 under load: 11-118 resets in two "
+    "loops) is taken as a FORWARD jump and resets again, instead of being counted late"))
+def test_loop_boundary_straddled_by_two_topics_resets_once(ros_context, executor):
+    N = 300
+    u, y, _ = simulate_linsys2(N, seed=34)
+    h = Harness(ros_context, executor, KalmanNode)
+    order = [(i, k) for k in range(N) for i in (0, 1)]
+    h.send(u, y, order=order[:-1])                 # loop 1 without its last joint state
+    assert spin_until(executor, lambda: h.node.counters.received == 2 * N - 1, 20.0)
+    h.torque(100_000_000_000, u[0, 0])             # loop 2 starts on the torque topic ...
+    assert spin_until(executor, lambda: h.node.counters.received == 2 * N, 10.0)
+    h.joints(100_000_000_000 + (N - 1) * TS_NS, y[N - 1, 0])   # ... before loop 1's last joint state arrives
+    assert spin_until(executor, lambda: h.node.counters.received == 2 * N + 1, 10.0)
+    h.send(u, y, order=order[1:])                  # the rest of loop 2
+    assert spin_until(executor, lambda: h.node.counters.received == 4 * N, 20.0)
+    h.node.flush()
+    spin_for(executor, 0.2)
+    c = h.node.counters
+    try:
+        assert c.time_jumps == 1 and c.late == 1, h.node.summary()
+        loops = segments(h.out["predicted"])
+        np.testing.assert_allclose([v for _, v in loops[-1]], core(u, y), rtol=0, atol=1e-12)
+    finally:
+        h.close()
 
 
 def _clock(pub, t_ns: int) -> None:

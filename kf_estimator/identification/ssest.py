@@ -269,7 +269,7 @@ def _ssest(data: IOData, orders, domain: str, horizons, feedthrough: bool, initi
         else:
             notes.append("PEM did not improve the prediction error: subspace estimate kept")
         say(f"PEM: {fit.nfev} iterations, {fit.evaluations} evaluations, {pem_info['seconds']:.2f} s, kept={keep}"
-            + (f" (stopped at budget {pem_budget:g} s)" if fit.budget_hit else ""))
+            + (f" (stopped at budget {pem_budget:g} s)" if pem_info["stopped_at_budget"] else ""))
     base = model
     unpack = unpacker(base.n, m, p, feedthrough)
     if theta is None:
