@@ -46,6 +46,10 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.monotonic()
         try:
             log, diag = run_fuzz(ctx, ex, cls, params, args.per_topic, seed=args.seed)
+        except AssertionError as exc:   # a broken guarantee is a result, reported
+            results[name] = {"failed": str(exc).splitlines()[0] if str(exc) else "assertion failed"}
+            print(f"{cls.NODE_NAME}: FAILED {results[name]['failed']}", flush=True)
+            continue
         finally:
             ex.shutdown(timeout_sec=1.0)
             rclpy.shutdown(context=ctx)
@@ -56,9 +60,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{cls.NODE_NAME}: sent {log.sent_u} torque + {log.sent_y} joint-state messages in "
               f"{results[name]['wall_s']} s; faults {dict(sorted(log.variants.items()))}; node "
               + " ".join(f"{k}={v}" for k, v in results[name]["node"].items()), flush=True)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(results, indent=1))
-    return 0
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text(json.dumps(results, indent=1))
+    return 1 if any("failed" in r for r in results.values()) else 0
 
 
 if __name__ == "__main__":

@@ -55,6 +55,8 @@ def main(argv: list[str] | None = None) -> int:
             results["errors"][name] = f"{type(exc).__name__}: {exc}"
             traceback.print_exc()
     results["player_failures"] = bench_nodes.PLAYER_FAILURES
+    results["fixed_player"] = "bench/out/bag_player_fixed.py" if bench_nodes.patched_player() else \
+        "bag_player unchanged (the bench patch no longer applies)"
     results["seconds"] = time.perf_counter() - t_all
     results["machine"]["load_average_end"] = load_average()
     (OUT / "results.json").write_text(json.dumps(results, indent=1, default=float))

@@ -3,7 +3,7 @@
 # Every value shown is the built-in default: the node started without this file does the same.
 /**:
   ros__parameters:
-    model_file: config/models/seed000_linsys2.yaml   # absolute, or relative to the package share folder
+    model_file: config/models/robot_arm_demo.yaml    # absolute, or relative to the package share folder
     inputs: ["/robot_arm/motor_torque:wrench.torque.z"]      # one channel per model input
     outputs: ["/robot_arm/joint_states:velocity[0]"]         # one channel per model output
     # prediction_period: 0.005    # s; default: the model's Ts (required for a continuous model)

@@ -19,6 +19,7 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("RCUTILS_LOGGING_BUFFERED_STREAM", "0")
 
 REPO = Path(__file__).resolve().parents[1]
+LINSYS2 = REPO / "config/models/seed000_linsys2.yaml"  # the printed seed-000 model (known-truth data in tests)
 TORQUE = "/robot_arm/motor_torque"
 JOINTS = "/robot_arm/joint_states"
 
@@ -72,7 +73,7 @@ def simulate_linsys2(N: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, obj
     with its own innovations noise (known-truth data at Ts = 5 ms)."""
     from kf_estimator.model.model_file import load_model
 
-    model = load_model(REPO / "config/models/seed000_linsys2.yaml")
+    model = load_model(LINSYS2)
     rng = np.random.default_rng(seed)
     t = np.arange(N) * model.Ts
     u = 0.02 * np.sin(2 * np.pi * 1.3 * t) + 0.01 * np.sign(np.sin(2 * np.pi * 0.4 * t)) \
@@ -144,7 +145,9 @@ class Harness:
         from sensor_msgs.msg import JointState
         from std_msgs.msg import Float64
 
-        defaults = {"qos": "reliable", "qos_depth": 0, "flush_timeout": 0.2, "diagnostics_period": 0.2}
+        # the known-truth data of these tests come from linsys2 (simulate_linsys2), so the node runs it
+        defaults = {"model_file": str(LINSYS2), "qos": "reliable", "qos_depth": 0, "flush_timeout": 0.2,
+                    "diagnostics_period": 0.2}
         if prefix:   # the arm topics under a prefix (e.g. /r1/robot_arm/...)
             defaults.update(inputs=[f"{prefix}{TORQUE}:wrench.torque.z"], outputs=[f"{prefix}{JOINTS}:velocity[0]"])
         defaults.update(params)

@@ -49,6 +49,7 @@ class SoakResult:
     predictions_received: int = 0
     diagnostics_received: int = 0
     diagnostics_not_ok: int = 0
+    diagnostics_not_ok_other: int = 0      # not OK for another reason than the NIS mean outside its 95 % band
     diagnostics_messages: list[str] = field(default_factory=list)
     resets: int = 0
     nis_mean: float = float("nan")
@@ -132,6 +133,8 @@ def soak(node: str = "kalman", data_seconds: float = 3600.0, rate_hz: float = 10
                 res.diagnostics_received += 1
                 if st.level != DiagnosticStatus.OK:
                     res.diagnostics_not_ok += 1
+                    if any(not part.startswith("NIS mean") for part in st.message.split("; ")):
+                        res.diagnostics_not_ok_other += 1
                     if len(res.diagnostics_messages) < 10:
                         res.diagnostics_messages.append(st.message)
 

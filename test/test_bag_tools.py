@@ -22,6 +22,7 @@ from kf_estimator.estimators.factory import build_estimator
 from kf_estimator.estimators.multirate import run
 from kf_estimator.identification.metrics import fit_percent
 from kf_estimator.model.model_file import load_model
+from kf_estimator.nodes.base import DEFAULT_MODEL
 from kf_estimator.nodes.kalman_node import KalmanNode
 
 PY = sys.executable
@@ -168,7 +169,7 @@ def test_same_predictions_at_rate_1_10_and_0_and_every_message_accounted(ros_con
     """One bag replayed at rates 1, 10 and 0 (concurrently, each remapped under its own prefix into its
     own kalman_node): identical outputs, equal to the core, and every sent message accounted for."""
     bag, u, y = short_bag
-    tr = run(build_estimator("kalman", load_model(REPO / "config/models/seed000_linsys2.yaml")), u, y)
+    tr = run(build_estimator("kalman", load_model(REPO / DEFAULT_MODEL)), u, y)
     rates = {"1": "/r1", "10": "/r10", "0": "/r0"}
     harness = {r: Harness(ros_context, executor, KalmanNode, node_name=f"kalman{p[1:]}", prefix=p, flush_timeout=1.0)
                for r, p in rates.items()}
@@ -219,7 +220,7 @@ def test_one_replay_into_each_of_the_four_nodes_matches_the_core(ros_context, ex
     from kf_estimator.nodes.ukf_node import UKFNode
 
     bag, u, y = short_bag
-    model = load_model(REPO / "config/models/seed000_linsys2.yaml")
+    model = load_model(REPO / DEFAULT_MODEL)
     cases = {"kalman": (KalmanNode, {}), "ekf": (EKFNode, {}), "ukf": (UKFNode, {"alpha": 0.5, "kappa": 1.0}),
              "pf": (PFNode, {"particles": 300, "seed": 3})}
     harness = {k: Harness(ros_context, executor, cls, flush_timeout=1.0, **opts) for k, (cls, opts) in cases.items()}
@@ -274,7 +275,7 @@ def test_three_processes_validation_fit_equals_the_core(tmp_path, ros_context, e
     from kf_estimator.data.bag_reader import read_bag
 
     data = read_bag(VALIDATION, [f"{TORQUE}:wrench.torque.z"], [f"{JOINTS}:velocity[0]"])
-    tr = run(build_estimator("kalman", load_model(REPO / "config/models/seed000_linsys2.yaml")), data.u, data.y,
+    tr = run(build_estimator("kalman", load_model(REPO / DEFAULT_MODEL)), data.u, data.y,
              correction_every=every)
     params = tmp_path / "kalman.yaml"
     params.write_text("/**:\n  ros__parameters:\n    qos: reliable\n    qos_depth: 0\n    flush_timeout: 1.0\n"

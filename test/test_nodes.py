@@ -11,7 +11,7 @@ import sys
 
 import numpy as np
 import pytest
-from conftest import REPO, Harness, simulate_linsys2, spin_for, spin_until
+from conftest import LINSYS2, REPO, Harness, simulate_linsys2, spin_for, spin_until
 
 from kf_estimator.estimators.factory import build_estimator
 from kf_estimator.estimators.multirate import run
@@ -22,7 +22,7 @@ from kf_estimator.nodes.params import ParameterError
 from kf_estimator.nodes.pf_node import PFNode
 from kf_estimator.nodes.ukf_node import UKFNode
 
-MODEL = REPO / "config/models/seed000_linsys2.yaml"
+MODEL = LINSYS2  # the model the Harness runs (the known-truth data come from it)
 VALIDATION = REPO / "bags/robot_arm_validation"
 T0_NS = 100_000_000_000
 TS_NS = 5_000_000
@@ -56,12 +56,13 @@ def accounted(h: Harness, sent: int) -> None:
 
 
 def test_default_parameters_run_the_robot_arm_model(ros_context, executor):
-    """No parameters at all: the seed-000 linsys2 model on the robot-arm topics, sensor-data QoS."""
+    """No parameters at all: the robot-arm demo model (identified from bags/robot_arm_estimation) on the
+    robot-arm topics, sensor-data QoS."""
     from kf_estimator.nodes.kalman_node import KalmanNode as K
 
     node = K(context=ros_context)
     try:
-        assert node.model.name == "seed000_linsys2" and node.model.Ts == 0.005
+        assert node.model.name == "robot_arm_demo" and node.model.Ts == 0.005
         assert [c.text for c in node.input_channels] == ["/robot_arm/motor_torque:wrench.torque.z"]
         assert [c.text for c in node.output_channels] == ["/robot_arm/joint_states:velocity[0]"]
         topics = dict(node.get_publisher_names_and_types_by_node(node.get_name(), node.get_namespace()))
@@ -265,7 +266,8 @@ def test_bad_parameters_are_named(ros_context, params, name, words):
     from rclpy.parameter import Parameter
 
     with pytest.raises(ParameterError) as info:
-        KalmanNode(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
+        KalmanNode(context=ros_context, parameter_overrides=[Parameter("model_file", value=str(LINSYS2))]
+                   + [Parameter(k, value=v) for k, v in params.items()])
     text = str(info.value)
     assert text.startswith(f"parameter '{name}': expected ")
     for w in words:
@@ -276,7 +278,7 @@ def test_integers_are_accepted_where_floats_are_expected(ros_context):
     from rclpy.parameter import Parameter
 
     node = KalmanNode(context=ros_context, parameter_overrides=[
-        Parameter("reorder_window", value=0), Parameter("time_jump_threshold", value=2),
+        Parameter("model_file", value=str(LINSYS2)), Parameter("reorder_window", value=0), Parameter("time_jump_threshold", value=2),
         Parameter("R", value=[1]), Parameter("Q", value=[1, 1, 1, 1, 1, 1, 1]), Parameter("prediction_period", value=0.005)])
     try:
         assert node.values["reorder_window"] == 0.0 and isinstance(node.values["time_jump_threshold"], float)

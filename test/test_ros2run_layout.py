@@ -53,7 +53,7 @@ def test_ros2_run_finds_kalman_node_and_it_runs_on_a_bag(workspace, tmp_path, mo
     for exe in EXECUTABLES:
         path = prefix / "lib" / "kf_estimator" / exe
         assert path.is_file() and os.access(path, os.X_OK), path
-    assert (prefix / "share/kf_estimator/config/models/seed000_linsys2.yaml").is_file()
+    assert (prefix / "share/kf_estimator/config/models/robot_arm_demo.yaml").is_file()
     assert (prefix / "share/kf_estimator/config/kalman_node.yaml").is_file()
 
     env = dict(os.environ, AMENT_PREFIX_PATH=str(prefix_dir),
@@ -94,5 +94,5 @@ def test_ros2_run_finds_kalman_node_and_it_runs_on_a_bag(workspace, tmp_path, mo
     from kf_estimator.estimators.multirate import run
     from kf_estimator.model.model_file import load_model
 
-    tr = run(build_estimator("kalman", load_model(REPO / "config/models/seed000_linsys2.yaml")), u, y)
+    tr = run(build_estimator("kalman", load_model(REPO / "config/models/robot_arm_demo.yaml")), u, y)
     np.testing.assert_allclose(got, tr.y_pred[:, 0], rtol=0, atol=1e-12)

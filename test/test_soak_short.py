@@ -2,8 +2,8 @@
 
 The shortened version of ``bench/soak.py`` (same code, :mod:`soak_run`): a few seconds of 1 kHz
 known-truth data of the continuous seed-000 grey-box model. Nothing lost (every message sent is
-received and processed, every step published), /diagnostics stays OK (NIS in band, no sensor
-timeout), no reset, and the resident memory after warm-up stays flat.
+received and processed, every step published), /diagnostics raises no problem but the NIS band
+(no sensor timeout), the final NIS mean is in band, no reset, and the resident memory after warm-up stays flat.
 """
 from __future__ import annotations
 
@@ -19,7 +19,9 @@ def test_short_soak_loses_nothing_and_stays_green(node, seconds):
     assert r.sent == sent and r.received == sent and r.processed == sent
     assert r.late == 0 and r.rejected == 0 and r.buffered == 0 and r.lost == 0
     assert r.steps == seconds * 1000 and r.predictions_received == r.steps
-    assert r.diagnostics_received >= 2 and r.diagnostics_not_ok == 0, r.diagnostics_messages
+    # green: nothing but the NIS-band check may warn (a consistent filter's NIS mean leaves a 95 % band
+    # 5 % of the time: the 600 s soak measured 5.7 % of its statuses so), and the final NIS mean is in band
+    assert r.diagnostics_received >= 2 and r.diagnostics_not_ok_other == 0, r.diagnostics_messages
     assert r.resets == 0
     assert r.nis_band[0] <= r.nis_mean <= r.nis_band[1]
     assert r.rss_growth_mb < 4.0, r.rss_trace

@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 import pytest
-from conftest import JOINTS, TORQUE, Harness, simulate_linsys2, spin_for, spin_until, write_arm_bag
+from conftest import LINSYS2, JOINTS, TORQUE, Harness, simulate_linsys2, spin_for, spin_until, write_arm_bag
 
 from kf_estimator.estimators.factory import build_estimator
 from kf_estimator.estimators.multirate import run
@@ -25,7 +25,7 @@ from kf_estimator.nodes.kalman_node import KalmanNode
 
 from conftest import REPO
 
-MODEL = REPO / "config/models/seed000_linsys2.yaml"
+MODEL = LINSYS2  # the model the Harness runs (the known-truth data come from it)
 TS_NS = 5_000_000
 
 
@@ -87,7 +87,8 @@ def test_bag_looped_by_bag_player_resets_and_every_loop_is_predicted_right(ros_c
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
-    params = {"qos": "reliable", "qos_depth": 0, "flush_timeout": 0.2, "inputs": [f"{JOINTS}:effort[0]"],
+    params = {"model_file": str(LINSYS2), "qos": "reliable", "qos_depth": 0, "flush_timeout": 0.2,
+              "inputs": [f"{JOINTS}:effort[0]"],
               "outputs": [f"{JOINTS}:velocity[0]"]}
     node = KalmanNode(context=ros_context, parameter_overrides=[Parameter(k, value=v) for k, v in params.items()])
     tester = rclpy.create_node("loop_tester", context=ros_context)

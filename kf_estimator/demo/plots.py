@@ -70,22 +70,28 @@ def plot_filter(label: str, recorded: Mapping[int, Any], path: Path) -> Path:
 
 
 def plot_fit_table(rows: Sequence[Mapping[str, Any]], path: Path) -> Path:
-    """Bar chart of the seed-000 fit table (1-step vs 10-step per filter)."""
+    """Bar chart of the seed-000 fit table (1-step vs 10-step per filter); hatched bars: rows run
+    on the offline core only."""
     labels = [r["label"] for r in rows]
     x = np.arange(len(rows))
-    fig, ax = plt.subplots(figsize=(9, 3.8))
-    for i, (key, name) in enumerate((("fit_1", "1-step"), ("fit_10", "10-step (correct every 10)"))):
-        vals = [r.get(key, np.nan) for r in rows]
-        bars = ax.bar(x + (i - 0.5) * 0.38, vals, width=0.38, label=name)
-        for b, v in zip(bars, vals):
+    fig, ax = plt.subplots(figsize=(11, 3.8))
+    finite = []
+    for i, (every, name) in enumerate(((1, "1-step"), (10, "10-step (correct every 10)"))):
+        vals = [r.get(f"fit_{every}") if r.get("replayed") else r.get(f"core_{every}") for r in rows]
+        vals = [np.nan if v is None else float(v) for v in vals]
+        finite += [v for v in vals if np.isfinite(v)]
+        bars = ax.bar(x + (i - 0.5) * 0.38, vals, width=0.38, label=name, color=f"C{i}")
+        for b, v, r in zip(bars, vals, rows):
+            if not r.get("replayed"):
+                b.set_hatch("//")
             if np.isfinite(v):
                 ax.text(b.get_x() + b.get_width() / 2, v, f"{v:.1f}", ha="center", va="bottom", fontsize=7)
     ax.set_xticks(x, labels, rotation=20, ha="right", fontsize=8)
     ax.set_ylabel("fit % (MATLAB compare)")
-    finite = [r.get(k) for r in rows for k in ("fit_1", "fit_10") if r.get(k) is not None and np.isfinite(r.get(k))]
     if finite:
         ax.set_ylim(max(0.0, min(finite) - 10.0), 100.0)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, title="hatched: offline core only", title_fontsize=7, loc="upper left",
+              bbox_to_anchor=(1.0, 1.0))
     ax.grid(alpha=0.3, axis="y")
     ax.set_title("Seed 000: online prediction fit per filter (node replays of the validation bag)")
     return _save(fig, path)

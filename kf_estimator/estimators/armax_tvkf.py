@@ -245,13 +245,16 @@ class ArmaxTVKF(Estimator):
     def _guarded_rls_update(self, u: np.ndarray) -> bool:
         """The RLS update with (u(k), y(k)); False (and the estimator reset, counted) when it diverged.
 
-        Huge (finite) data can overflow theta or the RLS covariance to Inf/NaN, after which the
-        C-polynomial projection's root finding raises; reset instead of failing or going on with NaNs.
+        Huge (finite) data can overflow theta, the RLS covariance or the sums behind
+        ``parameter_variances`` to Inf/NaN, after which root finding / pinv raise; reset instead of
+        failing or going on with NaNs.
         """
         try:
             with np.errstate(over="ignore", invalid="ignore"):
                 self.rls.update(u, self._y_meas)
-            ok = bool(np.all(np.isfinite(self.rls.theta)) and np.all(np.isfinite(self.rls.P)))
+            # theta, P and the sandwich-covariance sums (parameter_variances) must all stay finite
+            ok = all(bool(np.all(np.isfinite(a))) for a in (self.rls.theta, self.rls.P, getattr(self.rls, "_M", 0.0),
+                                                           getattr(self.rls, "_H", 0.0)))
         except (np.linalg.LinAlgError, ValueError):
             ok = False
         if not ok:

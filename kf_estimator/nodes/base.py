@@ -83,7 +83,7 @@ from .diagnostics import Counters, NISWindow, RateMeter, StepTimer
 from .params import ParameterError, ParamSpec, declare, matrix_param, unknown_names, validate_all
 from .scheduler import INPUT, MEASUREMENT, InputHold, ReorderBuffer, SensorWatch, Step, Verdict, seconds_to_ns
 
-DEFAULT_MODEL = "config/models/seed000_linsys2.yaml"
+DEFAULT_MODEL = "config/models/robot_arm_demo.yaml"
 DEFAULT_INPUTS = ["/robot_arm/motor_torque:wrench.torque.z"]
 DEFAULT_OUTPUTS = ["/robot_arm/joint_states:velocity[0]"]
 
