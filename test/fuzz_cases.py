@@ -11,8 +11,8 @@ faulty stamps. What the node must do with each (:data:`EXPECT`):
     empty_velocity     joints   rejected_missing_field   (JointState with no velocity)
     zero_stamp         both     rejected_bad_stamp
     huge (1e300)       both     processed (finite: the estimator's guards deal with it)
-    extra_names        joints   processed (name has 2 entries, velocity 1; velocity[0] exists)
-    long_velocity      joints   processed (velocity has 3 entries, name 1)
+    extra_names        joints   rejected_bad_length (name has 2 entries, velocity 1)
+    long_velocity      joints   rejected_bad_length (velocity has 3 entries, name 1)
     late (extra)       joints   late (stamp 0.3 s back: < time_jump_threshold, already processed)
     duplicate (extra)  joints   processed and superseded (same stamp twice)
     future (extra)     joints   processed; 2 time jumps (forward to it, backward after it)
@@ -38,8 +38,9 @@ REPLACE_U = ("nan", "inf", "-inf", "huge", "zero_stamp")
 REPLACE_Y = ("nan", "inf", "-inf", "huge", "zero_stamp", "empty_velocity", "extra_names", "long_velocity")
 EXTRA_Y = ("late", "duplicate", "future")
 EXPECT = {"nan": "non_finite", "inf": "non_finite", "-inf": "non_finite", "empty_velocity": "missing_field",
-          "zero_stamp": "bad_stamp", "huge": "processed", "extra_names": "processed", "long_velocity": "processed",
+          "zero_stamp": "bad_stamp", "huge": "processed", "extra_names": "bad_length", "long_velocity": "bad_length",
           "late": "late", "duplicate": "processed", "future": "processed"}
+REASONS = ("non_finite", "missing_field", "bad_stamp", "bad_length")
 VALUE = {"nan": float("nan"), "inf": float("inf"), "-inf": float("-inf"), "huge": 1e300}
 
 
@@ -60,10 +61,10 @@ class FuzzLog:
 
     def expected(self) -> dict[str, int]:
         """Expected counters: rejected by reason, late, superseded, time_jumps (stream only)."""
-        out = {"non_finite": 0, "missing_field": 0, "bad_stamp": 0, "late": 0, "processed": 0}
+        out = {r: 0 for r in REASONS} | {"late": 0, "processed": 0}
         for v, n in self.variants.items():
             out[EXPECT[v]] += n
-        out["processed"] = self.sent - out["non_finite"] - out["missing_field"] - out["bad_stamp"] - out["late"]
+        out["processed"] = self.sent - sum(out[r] for r in REASONS) - out["late"]
         out["superseded"] = self.variants.get("duplicate", 0)
         out["time_jumps"] = 2 * self.variants.get("future", 0)
         return out

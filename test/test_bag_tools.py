@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import JOINTS, REPO, TORQUE, Harness, simulate_linsys2, spin_for, spin_until, write_arm_bag
+from conftest import JOINTS, LINSYS2, REPO, TORQUE, Harness, simulate_linsys2, spin_for, spin_until, write_arm_bag
 
 from kf_estimator.estimators.factory import build_estimator
 from kf_estimator.estimators.multirate import run
@@ -169,7 +169,7 @@ def test_same_predictions_at_rate_1_10_and_0_and_every_message_accounted(ros_con
     """One bag replayed at rates 1, 10 and 0 (concurrently, each remapped under its own prefix into its
     own kalman_node): identical outputs, equal to the core, and every sent message accounted for."""
     bag, u, y = short_bag
-    tr = run(build_estimator("kalman", load_model(REPO / DEFAULT_MODEL)), u, y)
+    tr = run(build_estimator("kalman", load_model(LINSYS2)), u, y)   # the Harness's model
     rates = {"1": "/r1", "10": "/r10", "0": "/r0"}
     harness = {r: Harness(ros_context, executor, KalmanNode, node_name=f"kalman{p[1:]}", prefix=p, flush_timeout=1.0)
                for r, p in rates.items()}
@@ -220,7 +220,7 @@ def test_one_replay_into_each_of_the_four_nodes_matches_the_core(ros_context, ex
     from kf_estimator.nodes.ukf_node import UKFNode
 
     bag, u, y = short_bag
-    model = load_model(REPO / DEFAULT_MODEL)
+    model = load_model(LINSYS2)                      # the Harness's model (the data come from it)
     cases = {"kalman": (KalmanNode, {}), "ekf": (EKFNode, {}), "ukf": (UKFNode, {"alpha": 0.5, "kappa": 1.0}),
              "pf": (PFNode, {"particles": 300, "seed": 3})}
     harness = {k: Harness(ros_context, executor, cls, flush_timeout=1.0, **opts) for k, (cls, opts) in cases.items()}
@@ -311,3 +311,66 @@ def test_three_processes_validation_fit_equals_the_core(tmp_path, ros_context, e
     fit_node, fit_core = fit_percent(data.y, y_pred)[0], fit_percent(data.y, tr.y_pred)[0]
     assert abs(fit_node - fit_core) < 1e-9
     print(f"correction_every={every}: node fit {fit_node:.6f} %, core fit {fit_core:.6f} %")
+
+
+def test_default_parameters_give_the_same_numbers_at_rate_0_and_1(ros_context, executor, tmp_path):
+    """Cross-topic arrival skew does not matter (per-topic watermark): one 1000-step bag (2000 messages)
+    replayed at rate 0 and rate 1 into kalman_nodes with the default time parameters (reorder_window,
+    flush_timeout, time_jump_threshold, model; only the topics remapped and correction_every 1 / 10):
+    every message processed, none late, and the predictions and innovations equal the offline core's
+    (so equal across rates) to 1e-12. The subscriptions are reliable keep-all (qos: reliable,
+    qos_depth: 0): with the default best-effort sensor_data QoS a node that falls behind a rate-0
+    replay loses messages in DDS (measured: 230 of 2000 received), which no scheduling can recover."""
+    import rclpy
+    from rclpy.parameter import Parameter
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import JointState
+
+    N = 1000
+    u, y, _ = simulate_linsys2(N, seed=13)
+    bag = tmp_path / "skew"
+    write_arm_bag(bag, u, y, 0.005)
+    model = load_model(REPO / DEFAULT_MODEL)        # the nodes run their default model
+    qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+    tester = rclpy.create_node("skew_tester", context=ros_context)
+    executor.add_node(tester)
+    nodes, out = {}, {}
+    for rate in ("0", "1"):
+        for every in (1, 10):
+            name, prefix = f"skew_r{rate}_e{every}", f"/d{rate}"
+            nodes[rate, every] = KalmanNode(context=ros_context, node_name=name, parameter_overrides=[
+                Parameter("inputs", value=[f"{prefix}{TORQUE}:wrench.torque.z"]),
+                Parameter("outputs", value=[f"{prefix}{JOINTS}:velocity[0]"]),
+                Parameter("correction_every", value=every), Parameter("qos", value="reliable"),
+                Parameter("qos_depth", value=0)])
+            executor.add_node(nodes[rate, every])
+            out[rate, every] = {"predicted": [], "innovation": []}
+            for key in ("predicted", "innovation"):
+                tester.create_subscription(JointState, f"/{name}/{key}/joint_states_velocity_0",
+                                           lambda m, o=out[rate, every][key]: o.append(m.velocity[0]), qos)
+    plays = {r: subprocess.Popen([PY, "-m", "kf_estimator.tools.bag_player", str(bag), "--rate", r, "-w", "2",
+                                  "--remap", f"{TORQUE}:=/d{r}{TORQUE}", f"{JOINTS}:=/d{r}{JOINTS}"],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for r in ("0", "1")}
+    try:
+        assert spin_until(executor, lambda: all(p.poll() is not None for p in plays.values()), 60.0)
+        for p in plays.values():
+            stdout, stderr = p.communicate(timeout=5)
+            assert p.returncode == 0 and sum(sent_counts(stdout).values()) == 2 * N, stderr
+        assert spin_until(executor, lambda: all(len(o["predicted"]) == N for o in out.values()), 30.0), \
+            [n.summary() for n in nodes.values()]
+        spin_for(executor, 0.2)
+        for (rate, every), node in nodes.items():
+            c = node.counters
+            assert (c.received, c.processed, c.late, c.rejected_total) == (2 * N, 2 * N, 0, 0), (rate, every,
+                                                                                                 node.summary())
+            tr = run(build_estimator("kalman", model), u, y, correction_every=every)
+            np.testing.assert_allclose(out[rate, every]["predicted"], tr.y_pred[:, 0], rtol=0, atol=1e-12)
+            np.testing.assert_allclose(out[rate, every]["innovation"], tr.innovation[tr.corrected, 0],
+                                       rtol=0, atol=1e-12)
+    finally:
+        for p in plays.values():
+            if p.poll() is None:
+                p.kill()
+        for n in list(nodes.values()) + [tester]:
+            executor.remove_node(n)
+            n.destroy_node()

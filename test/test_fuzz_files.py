@@ -54,7 +54,7 @@ def _mutations() -> st.SearchStrategy:
                            bad_values).filter(lambda t: not (t[0] in ("Ts",) and t[1] == 3.5)
                                               and not (t[0] in ("A", "noise_variance") and t[1] == 3.5)
                                               and not (t[0] == "name" and t[1] == "a string")).map(
-        lambda t: ("type", t[0], lambda d, t=t: d.__setitem__(t[0], t[1]), ["expected", "found"]))
+        lambda t: ("type", t[0], lambda d, t=t: d.__setitem__(t[0], t[1]), ["found"]))
 
     def poke(d, k, i, j, v):
         rows = d[k]
@@ -173,9 +173,6 @@ def test_unknown_parameter_is_refused_by_name(tmp_path_factory, capfd, name):
     assert f"unknown parameter '{name}'" in _main_error(capfd, f)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "a list mixing types (Q: [1, 'a']) fails in rcl's YAML parser: run_node prints rcl's text, which gives a "
-    "line number but not the parameter name"))
 def test_mixed_type_list_names_the_parameter(tmp_path, capfd):
     f = tmp_path / "params.yaml"
     f.write_text("/**:\n  ros__parameters:\n    Q: [1, 'a']\n")
@@ -296,3 +293,19 @@ def test_identify_on_a_bad_bag_gives_one_error_line(tmp_path, capfd, good_bags, 
     assert rc == 2 and len(lines) == 1 and lines[0].startswith("identify: error: "), lines
     for w in words:   # a tuple: any of these words
         assert any(a in lines[0] for a in (w if isinstance(w, tuple) else (w,))), lines[0]
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "rcl drops an empty YAML sequence: 'R: []' in a params file leaves R unset, so the node silently runs "
+    "on the model's R instead of refusing the empty list"))
+def test_empty_list_in_params_file_is_refused(tmp_path):
+    f = tmp_path / "params.yaml"
+    f.write_text("/**:\n  ros__parameters:\n    R: []\n")
+    proc = subprocess.Popen([sys.executable, "-m", "kf_estimator.nodes.kalman_node", "--ros-args", "--params-file",
+                             str(f)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _, err = proc.communicate(timeout=10)
+    except subprocess.TimeoutExpired:            # it started: the bad value was accepted
+        proc.kill()
+        _, err = proc.communicate(timeout=5)
+    assert proc.returncode == 2 and "parameter 'R'" in err, err

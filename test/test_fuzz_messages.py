@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from conftest import Harness, spin_until
 
-from fuzz_cases import fuzz, recover
+from fuzz_cases import REASONS, fuzz, recover
 from kf_estimator.nodes.armax_rls_node import ArmaxRlsNode
 from kf_estimator.nodes.ekf_node import EKFNode
 from kf_estimator.nodes.kalman_node import KalmanNode
@@ -45,7 +45,7 @@ def run_fuzz(ctx, executor, node_cls, params, per_topic: int, seed: int = 0):
         c, want = node.counters, log.expected()
         assert c.received == log.sent
         assert len(node.buffer) == 0
-        assert c.rejected == {r: want[r] for r in ("non_finite", "missing_field", "bad_stamp")}, log.variants
+        assert c.rejected == {r: want[r] for r in REASONS}, log.variants
         assert c.late == want["late"]
         assert c.processed == want["processed"]
         assert c.processed + c.late + c.rejected_total == log.sent            # sent = processed + rejected
@@ -55,7 +55,7 @@ def run_fuzz(ctx, executor, node_cls, params, per_topic: int, seed: int = 0):
         node.publish_diagnostics()
         assert spin_until(executor, lambda: h.diagnostics.get("received") == str(log.sent), 10.0), h.diagnostics
         d = h.diagnostics
-        for reason in ("non_finite", "missing_field", "bad_stamp"):
+        for reason in REASONS:
             assert d[f"rejected_{reason}"] == str(want[reason])
         assert d["late"] == str(want["late"]) and d["processed"] == str(want["processed"])
         assert d["rejected"] == str(c.rejected_total) and d["time_jumps"] == str(want["time_jumps"])
@@ -82,10 +82,6 @@ def test_fuzzed_messages_are_all_accounted_for(ros_context, executor, node_cls, 
         assert log.variants.get(variant, 0) > 0, (variant, log.variants)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "EstimatorNode.on_message does not check sensor_msgs/JointState array lengths: a message whose "
-    "velocity has 1 entry but name 2 (or velocity 3, name 1) is used instead of being rejected "
-    "with its own reason"))
 def test_joint_state_with_mismatched_name_and_velocity_lengths_is_rejected(ros_context, executor):
     from sensor_msgs.msg import JointState
 
@@ -99,15 +95,12 @@ def test_joint_state_with_mismatched_name_and_velocity_lengths_is_rejected(ros_c
             msg.name, msg.velocity = names, vel
             h.pub_y.publish(msg)
         assert spin_until(executor, lambda: h.node.counters.received == 2, 10.0)
-        assert h.node.counters.rejected_total == 2 and h.node.counters.processed == 0
+        assert h.node.counters.rejected == {"non_finite": 0, "missing_field": 0, "bad_stamp": 0, "bad_length": 2}
+        assert h.node.counters.processed == 0
     finally:
         h.close()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "EstimatorNode.advance calls estimator.step directly, without the NIS divergence guard "
-    "(kf_estimator.estimators.guard.guarded_step): after a huge but finite input the state stays finite "
-    "and far off, is never reset, and the node goes on publishing useless predictions"))
 def test_diverged_filter_is_reset_counted_and_reported(ros_context, executor):
     from conftest import simulate_linsys2
 
@@ -121,7 +114,7 @@ def test_diverged_filter_is_reset_counted_and_reported(ros_context, executor):
             h.wait_predicted(400)
         h.node.publish_diagnostics()
         assert spin_until(executor, lambda: h.diagnostics.get("steps") == "400", 10.0)
-        assert int(h.diagnostics["resets"]) >= 1
+        assert int(h.diagnostics["resets"]) >= 1 and int(h.diagnostics["divergence_resets"]) >= 1
         assert np.mean(h.out["nis"][-100:]) < 3.0
     finally:
         h.close()

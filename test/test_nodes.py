@@ -154,6 +154,23 @@ def test_shuffled_cross_topic_arrival_is_reordered(ros_context, executor):
     accounted(h, 400)
 
 
+@pytest.mark.parametrize("first", [0, 1], ids=["torque-first", "joints-first"])
+def test_cross_topic_skew_beyond_the_window_loses_nothing(ros_context, executor, first):
+    """One topic's whole stream (1 s of stamps, 20 x reorder_window) arrives before the other's:
+    the per-topic watermark still gives exactly the core's steps, nothing late (was: all of the
+    second topic late under a single newest-stamp watermark)."""
+    u, y, _ = simulate_linsys2(200, seed=14)
+    h = Harness(ros_context, executor, KalmanNode, flush_timeout=5.0)
+    h.send(u, y, order=[(first, k) for k in range(200)])
+    assert spin_until(executor, lambda: h.node.counters.received == 200, 10.0)   # all of one topic taken
+    h.send(u, y, order=[(1 - first, k) for k in range(200)])
+    h.wait_predicted(200)
+    spin_for(executor, 0.1)
+    check_against_core(h, core("kalman", u, y), 200)
+    assert h.node.counters.late == 0
+    accounted(h, 400)
+
+
 def test_late_message_is_counted_not_used(ros_context, executor):
     u, y, _ = simulate_linsys2(100, seed=5)
     h = Harness(ros_context, executor, KalmanNode)

@@ -147,3 +147,44 @@ def test_parameter_validation_names_the_parameter():
     assert matrix_param("Q", [1, 0, 0, 2], [2]) == [[1.0, 0.0], [0.0, 2.0]]
     with pytest.raises(ParameterError, match=r"2 numbers \(diagonal\) or 4 \(2 x 2, row-major\)"):
         matrix_param("Q", [1, 2, 3], [2])
+
+
+def test_per_topic_watermark_makes_release_independent_of_cross_topic_skew():
+    """Two topics, the second delivered entirely after the first (skew 1 s >> window 20 ms): the
+    same steps as in-order arrival; a silent topic stops holding steps back when named."""
+    items = {"/u": [(T0 + k * P, INPUT, ("u", k)) for k in range(200)],
+             "/y": [(T0 + k * P, MEASUREMENT, ("y", k)) for k in range(200)]}
+
+    def run(order):
+        buf = ReorderBuffer(P, window=20 * MS, jump=10_000 * MS, topics=["/u", "/y"])
+        out = []
+        for topic, (stamp, rank, payload) in order:
+            assert buf.push(stamp, rank, payload, topic) is Verdict.BUFFERED
+            out += [(s.k, [i.payload for i in s.items]) for s in buf.release()]
+        return out + [(s.k, [i.payload for i in s.items]) for s in buf.release(flush=True)]
+
+    in_order = [(t, items[t][k]) for k in range(200) for t in ("/u", "/y")]
+    skewed = [("/u", x) for x in items["/u"]] + [("/y", x) for x in items["/y"]]
+    reference = run(in_order)
+    assert reference == [(k, [("u", k), ("y", k)]) for k in range(200)]
+    assert run(skewed) == reference
+    buf = ReorderBuffer(P, window=0, jump=10_000 * MS, topics=["/u", "/y"])
+    for stamp, rank, payload in items["/u"][:10]:
+        buf.push(stamp, rank, payload, "/u")
+    assert buf.release() == []                      # /y has not delivered: everything waits
+    assert [s.k for s in buf.release(silent=["/y"])] == list(range(9))
+
+
+def test_straggler_of_the_old_timeline_is_late_not_a_second_jump():
+    buf = ReorderBuffer(P, window=0, jump=1000 * MS, topics=["/u", "/y"])
+    for k in range(300):
+        buf.push(T0 + k * P, INPUT, k, "/u")
+        if k < 299:
+            buf.push(T0 + k * P, MEASUREMENT, k, "/y")
+    assert buf.push(T0, INPUT, "loop 2", "/u") is Verdict.JUMP_BACK
+    buf.release(flush=True)
+    buf.restart(straggling=True)
+    assert buf.push(T0, INPUT, "loop 2", "/u") is Verdict.BUFFERED
+    assert buf.push(T0 + 299 * P, MEASUREMENT, "loop 1 straggler", "/y") is Verdict.LATE
+    assert buf.push(T0, MEASUREMENT, "loop 2", "/y") is Verdict.BUFFERED      # /y follows
+    assert buf.push(T0 + 1500 * MS, MEASUREMENT, "now a jump", "/y") is Verdict.JUMP_FORWARD

@@ -112,14 +112,15 @@ def test_bag_looped_by_bag_player_resets_and_every_loop_is_predicted_right(ros_c
     last, deadline = -1, time.monotonic() + 20.0
     while node.counters.received != last and time.monotonic() < deadline:   # until delivery has stopped
         last = node.counters.received
-        spin_for(executor, 0.5)
+        spin_for(executor, 1.0)
     node.flush()
-    spin_for(executor, 0.3)
     c = node.counters
+    assert c.received == c.processed and len(node.buffer) == 0
+    spin_for(executor, 0.5)
     loops = segments(predicted)
     assert len(loops) >= 3, [len(s) for s in loops]
     assert c.time_jumps == c.resets == len(loops) - 1 and c.late == 0 and c.rejected_total == 0
-    assert c.received == c.processed and len(node.buffer) == 0
+    assert c.received == c.processed + len(node.buffer)
     want = core(u, y)
     for seg in loops[:-1]:                         # complete loops, each from a fresh filter
         assert [t for t, _ in seg] == [100_000_000_000 + k * TS_NS for k in range(N)]
@@ -131,11 +132,6 @@ def test_bag_looped_by_bag_player_resets_and_every_loop_is_predicted_right(ros_c
         n.destroy_node()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "ReorderBuffer.push judges time jumps against the newest stamp of ANY topic: a message of the old loop "
-    "arriving just after the first message of the new loop on another topic (two DDS writers straddling the "
-    "loop boundary; seen with bag_player --loop at rate 0 and at rate 1 under load: 11-118 resets in two "
-    "loops) is taken as a FORWARD jump and resets again, instead of being counted late"))
 def test_loop_boundary_straddled_by_two_topics_resets_once(ros_context, executor):
     N = 300
     u, y, _ = simulate_linsys2(N, seed=34)
@@ -281,9 +277,6 @@ def test_incompatible_qos_publisher_is_logged(ros_context, executor, capfd):
     h.close()
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "EstimatorNode._subscribe passes no event_callbacks: the incompatible-QoS event is only logged by "
-    "rclpy's default handler, not counted in diagnostics nor shown in the /diagnostics status"))
 def test_incompatible_qos_publisher_is_reported_on_diagnostics(ros_context, executor):
     h = Harness(ros_context, executor, KalmanNode, qos="reliable")
     log = StatusLog(h)

@@ -134,8 +134,8 @@ def _topic_list(topics: list[TopicSummary]) -> str:
     return ", ".join(f"{t.name} ({t.msgtype}, {t.count} msgs)" for t in topics) or "none"
 
 
-def _stamp_ns(msg: object) -> int | None:
-    """header.stamp in nanoseconds, or None for a message without a header."""
+def stamp_ns(msg: object) -> int | None:
+    """header.stamp in nanoseconds, or None for a message without a header (rosbags or rclpy message)."""
     if "header" not in field_names(msg):
         return None
     stamp = msg.header.stamp  # type: ignore[attr-defined]
@@ -167,7 +167,7 @@ def read_series(path: str | os.PathLike, channels: Sequence[Channel | str]) -> l
         values: list[list[float]] = [[] for _ in chans]
         for connection, t_recv, raw in reader.messages(connections=connections):
             msg = reader.deserialize(raw, connection.msgtype)
-            stamp = _stamp_ns(msg)
+            stamp = stamp_ns(msg)
             topic = connection.topic
             has_header[topic] = has_header[topic] and stamp is not None
             stamps[topic].append(t_recv if stamp is None else stamp)

@@ -7,8 +7,8 @@ Estimator: :mod:`kf_estimator.estimators.armax_tvkf` (factory kind ``"armax"``).
 config/armax_rls_node.yaml) runs without a model: then ``orders`` and ``prediction_period`` (the
 ARMAX sample time) are required. A model file with an ARMAX ``polynomial`` (e.g. from
 ``identify`` with method armax) gives theta(0), the orders and sigma^2(0) unless the parameters
-set them; a model without one gives only Ts and the signal names. Note the base's default
-model_file is the state-space seed model: set ``model_file: ""`` when running without one.
+set them; a model without one gives only Ts and the signal names. Unlike the other nodes,
+``model_file`` defaults to ``""`` here (:attr:`ArmaxRlsNode.DEFAULTS`).
 
 Topics in addition to the base's (all on every step, after ~/predicted of the same step):
 
@@ -40,6 +40,7 @@ class ArmaxRlsNode(EstimatorNode):
 
     NODE_NAME = "armax_rls_node"
     ESTIMATOR = "armax"
+    DEFAULTS = {"model_file": ""}   # no state-space seed model: the ARMAX orders come from the parameters
     PARAMETERS = (
         ParamSpec("orders", "float_list", None, "ARMAX orders [na, nb, nc, nk] (integers; default: the model file's)",
                   optional=True),

@@ -57,13 +57,14 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar, Sequence
 
 import numpy as np
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
@@ -71,16 +72,18 @@ from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 from std_srvs.srv import Trigger
 
+from ..data.bag_reader import stamp_ns
 from ..data.channels import Channel, ChannelError, parse_channel, read_channel
 from ..estimators.base import Estimator, StepResult
 from ..estimators.factory import build_estimator
+from ..estimators.guard import NISGuard, guarded_step
 from ..estimators.multirate import is_correction_step
 from ..model.model_file import ModelFileError, load_model
 from ..model.statespace import StateSpaceModel
 from ..share import share_path
 from . import messages
 from .diagnostics import Counters, NISWindow, RateMeter, StepTimer
-from .params import ParameterError, ParamSpec, declare, matrix_param, unknown_names, validate_all
+from .params import ParameterError, ParamSpec, declare, describe, matrix_param, unknown_names, validate_all
 from .scheduler import INPUT, MEASUREMENT, InputHold, ReorderBuffer, SensorWatch, Step, Verdict, seconds_to_ns
 
 DEFAULT_MODEL = "config/models/robot_arm_demo.yaml"
@@ -154,6 +157,7 @@ class EstimatorNode(Node):
     NODE_NAME: ClassVar[str] = "estimator_node"
     ESTIMATOR: ClassVar[str] = "kalman"
     PARAMETERS: ClassVar[tuple[ParamSpec, ...]] = ()
+    DEFAULTS: ClassVar[dict[str, Any]] = {}   # this node's defaults of COMMON parameters (name -> value)
 
     # -- extension points --------------------------------------------------------------
     def estimator_options(self, values: dict[str, Any]) -> dict[str, Any]:
@@ -168,12 +172,20 @@ class EstimatorNode(Node):
         """The estimator for ``model`` at ``period`` s (None: the model's Ts) with ``options``."""
         return build_estimator(self.ESTIMATOR, model, prediction_period=period, **options)
 
+    @classmethod
+    def common_specs(cls) -> tuple[ParamSpec, ...]:
+        """:data:`COMMON` with this node's :attr:`DEFAULTS` applied."""
+        unknown = set(cls.DEFAULTS) - {s.name for s in COMMON}
+        if unknown:  # pragma: no cover - programming error
+            raise ValueError(f"{cls.__name__}.DEFAULTS names no common parameter: {sorted(unknown)}")
+        return tuple(replace(s, default=cls.DEFAULTS[s.name]) if s.name in cls.DEFAULTS else s for s in COMMON)
+
     # -- set-up --------------------------------------------------------------------------
     def __init__(self, *, context: Any = None, parameter_overrides: list | None = None,
                  node_name: str | None = None, namespace: str | None = None) -> None:
         super().__init__(node_name or self.NODE_NAME, context=context, namespace=namespace,
                          parameter_overrides=parameter_overrides)
-        specs = COMMON + tuple(self.PARAMETERS)
+        specs = self.common_specs() + tuple(self.PARAMETERS)
         raw = declare(self, specs)
         unknown = unknown_names(specs, self._parameter_overrides)
         if unknown:
@@ -200,12 +212,17 @@ class EstimatorNode(Node):
         self.nis = NISWindow()
         self.hold = InputHold(self.model.m)
         self.buffer = ReorderBuffer(self.period_ns, seconds_to_ns(v["reorder_window"]),
-                                    seconds_to_ns(v["time_jump_threshold"]))
+                                    seconds_to_ns(v["time_jump_threshold"]), topics=list(self.groups))
+        self.guard = NISGuard()
+        self._reported_guard_resets = 0
+        self.qos_events: dict[str, str] = {}          # topic -> last incompatible policy
         self.watch = SensorWatch([g.topic for g in self.groups.values() if g.outputs],
                                  seconds_to_ns(v["sensor_timeout"]))
         self.timed_out: list[str] = []
         self.last_step: int | None = None
         self.last_arrival = time.monotonic()
+        self.arrival_of: dict[str, float] = {}        # topic -> steady-clock time of its last message
+        self._timeline_start: float | None = None     # steady-clock time of the timeline's first message
         self._tick_k = 0
         self._tick_last: int | None = None
         self._pending_y = np.full(self.model.p, np.nan)
@@ -311,9 +328,21 @@ class EstimatorNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
 
     def _subscribe(self, group: TopicGroup) -> Any:
+        events = SubscriptionEventCallbacks(
+            incompatible_qos=lambda info, g=group: self._guarded(g.topic, self._on_incompatible_qos, g, info))
         return self.create_subscription(group.cls, group.topic,
                                         lambda msg, g=group: self._guarded(g.topic, self.on_message, g, msg),
-                                        self._qos_in())
+                                        self._qos_in(), event_callbacks=events)
+
+    def _on_incompatible_qos(self, group: TopicGroup, info: Any) -> None:
+        """rclpy's requested-incompatible-QoS event: counted, logged, and shown on /diagnostics."""
+        kind = getattr(info.last_policy_kind, "name", str(info.last_policy_kind))
+        with self._lock:
+            self.counters.incompatible_qos += 1
+            self.qos_events[group.topic] = kind
+        self.get_logger().warning(
+            f"{group.topic}: a publisher offers incompatible QoS (last incompatible policy: {kind}); its messages "
+            f"never reach this node (subscription qos '{self.values['qos']}'); counted in incompatible_qos")
 
     def _guarded(self, where: str, fn: Any, *args: Any) -> None:
         """Run a callback; an unexpected exception is counted and logged (throttled), never fatal."""
@@ -333,6 +362,14 @@ class EstimatorNode(Node):
         with self._lock:
             self.counters.received += 1
             self.last_arrival = time.monotonic()
+            self.arrival_of[group.topic] = self.last_arrival
+            if self._timeline_start is None:
+                self._timeline_start = self.last_arrival
+            bad = messages.length_mismatch(msg)
+            if bad:
+                self.counters.reject("bad_length")
+                self._warn(f"{group.topic}: message rejected: {bad}")
+                return
             try:
                 ins = [(i, read_channel(msg, ch)) for i, ch in group.inputs]
                 outs = [(i, read_channel(msg, ch)) for i, ch in group.outputs]
@@ -349,7 +386,7 @@ class EstimatorNode(Node):
             self.counters.non_finite_values += finite.count(False)
             ins = [(i, x) for i, x in ins if math.isfinite(x)]
             outs = [(i, x) for i, x in outs if math.isfinite(x)]
-            stamp = messages.stamp_ns(msg) if group.stamped else self.get_clock().now().nanoseconds
+            stamp = stamp_ns(msg) if group.stamped else self.get_clock().now().nanoseconds
             if stamp is None or stamp <= 0:
                 self.counters.reject("bad_stamp")
                 self._warn(f"{group.topic}: message rejected: header stamp {stamp} ns is not set")
@@ -364,7 +401,8 @@ class EstimatorNode(Node):
 
     def _buffer(self, stamp: int, payload: Payload) -> None:
         rank = INPUT if payload.inputs else MEASUREMENT
-        verdict = self.buffer.push(stamp, rank, payload)
+        topic = payload.group.topic
+        verdict = self.buffer.push(stamp, rank, payload, topic)
         if verdict in (Verdict.JUMP_BACK, Verdict.JUMP_FORWARD):
             newest = self.buffer.newest
             self.get_logger().warning(
@@ -372,14 +410,25 @@ class EstimatorNode(Node):
                 f"{payload.group.topic} stamp {stamp * 1e-9:.6f} s after {newest * 1e-9:.6f} s; "
                 "resetting the estimator")
             self.counters.time_jumps += 1
-            self.restart()
-            verdict = self.buffer.push(stamp, rank, payload)
+            self.restart(straggling=verdict is Verdict.JUMP_BACK)
+            self._timeline_start = self.last_arrival
+            verdict = self.buffer.push(stamp, rank, payload, topic)
         if verdict is Verdict.LATE:
             self.counters.late += 1
-            self._warn(f"{payload.group.topic}: late message (stamp {stamp * 1e-9:.6f} s, already processed "
-                       f"up to {self.buffer.last_time * 1e-9:.6f} s); increase reorder_window")
+            done = self.buffer.last_time
+            self._warn(f"{topic}: late message (stamp {stamp * 1e-9:.6f} s, " + (
+                f"already processed up to {done * 1e-9:.6f} s); increase reorder_window" if done is not None else
+                "from before the last backward time jump)"))
             return
-        self._run(self.buffer.release())
+        self._run(self.buffer.release(silent=self.silent_topics(self.last_arrival)))
+
+    def silent_topics(self, now: float) -> list[str]:
+        """Topics without a message for flush_timeout s of steady-clock time (since the timeline
+        started, for a topic that has not delivered): they do not hold the release back."""
+        timeout = self.values["flush_timeout"]
+        if timeout <= 0 or self._timeline_start is None:
+            return []
+        return [t for t in self.groups if now - max(self.arrival_of.get(t, 0.0), self._timeline_start) >= timeout]
 
     def _on_idle_check(self) -> None:
         """Flush the reorder buffer after ``flush_timeout`` s without a message. A check that runs
@@ -388,19 +437,28 @@ class EstimatorNode(Node):
         stalled = now - self._last_idle_check > 2 * self._idle_interval
         self._last_idle_check = now
         with self._lock:
-            if not stalled and len(self.buffer) and now - self.last_arrival >= self.values["flush_timeout"]:
+            if stalled or not len(self.buffer):
+                return
+            if now - self.last_arrival >= self.values["flush_timeout"]:
                 self._run(self.buffer.release(flush=True))
+            else:
+                silent = self.silent_topics(now)
+                if silent:
+                    self._run(self.buffer.release(silent=silent))
 
     def flush(self) -> None:
         """Process everything in the reorder buffer now (data mode)."""
         with self._lock:
             self._run(self.buffer.release(flush=True))
 
-    def restart(self) -> None:
-        """Flush, then reset the estimator, the input hold, the sensor watch and the grid (counted)."""
+    def restart(self, straggling: bool = False) -> None:
+        """Flush, then reset the estimator, the input hold, the sensor watch and the grid (counted);
+        ``straggling``: after a backward time jump (see :meth:`ReorderBuffer.restart`)."""
         with self._lock:
             self._run(self.buffer.release(flush=True))
-            self.buffer.restart()
+            self.buffer.restart(straggling=straggling)
+            self._timeline_start = None
+            self.guard.clear()
             self.estimator.reset()
             self.hold.reset()
             self.watch.reset()
@@ -470,7 +528,7 @@ class EstimatorNode(Node):
         """One estimator step k at grid time ``t`` ns with the held inputs and ``y`` (p,) or None; publishes."""
         u = np.asarray(self.hold.values, dtype=float)
         with self.timer.measure():
-            result = self.estimator.step(u, y)
+            result = guarded_step(self.estimator, self.guard, u, y)
             forecast = self.estimator.forecast(u, self.horizon)[-1] if self.horizon > 0 else None
         self.rate.tick()
         self.counters.steps += 1
@@ -517,6 +575,7 @@ class EstimatorNode(Node):
             "superseded": c.superseded, "unused_measurements": c.unused_measurements,
             "time_jumps": c.time_jumps, "resets": c.resets + health.resets, "steps": c.steps,
             "callback_errors": c.callback_errors,
+            "divergence_resets": health.extra.get("nis_resets", 0), "incompatible_qos": c.incompatible_qos,
             "corrections": c.corrections, "achieved_rate_hz": f"{self.rate.rate():.3f}",
             "prediction_rate_hz": f"{1e9 / self.period_ns:.3f}",
             "compute_time_mean_us": f"{mean_us:.1f}", "compute_time_max_us": f"{max_us:.1f}",
@@ -531,6 +590,14 @@ class EstimatorNode(Node):
             values = self.diagnostic_values()
             nis_mean, low, high, m = self.nis.summary()
         problems = self.type_mismatches()
+        for topic, kind in sorted(self.qos_events.items()):
+            problems.append(f"incompatible QoS on {topic} (policy {kind}): a publisher's messages never arrive")
+        guard_resets = int(values["divergence_resets"])
+        if guard_resets > self._reported_guard_resets:
+            problems.append(f"divergence: the NIS guard reset the filter "
+                            f"{guard_resets - self._reported_guard_resets} time(s) since the last report "
+                            f"({guard_resets} in all)")
+            self._reported_guard_resets = guard_resets
         if self.timed_out:
             problems.append(f"sensor timeout: {', '.join(self.timed_out)} (predicting only)")
         if m >= 20 and not (low <= nis_mean <= high):
@@ -559,8 +626,82 @@ class EstimatorNode(Node):
         """One line of message accounting for the log at exit."""
         v = self.diagnostic_values()
         keys = ("received", "processed", "late", "rejected", "rejected_non_finite", "rejected_missing_field",
-                "rejected_bad_stamp", "buffered", "steps", "corrections", "time_jumps", "resets")
+                "rejected_bad_stamp", "rejected_bad_length", "buffered", "steps", "corrections", "time_jumps", "resets")
         return " ".join(f"{k}={v[k]}" for k in keys)
+
+
+def params_files(args: Sequence[str]) -> list[str]:
+    """The ``--params-file FILE`` paths among the ROS arguments of ``args``."""
+    out, ros = [], False
+    for i, arg in enumerate(args):
+        if arg == "--ros-args":
+            ros = True
+        elif arg == "--":
+            ros = False
+        elif ros and arg == "--params-file" and i + 1 < len(args):
+            out.append(args[i + 1])
+    return out
+
+
+def check_params_files(args: Sequence[str], specs: Sequence[ParamSpec]) -> str | None:
+    """One line naming the first parameter of a ``--params-file`` that rcl's YAML parser would
+    refuse without naming it (a list mixing types); None when fine.
+
+    Only what rcl cannot report by name is checked here; types and shapes are validated after
+    rclpy.init by :func:`~kf_estimator.nodes.params.validate_all`.
+    """
+    import yaml
+
+    known = {s.name: s for s in specs}
+    for path in params_files(args):
+        try:
+            with open(path, encoding="utf-8") as f:
+                doc = yaml.safe_load(f)
+        except OSError:
+            continue  # rcl reports a missing / unreadable file itself
+        except yaml.YAMLError:
+            continue  # rcl reports a YAML syntax error itself, with its line
+        for name, value in _ros_parameters(doc):
+            if isinstance(value, list) and len({_yaml_kind(x) for x in value}) > 1:
+                spec = known.get(name)
+                expected = spec.expected() if spec is not None else "a list of one type"
+                hint = ("; rcl needs every number written the same way, e.g. 1.0 instead of 1"
+                        if {_yaml_kind(x) for x in value} == {"integer", "double"} else "")
+                return (f"params file {path}: parameter '{name}': expected {expected} (all elements of one "
+                        f"type), found {describe(value)}{hint}")
+    return None
+
+
+def _yaml_kind(x: Any) -> str:
+    """The rcl parameter type of one YAML list element."""
+    if isinstance(x, bool):
+        return "bool"
+    if isinstance(x, int):
+        return "integer"
+    if isinstance(x, float):
+        return "double"
+    return type(x).__name__
+
+
+def _ros_parameters(doc: Any, prefix: str = "") -> list[tuple[str, Any]]:
+    """(name, value) of every parameter under any ``ros__parameters`` key of a params file."""
+    out: list[tuple[str, Any]] = []
+    if not isinstance(doc, dict):
+        return out
+    for key, val in doc.items():
+        if key == "ros__parameters" and isinstance(val, dict):
+            out += _flatten(val)
+        elif isinstance(val, dict):
+            out += _ros_parameters(val)
+    return out
+
+
+def _flatten(params: dict, prefix: str = "") -> list[tuple[str, Any]]:
+    out: list[tuple[str, Any]] = []
+    for key, val in params.items():
+        name = f"{prefix}{key}"
+        out += _flatten(val, name + ".") if isinstance(val, dict) else [(name, val)]
+    return out
 
 
 def run_node(cls: type[EstimatorNode], argv: Sequence[str] | None = None) -> int:
@@ -570,6 +711,10 @@ def run_node(cls: type[EstimatorNode], argv: Sequence[str] | None = None) -> int
     """
     args = list(sys.argv if argv is None else argv)
     prog = cls.NODE_NAME
+    problem = check_params_files(args, cls.common_specs() + tuple(cls.PARAMETERS))
+    if problem:
+        print(f"{prog}: error: {problem}", file=sys.stderr)
+        return 2
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # rclpy reports a bad params file / ROS argument here

@@ -5,7 +5,9 @@ Every received message ends in exactly one bucket::
     received == processed + late + sum(rejected.values()) + buffered
 
 ``rejected`` is keyed by reason: ``non_finite`` (every channel value of the message NaN/Inf),
-``missing_field`` (a field absent or a sequence too short), ``bad_stamp`` (zero stamp).
+``missing_field`` (a field absent or a sequence too short), ``bad_stamp`` (zero stamp),
+``bad_length`` (a sensor_msgs/JointState whose non-empty name/position/velocity/effort
+arrays differ in length).
 """
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.stats import chi2
 
-REJECT_REASONS = ("non_finite", "missing_field", "bad_stamp")
+REJECT_REASONS = ("non_finite", "missing_field", "bad_stamp", "bad_length")
 
 
 @dataclass
@@ -35,6 +37,7 @@ class Counters:
     resets: int = 0                # estimator resets (time jumps + ~/reset calls)
     steps: int = 0
     corrections: int = 0
+    incompatible_qos: int = 0      # requested-incompatible-QoS events of the subscriptions
     callback_errors: int = 0       # unexpected exceptions caught in a callback (a bug: please report)
 
     def reject(self, reason: str) -> None:

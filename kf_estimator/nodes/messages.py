@@ -149,12 +149,22 @@ def has_header(cls: type) -> bool:
     return "header" in field_names(cls())
 
 
-def stamp_ns(msg: Any) -> int | None:
-    """Header stamp in ns, or None for a message without a header."""
-    header = getattr(msg, "header", None)
-    if header is None:
+JOINT_ARRAYS = ("name", "position", "velocity", "effort")
+
+
+def length_mismatch(msg: Any) -> str | None:
+    """For a sensor_msgs/JointState: a description of its disagreeing array lengths, else None.
+
+    The message's own convention: every non-empty one of name, position, velocity and effort
+    has one entry per joint; an empty array means "not present".
+    """
+    if type(msg).__name__ != "JointState" or not all(hasattr(msg, a) for a in JOINT_ARRAYS):
         return None
-    return int(header.stamp.sec) * 1_000_000_000 + int(header.stamp.nanosec)
+    lengths = {a: len(getattr(msg, a)) for a in JOINT_ARRAYS}
+    if len({n for n in lengths.values() if n}) <= 1:
+        return None
+    shown = ", ".join(f"{a} {n}" for a, n in lengths.items())
+    return f"JointState arrays disagree in length ({shown}; empty = not present)"
 
 
 def set_stamp(msg: Any, t_ns: int, frame_id: str) -> None:

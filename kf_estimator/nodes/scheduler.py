@@ -4,14 +4,28 @@ Data mode (what the node does with header stamps; all times are integer nanoseco
 
     grid        t_k = t0 + k * period            t0 = earliest stamp in the buffer at the first release
     step of s   k(s) = floor((s - t0 + period // 2) / period)     nearest grid point, ties -> later step
-    watermark   newest stamp seen - reorder_window
+    watermark   per topic: newest stamp that topic delivered - reorder_window; the buffer's
+                watermark is the smallest over the subscribed topics (``topics``), leaving out
+                the topics the caller names as silent (no message for flush_timeout). A topic
+                that has not delivered yet in this timeline holds everything back. Without
+                ``topics`` all messages count as one topic (newest stamp - reorder_window).
     release     every step k with t_k + period - period // 2 <= watermark (no message that is
                 not late can still fall on it), in order; steps without messages are released
                 too (predict-only); ``flush`` releases everything buffered
     late        a message whose step is <= the last released step (counted, never used)
     time jump   a stamp more than ``jump`` before the newest stamp (backward: looping bag,
                 restarted clock) or more than ``jump`` after it (forward): the caller flushes,
-                resets the estimator and calls :meth:`ReorderBuffer.restart`
+                resets the estimator and calls :meth:`ReorderBuffer.restart` (``straggling=True``
+                after a backward jump)
+    straggler   after a backward jump, the other topics are remembered with their newest stamp
+                of the old timeline until they follow (deliver a stamp that is no jump); a
+                message of such a topic that would be a forward jump but lies within ``jump`` of
+                its topic's old newest stamp is a straggler of the old timeline: LATE, not a jump
+
+Because each topic is delivered in order (one DDS writer per topic), the watermark rule makes
+the released steps independent of the relative delay between topics: the same stamps give the
+same steps at any replay rate. ``reorder_window`` is the tolerance for stamps out of order
+WITHIN a topic (and the extra stamp time every step waits for).
 
 Within a step, items come in (stamp, rank, arrival) order; rank 0 = input, 1 = measurement,
 so inputs go before measurements with equal stamps.
@@ -22,10 +36,11 @@ import heapq
 import itertools
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Any
+from typing import Any, Iterable, Sequence
 
 INPUT = 0
 MEASUREMENT = 1
+ALL = ""   # the one pseudo-topic of a buffer without ``topics``
 
 
 def seconds_to_ns(seconds: float) -> int:
@@ -86,10 +101,12 @@ class ReorderBuffer:
     """Bounded reorder buffer releasing grid steps in stamp order (see module docstring).
 
     ``period``, ``window`` and ``jump`` are ns; ``capacity`` bounds the number of buffered
-    items (the oldest steps are released early when it is exceeded).
+    items (the oldest steps are released early when it is exceeded); ``topics``: the
+    subscribed topics whose per-topic watermark gates the release (None: one watermark).
     """
 
-    def __init__(self, period: int, window: int, jump: int, capacity: int = 100_000) -> None:
+    def __init__(self, period: int, window: int, jump: int, capacity: int = 100_000,
+                 topics: Sequence[str] | None = None) -> None:
         if window < 0:
             raise ValueError(f"reorder window must be >= 0 ns, found {window}")
         if jump <= window:
@@ -98,14 +115,25 @@ class ReorderBuffer:
         self.window = int(window)
         self.jump = int(jump)
         self.capacity = int(capacity)
+        self.topics: tuple[str, ...] = tuple(topics) if topics is not None else (ALL,)
         self._seq = itertools.count()
+        self.stragglers: dict[str, int] = {}
         self.restart()
 
-    def restart(self) -> None:
-        """Forget everything (new timeline): no grid, nothing buffered, nothing released."""
+    def restart(self, straggling: bool = False) -> None:
+        """Forget everything (new timeline): no grid, nothing buffered, nothing released.
+
+        ``straggling`` (after a backward jump): remember every topic's newest stamp so that its
+        old-timeline messages still in flight are LATE instead of forward jumps (module docstring).
+        """
+        if straggling:
+            self.stragglers = dict(getattr(self, "newest_of", {}))
+        else:
+            self.stragglers = {}
         self._heap: list[tuple[int, int, int, Item]] = []
         self.grid: Grid | None = None
         self.newest: int | None = None
+        self.newest_of: dict[str, int] = {}
         self.last_k: int | None = None
 
     def __len__(self) -> int:
@@ -118,28 +146,54 @@ class ReorderBuffer:
             return None
         return self.grid.time_of(self.last_k)
 
-    def push(self, stamp: int, rank: int, payload: Any) -> Verdict:
-        """Offer one message; only BUFFERED messages are kept."""
+    def push(self, stamp: int, rank: int, payload: Any, topic: str | None = None) -> Verdict:
+        """Offer one message of ``topic`` (one of ``topics``; None without them); only BUFFERED ones are kept."""
         stamp = int(stamp)
+        topic = ALL if topic is None else topic
         if self.newest is not None:
             if stamp < self.newest - self.jump:
                 return Verdict.JUMP_BACK
             if stamp > self.newest + self.jump:
+                old = self.stragglers.get(topic)
+                if old is not None and abs(stamp - old) <= self.jump:
+                    self.stragglers[topic] = max(old, stamp)
+                    return Verdict.LATE
                 return Verdict.JUMP_FORWARD
+        self.stragglers.pop(topic, None)        # the topic follows the current timeline
         if self.grid is not None and self.last_k is not None and self.grid.step_of(stamp) <= self.last_k:
             return Verdict.LATE
         heapq.heappush(self._heap, (stamp, rank, next(self._seq), Item(stamp, rank, payload)))
         if self.newest is None or stamp > self.newest:
             self.newest = stamp
+        if stamp > self.newest_of.get(topic, stamp - 1):
+            self.newest_of[topic] = stamp
         return Verdict.BUFFERED
 
-    def release(self, flush: bool = False) -> list[Step]:
-        """Steps that are complete (all buffered ones when ``flush``), oldest first."""
+    def watermark(self, silent: Iterable[str] = ()) -> int | None:
+        """Smallest per-topic newest stamp - window over the topics not in ``silent`` (None: a
+        topic has not delivered yet); the global newest - window when every topic is silent."""
+        if self.newest is None:
+            return None
+        quiet = set(silent)
+        waiting = [t for t in self.topics if t not in quiet]
+        if not waiting:
+            return self.newest - self.window
+        if any(t not in self.newest_of for t in waiting):
+            return None
+        return min(self.newest_of[t] for t in waiting) - self.window
+
+    def release(self, flush: bool = False, silent: Iterable[str] = ()) -> list[Step]:
+        """Steps that are complete (all buffered ones when ``flush``), oldest first; topics in
+        ``silent`` do not hold steps back."""
         if not self._heap:
             return []
         grid = self.grid or Grid(self._heap[0][0], self.period)  # anchored at the first real release
         assert self.newest is not None
-        last = grid.step_of(self.newest) if flush else grid.last_closed(self.newest - self.window)
+        if flush:
+            last = grid.step_of(self.newest)
+        else:
+            mark = self.watermark(silent)
+            last = -1 if mark is None else grid.last_closed(mark)
         excess = len(self._heap) - self.capacity
         if excess > 0:
             last = max(last, grid.step_of(heapq.nsmallest(excess, self._heap)[-1][0]))
