@@ -205,10 +205,10 @@ def markdown(res: dict) -> str:
                 rows.append([r["data"], label, "-", "-", "-", "-", "-", f"error: {v['error']}"])
                 continue
             wall = f" (command {fmt(v['wall_s'])})" if "wall_s" in v else ""
-            sim = fmt(v["fit_sim"]) if v["fit_sim"] > -1000 else "< -1000 (diverges)"
+            sim = f"{v['fit_sim']:.2f}" if v["fit_sim"] > -1000 else "< -1000 (diverges)"
             rows.append([r["data"], label, f"{fmt(v['seconds'])}{wall}", v["order"],
                          f"{'yes' if v['stable'] else 'NO'} ({v['max_abs_pole']:.4f})", sim,
-                         fmt(v["fit_1"]), v.get("gain", "") and f"K from {v['gain']}"])
+                         f"{v['fit_1']:.2f}", v.get("gain", "") and f"K from {v['gain']}"])
     text = ("### 4. Identification (validation fits by the same `compare`, initial state estimated)\n\n"
             + table(["data (est/val)", "method", "time s", "order", "stable (max |pole|)",
                      "val. fit sim %", "val. fit 1-step %", "note"], rows))

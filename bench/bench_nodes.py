@@ -11,7 +11,8 @@ change (retry the publish after waiting for acknowledgements): the fix proposed 
 2. Throughput: a 60 s robot-arm bag (24,000 messages) at ``--rate 0`` (as fast as the node
    acknowledges: saturation) through the bare echo node, kalman_node and pf_node, ``repeats``
    interleaved runs; messages/s = messages received / (last callback end - first callback
-   start) in the node process; latency = callback entry -> return of the step's last publish.
+   start) in the node process, and per CPU second of the node process (independent of how fast
+   the player feeds it); latency = callback entry -> return of the step's last publish.
 3. Replay: the robot-arm and UAV validation bags at ``--rate 0`` through the echo node (the
    bound for any rclpy node) and the estimator nodes: data seconds per wall second (bag
    duration / the node's processing span), late messages (dropped by the reorder buffer) and
@@ -195,14 +196,20 @@ def throughput(repeats: int) -> dict:
             "latency_p99_us": statistics.median(r["latency_us"]["p99"] for r in rs),
             "busy_fraction": statistics.median(r["busy_fraction"] for r in rs),
             "idle_fraction": statistics.median(r["idle_fraction"] for r in rs),
+            "msgs_per_cpu_s": statistics.median(r["msgs_per_cpu_s"] for r in rs),
             "received": [r["received"] for r in rs], "expected": rs[0]["expected"],
         }
     echo = rows["echo"]["msgs_per_s"]
     ratios = {f"{n}_over_echo": rows[n]["msgs_per_s"] / echo for n in ("kalman", "pf")}
+    ratios.update({f"{n}_over_echo_per_cpu_s": rows[n]["msgs_per_cpu_s"] / rows["echo"]["msgs_per_cpu_s"]
+                   for n in ("kalman", "pf")})
     return {"bag": bag.name, "messages": runs["echo"][0]["bag_messages"], "repeats": repeats, "nodes": rows,
             "ratios": ratios,
             "goals": {"kalman_node_at_least_0.8x_echo": {"value": ratios["kalman_over_echo"], "target": ">= 0.8",
-                                                          "met": ratios["kalman_over_echo"] >= 0.8}}}
+                                                          "met": ratios["kalman_over_echo"] >= 0.8},
+                      "kalman_node_at_least_0.8x_echo_per_cpu_second": {
+                          "value": ratios["kalman_over_echo_per_cpu_s"], "target": ">= 0.8",
+                          "met": ratios["kalman_over_echo_per_cpu_s"] >= 0.8}}}
 
 
 def _steps(res: dict) -> np.ndarray:
@@ -266,8 +273,9 @@ def replay_speed() -> dict:
             "value": worst, "target": ">= 50 (worst node/bag)" + (f"; {failed} run(s) failed" if failed else ""),
             "met": bool(worst is not None and worst >= 50 and not failed)}
         late = sum(r["late"] for r in ok)
-        goals[f"no_late_message_full_replay_{player}_player"] = {"value": late, "target": "0",
-                                                                  "met": late == 0 and not failed}
+        goals[f"no_late_message_full_replay_{player}_player"] = {
+            "value": late, "target": "0" + (f"; {failed} run(s) failed" if failed else ""),
+            "met": late == 0 and not failed}
     same = all(r["identical_to_rate1"] for r in ours)
     goals["segment_identical_to_rate1"] = {"value": same, "target": "all", "met": same}
     return {"rows": rows, "goals": goals}
@@ -301,13 +309,15 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
     """Markdown sections of items 2, 3 and 5."""
     parts = []
     if thr:
-        rows = [[n, fmt(r["msgs_per_s"]), fmt(r["msgs_per_s"] / thr["nodes"]["echo"]["msgs_per_s"]),
+        e = thr["nodes"]["echo"]
+        rows = [[n, fmt(r["msgs_per_s"]), fmt(r["msgs_per_s"] / e["msgs_per_s"]), fmt(r["msgs_per_cpu_s"]),
+                 fmt(r["msgs_per_cpu_s"] / e["msgs_per_cpu_s"]),
                  fmt(r["latency_p50_us"]), fmt(r["latency_p99_us"]), fmt(r["busy_fraction"]), fmt(r["idle_fraction"])]
                 for n, r in thr["nodes"].items()]
         parts.append(f"### 2. Node throughput ({thr['messages']:,} messages of {thr['bag']} at --rate 0 (bag_player + proposed "
                      f"fix), "
                      f"median of {thr['repeats']} interleaved runs)\n\n"
-                     + table(["node", "messages/s", "x echo", "latency p50 us", "latency p99 us",
+                     + table(["node", "messages/s", "x echo", "messages per CPU s", "x echo", "latency p50 us", "latency p99 us",
                               "in callbacks (fraction of wall)", "waiting for data (fraction)"],
                              rows))
     if rep:

@@ -54,7 +54,8 @@ def main(argv: list[str] | None = None) -> int:
             ex.shutdown(timeout_sec=1.0)
             rclpy.shutdown(context=ctx)
         keys = ("received", "processed", "late", "rejected", "rejected_non_finite", "rejected_missing_field",
-                "rejected_bad_stamp", "superseded", "time_jumps", "resets", "steps", "callback_errors")
+                "rejected_bad_stamp", "rejected_bad_length", "superseded", "time_jumps", "resets", "steps",
+                "divergence_resets", "callback_errors")
         results[name] = {"sent_torque": log.sent_u, "sent_joints": log.sent_y, "variants": log.variants,
                          "node": {k: diag.get(k) for k in keys}, "wall_s": round(time.monotonic() - t0, 1)}
         print(f"{cls.NODE_NAME}: sent {log.sent_u} torque + {log.sent_y} joint-state messages in "

@@ -8,8 +8,9 @@ The node is spun by a SingleThreadedExecutor exactly as its console script does.
 ``/echo<topic>``) records, per subscription callback, the steady-clock time at entry and at
 return; latency = return of the last publish of a step (or of the echo) - entry of the
 callback that released it; idle = time in executor spins that ran no subscription callback
-(the node waiting for data: near 0 at saturation). RSS (``/proc/self/statm``) is sampled every 1000 messages and the
-peak is ``getrusage(RUSAGE_SELF).ru_maxrss``. It stops once ``--expect`` messages were received
+(the node waiting for data); CPU = process CPU time (all threads) from the first message to the
+end, so messages per CPU second compares nodes independently of how fast the player feeds them. RSS (``/proc/self/statm``) is sampled every 1000 messages and the
+peak is VmHWM of ``/proc/self/status``. It stops once ``--expect`` messages were received
 (then flushes the reorder buffer) or after ``--timeout`` seconds; ``--record`` keeps the
 published prediction / innovation / std per step (stamp ns) for the identity checks.
 """
@@ -18,7 +19,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import resource
 import sys
 import time
 from typing import Any
@@ -28,6 +28,16 @@ import yaml
 
 PAGE = os.sysconf("SC_PAGE_SIZE")
 RSS_EVERY = 1000
+
+
+def peak_rss_mb() -> float:
+    """Peak resident set size of this process image in MB (VmHWM: ru_maxrss would include the
+    parent's peak from before the exec)."""
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1e3
+    return float("nan")
 
 
 def rss_mb() -> float:
@@ -50,11 +60,13 @@ class Probe:
         self.rss: list[tuple[int, float]] = []   # one entry per RSS_EVERY messages (240 for 240,000)
         self.record = record
         self.steps: list[list[float]] = []
+        self.cpu0 = 0.0
 
     def enter(self) -> None:
         t = time.perf_counter_ns()
         if self.first is None:
             self.first = t
+            self.cpu0 = time.process_time()
         self.t_in = t
         self.n += 1
 
@@ -153,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     ex = SingleThreadedExecutor(context=ctx)
     ex.add_node(node)
     rss_ready = rss_mb()
-    peak_ready = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3
+    peak_ready = peak_rss_mb()
     if args.ready:
         open(args.ready, "w").close()
     deadline = time.monotonic() + args.timeout
@@ -168,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.node != "echo":
         probe.t_in = None
         node.flush()
+    cpu = time.process_time() - probe.cpu0   # all threads of the process (executor + DDS) since the first message
     summary = node.summary() if args.node != "echo" else ""
     ns = max(probe.last_end - (probe.first or 0), 1)
     lat = np.sort(probe.latency[:probe.n_lat])
@@ -178,11 +191,11 @@ def main(argv: list[str] | None = None) -> int:
     out = {
         "node": args.node, "received": probe.n, "expected": args.expect, "timed_out": timed_out,
         "span_s": ns / 1e9, "msgs_per_s": probe.n / (ns / 1e9), "busy_fraction": probe.busy / ns,
-        "idle_fraction": idle / ns,
+        "idle_fraction": idle / ns, "cpu_s": cpu, "msgs_per_cpu_s": probe.n / cpu if cpu > 0 else None,
         "latency_us": {"p50": pct(0.5), "p99": pct(0.99), "max": float(lat[-1]) / 1e3 if len(lat) else None,
                        "count": len(lat)},
         "rss_mb": {"start": rss0, "ready": rss_ready, "peak_at_ready": peak_ready, "samples": probe.rss,
-                   "peak": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3},
+                   "peak": peak_rss_mb()},
         "summary": summary, "steps": probe.steps if args.record else None,
     }
     with open(args.out, "w") as fh:

@@ -154,7 +154,8 @@ def test_looping_player_stops_on_sigterm_and_recorder_on_duration(tmp_path, shor
     bag, _, _ = short_bag
     out = tmp_path / "rec"
     p = Proc("kf_estimator.tools.bag_player", str(bag), "--rate", "20", "--loop", "-w", "1", "--topics", JOINTS)
-    rec = Proc("kf_estimator.tools.bag_recorder", str(out), "--topics", JOINTS, "--duration", "2")
+    # 4 s from the recorder's start: room for the player's start-up and discovery on a loaded machine
+    rec = Proc("kf_estimator.tools.bag_recorder", str(out), "--topics", JOINTS, "--duration", "4")
     try:
         assert rec.p.wait(60) == 0, rec.text()          # ends by itself after --duration
     finally:

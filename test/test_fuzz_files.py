@@ -295,9 +295,6 @@ def test_identify_on_a_bad_bag_gives_one_error_line(tmp_path, capfd, good_bags, 
         assert any(a in lines[0] for a in (w if isinstance(w, tuple) else (w,))), lines[0]
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "rcl drops an empty YAML sequence: 'R: []' in a params file leaves R unset, so the node silently runs "
-    "on the model's R instead of refusing the empty list"))
 def test_empty_list_in_params_file_is_refused(tmp_path):
     f = tmp_path / "params.yaml"
     f.write_text("/**:\n  ros__parameters:\n    R: []\n")

@@ -57,13 +57,7 @@ def test_particle_filter_on_the_badly_scaled_continuous_model():
     check_health(health_run("pf", LINSYS1, 2_000))
 
 
-PF_REACQUIRE = pytest.mark.xfail(strict=True, reason=(
-    "ParticleFilter on an innovations-form model (G = K, Q = R = N: Q - N R^-1 N' = 0) draws no process "
-    "noise after a correction, so particles never diversify; restarted from N(x0, P0) away from the true "
-    "state it cannot re-acquire it and the NIS guard keeps resetting it (29 resets in 300 steps)"))
-
-
-@pytest.mark.parametrize("kind", ["kalman", "ekf", "ukf", pytest.param("pf", marks=PF_REACQUIRE)])
+@pytest.mark.parametrize("kind", ["kalman", "ekf", "ukf", "pf"])
 @pytest.mark.parametrize("bad_input", [1e308, 1e300], ids=["overflowing", "huge-finite"])
 def test_divergence_guard_resets_and_the_filter_recovers(kind, bad_input):
     """20 steps of a huge input drive the state to overflow (each estimator's non-finite guard) or

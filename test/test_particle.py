@@ -95,3 +95,25 @@ def test_step_time_with_1000_particles_on_the_7_state_model() -> None:
         pf.step(u[k], y[k])
     per_step = (time.perf_counter() - t0) / 400
     assert per_step < 2e-3, f"{per_step * 1e6:.0f} us per step"
+
+
+def test_regularisation_keeps_the_cloud_diverse_on_the_innovations_model() -> None:
+    """Innovations form (Q - N R^-1 N' = 0: no process noise after a correction): without the
+    regularisation kernel resampled duplicates stay identical; with it (default c = 1) every particle
+    is distinct, and the 1-step predictions still equal the KF's (the kernel keeps the cloud's mean
+    and covariance). Measured: 346 vs 1000 distinct particles of 1000 after 600 steps."""
+    m = seed_model("seed000_linsys2")
+    u, y, _ = simulate_model(m, 600, seed=2, u_std=20.0)
+    P0 = 1e-6 * np.eye(7)
+    kf = run(KalmanFilter(m, P0=P0, freeze_tol=0.0), u, y)
+    distinct = {}
+    for c in (0.0, 1.0):
+        pf = ParticleFilter(m, particles=1000, seed=1, P0=P0, regularisation=c)
+        tr = run(pf, u, y)
+        assert pf.resamples >= 1
+        distinct[c] = len(np.unique(pf.states, axis=0))
+        err = tr.y_pred[300:] - kf.y_pred[300:]
+        assert np.sqrt(np.mean(err ** 2)) < 0.05 * np.sqrt(m.noise_variance[0, 0])
+    assert distinct[0.0] < 0.5 * 1000 and distinct[1.0] == 1000, distinct
+    with pytest.raises(ValueError, match="option 'regularisation'"):
+        ParticleFilter(m, particles=100, regularisation=5.0)

@@ -9,6 +9,22 @@ Np particles (``states`` (Np, n); stored as columns (n, Np)) with log-weights; a
 * prediction: ``x_i+ = f(x_i, u) + G w_i`` with ``w_i ~ N(Ns Rs^-1 v_i, Q - Ns Rs^-1 Ns')`` after a
   correction (w given that particle's measurement noise v_i: exact for Gaussian noise) and
   ``w_i ~ N(0, Q)`` otherwise. Only the non-zero directions of the noise covariance are drawn.
+* regularisation (``regularisation`` = c, default 1; 0: off): after each resampling the
+  duplicated particles are spread by the Gaussian kernel of the regularised particle filter
+  (Musso, Oudjane & Le Gland 2001) with the shrinkage of Liu & West (2001) so that the cloud's
+  weighted mean and covariance are kept: ``x_i <- a x_i + (1 - a) x_mean + h L xi_i``,
+  ``xi_i ~ N(0, I)``, ``L L' = P`` (the cloud covariance before resampling), ``h = c h_opt``,
+  ``h_opt = (4 / (Np (n + 2)))^(1 / (n + 4))`` (the kernel bandwidth optimal for a Gaussian
+  density), ``a = sqrt(1 - h^2)``. It keeps the cloud diverse where the model draws no process
+  noise after a correction (innovations form, G = K, Q = R = N: Q - N R^-1 N' = 0), where
+  resampled duplicates would otherwise stay identical. The bandwidth follows the cloud: a cloud
+  that has collapsed to one point (the exact posterior of an innovations-form model in steady
+  state, P = 0) is not spread.
+
+Divergence guard: a non-finite likelihood (no particle explains y) or a non-finite predicted
+cloud redraws the particles from N(x0, P0) and counts ``health.resets``; the fresh cloud is the
+prior of the next step (a reset inside ``correct`` skips that step's prediction), so after its
+last reset the filter equals a fresh one started on the next step.
 
 Reproducible: every random number comes from ``numpy.random.default_rng(seed)``; ``reset``
 re-seeds. ``f``/``h`` (vectorised: X (Np, n), u (m,) -> (Np, n) / (Np, p)) default to the sampled
@@ -55,6 +71,7 @@ class ParticleFilter(Estimator):
 
     def __init__(self, model: StateSpaceModel, prediction_period: float | None = None,
                  particles: int = 1000, seed: int | None = 0, resample_threshold: float = 0.5,
+                 regularisation: float = 1.0,
                  f: Function | None = None, h: Function | None = None,
                  Q: object = None, R: object = None, N: object = None, x0: object = None, P0: object = None) -> None:
         super().__init__()
@@ -64,6 +81,13 @@ class ParticleFilter(Estimator):
             raise ValueError(f"option 'resample_threshold': expected a fraction in [0, 1], found {resample_threshold!r}")
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
             raise ValueError(f"option 'seed': expected an integer or None, found {seed!r}")
+        self.n = model.n
+        h_opt = (4.0 / (int(particles) * (model.n + 2))) ** (1.0 / (model.n + 4))
+        if isinstance(regularisation, bool) or not isinstance(regularisation, (int, float)) \
+                or not 0.0 <= regularisation < 1.0 / h_opt:
+            raise ValueError(f"option 'regularisation': expected a bandwidth factor in [0, {1.0 / h_opt:.3g}) "
+                             f"(h = factor x h_opt = {h_opt:.3g} must stay < 1), found {regularisation!r}")
+        self.bandwidth = float(regularisation) * h_opt
         sys = discrete_system(model, prediction_period, Q=Q, R=R, N=N, x0=x0, P0=P0)
         if np.min(np.linalg.eigvalsh(sys.R)) <= 0.0:
             raise ValueError(f"option 'R': the particle filter needs a positive definite measurement noise "
@@ -144,6 +168,7 @@ class ParticleFilter(Estimator):
         self._logw = np.log(self._w)
         self._pending: tuple | None = None
         self._stats: tuple | None = None
+        self._restarted = False
 
     @property
     def states(self) -> np.ndarray:
@@ -220,6 +245,7 @@ class ParticleFilter(Estimator):
         if not math.isfinite(top):   # no particle explains y (or y overflows): divergence guard
             self.health.resets += 1
             self.reset()
+            self._restarted = True   # the fresh cloud is the prior of the NEXT step: no predict now
             x, P = self._moments()
             return StepResult(y_pred=y_pred, innovation=np.full(self.p, np.nan), S=S_full, nis=float("nan"),
                               n_measured=0, y_corr=y_pred, x=x, P=P, corrected=False)
@@ -244,6 +270,10 @@ class ParticleFilter(Estimator):
             self._logw = np.full(self.particles, -math.log(self.particles))
             self.resamples += 1
             self._stats = (x, P)   # the estimate is the pre-resampling (lower variance) one
+            if self.bandwidth > 0.0:
+                self._roughen(x, P)
+                Y, AX = self._hx(self._X, u)
+                V = ys[:, None] - (Y if full else Y[mask])
         self._pending = (V, mean_map, factor, AX)
         if full:
             innovation = e
@@ -253,9 +283,22 @@ class ParticleFilter(Estimator):
         return StepResult(y_pred=y_pred, innovation=innovation, S=S_full, nis=nis, n_measured=q,
                           y_corr=y_corr, x=x, P=P, corrected=True)
 
+    def _roughen(self, x: np.ndarray, P: np.ndarray) -> None:
+        """Regularisation kernel after a resampling (module docstring); ``x``, ``P`` the cloud's moments."""
+        h = self.bandwidth
+        a = math.sqrt(1.0 - h * h)
+        L = psd_sqrt(P)
+        X = self._X * a
+        X += ((1.0 - a) * x)[:, None]
+        X += (h * L) @ self._rng.standard_normal((self.n, self.particles))
+        self._X = X
+
     def predict(self, u: np.ndarray) -> None:
         u = np.asarray(u, dtype=float).reshape(self.m)
         pend, self._pending = self._pending, None
+        if self._restarted:          # reset by the guard in this step's correct (see there)
+            self._restarted = False
+            return
         if pend is None:
             X = self._fx(self._X, u)
             factor = self._noise0

@@ -645,7 +645,7 @@ def params_files(args: Sequence[str]) -> list[str]:
 
 def check_params_files(args: Sequence[str], specs: Sequence[ParamSpec]) -> str | None:
     """One line naming the first parameter of a ``--params-file`` that rcl's YAML parser would
-    refuse without naming it (a list mixing types); None when fine.
+    refuse without naming it (a list mixing types) or silently drop (an empty list); None when fine.
 
     Only what rcl cannot report by name is checked here; types and shapes are validated after
     rclpy.init by :func:`~kf_estimator.nodes.params.validate_all`.
@@ -662,6 +662,12 @@ def check_params_files(args: Sequence[str], specs: Sequence[ParamSpec]) -> str |
         except yaml.YAMLError:
             continue  # rcl reports a YAML syntax error itself, with its line
         for name, value in _ros_parameters(doc):
+            if isinstance(value, list) and not value:
+                spec = known.get(name)
+                expected = spec.expected() if spec is not None else "a non-empty list"
+                return (f"params file {path}: parameter '{name}': expected {expected}, found an empty list "
+                        "(rcl drops it, so the parameter would silently keep its default: give values or "
+                        "remove the line)")
             if isinstance(value, list) and len({_yaml_kind(x) for x in value}) > 1:
                 spec = known.get(name)
                 expected = spec.expected() if spec is not None else "a list of one type"
