@@ -1,4 +1,4 @@
-# kalman_node parameters: robot-arm demo (seed 000, linsys2: torque -> motor speed, Ts 5 ms).
+# kalman_node parameters: robot-arm demo (model identified from bags/robot_arm_estimation: torque -> motor speed, Ts 5 ms).
 #   ros2 run kf_estimator kalman_node --ros-args --params-file config/kalman_node.yaml
 # Every value shown is the built-in default: the node started without this file does the same.
 /**:

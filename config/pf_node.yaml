@@ -1,4 +1,4 @@
-# pf_node parameters: robot-arm demo (seed 000, linsys2: torque -> motor speed, Ts 5 ms).
+# pf_node parameters: robot-arm demo (model identified from bags/robot_arm_estimation: torque -> motor speed, Ts 5 ms).
 #   ros2 run kf_estimator pf_node --ros-args --params-file config/pf_node.yaml
 # Every value shown is the built-in default: the node started without this file does the same.
 /**:
@@ -19,7 +19,9 @@
     frame_id: ""                  # empty: the measurement's frame_id
     mode: data                    # data: advance by header stamps; timer: by the node clock
     diagnostics_period: 1.0       # s between /diagnostics messages
-    # pf_node: particle count, random seed (same bag + seed = same numbers), resampling threshold
+    # pf_node: particle count, random seed (same bag + seed = same numbers), resampling threshold,
+    # regularisation (jitter bandwidth factor after resampling; 0: plain bootstrap PF)
     particles: 1000
     seed: 0
     resample_threshold: 0.5
+    regularisation: 1.0

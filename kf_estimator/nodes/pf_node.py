@@ -1,4 +1,4 @@
-"""``pf_node``: the particle filter; own parameters particles, seed, resample_threshold."""
+"""``pf_node``: the particle filter; own parameters particles, seed, resample_threshold, regularisation."""
 from __future__ import annotations
 
 from typing import Any, Sequence
@@ -17,11 +17,13 @@ class PFNode(EstimatorNode):
         ParamSpec("seed", "int", 0, "random seed", minimum=0),
         ParamSpec("resample_threshold", "float", 0.5,
                   "resample when the effective sample size falls below this fraction", minimum=0.0),
+        ParamSpec("regularisation", "float", 1.0,
+                  "kernel bandwidth factor of the jitter after resampling (regularised PF; 0: off)", minimum=0.0),
     )
 
     def estimator_options(self, values: dict[str, Any]) -> dict[str, Any]:
         return {"particles": values["particles"], "seed": values["seed"],
-                "resample_threshold": values["resample_threshold"]}
+                "resample_threshold": values["resample_threshold"], "regularisation": values["regularisation"]}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
