@@ -75,7 +75,8 @@ def test_divergence_guard_resets_and_the_filter_recovers(kind, bad_input):
             guarded_step(est, guard, u[k], y[k])
             if est.health.resets != resets:
                 resets, last_reset = est.health.resets, k
-    assert resets >= 1 and 200 <= last_reset < 300, (resets, last_reset)
+    # the guard judges a window only after its warm-up window (50 corrections) from each start/reset
+    assert resets >= 1 and 200 <= last_reset < 200 + 3 * NISGuard().window, (resets, last_reset)
     assert est.health.resets == resets
     fresh, g2 = build_estimator(kind, model, **opts), NISGuard()
     for k in range(last_reset + 1, 500):

@@ -442,19 +442,14 @@ def bag_seconds(bag: Path) -> float:
 def write_params(job: Job, spec: FilterSpec, every: int, ns: str) -> Path:
     """The node's ROS 2 params file for one replay.
 
-    Lossless: reliable keep-all QoS. ``reorder_window`` longer than the bag: at --rate 0 the
-    4000 messages of the two topics arrive within a fraction of a second in whatever order the
-    two subscriptions are served, so the node buffers them all and processes them in stamp
-    order when the stream stops (``flush_timeout``); with the default 0.05 s window most
-    measurements came after their step and were counted late (measured: 1983 of 2000 late at
-    correction_every 10).
+    Lossless: reliable keep-all QoS (``bag_player --rate 0`` publishes as fast as the
+    subscribers acknowledge). The node's default reorder window and per-topic watermark put
+    the two topics back in stamp order whatever their relative delivery delay.
     """
-    window = bag_seconds(job.bags["robot_arm_validation"]) + 1.0
     params: dict[str, Any] = {
         "model_file": str(job.models[spec.model]),
         "inputs": [ns + TORQUE], "outputs": [ns + SPEED], "correction_every": every,
         "qos": "reliable", "qos_depth": 0, "diagnostics_period": 5.0,
-        "reorder_window": window, "time_jump_threshold": window + 1.0, "flush_timeout": 0.5,
     }
     if spec.period is not None:
         params["prediction_period"] = spec.period

@@ -9,6 +9,11 @@ filter - reported, not reset, by the node's NIS band - does not trigger it): a s
 finite but far off (e.g. after a huge input) and no longer pulled back by the measurements. :func:`guarded_step` then resets the
 estimator and counts it in ``health.resets`` and ``health.extra["nis_resets"]``. (A
 non-finite state is each estimator's own guard; this one covers the finite divergence.)
+
+The first ``warmup`` corrections after a start or reset (default: one window) are not judged:
+a filter started from a prior inconsistent with the data (x0 = 0 on a system in motion: NIS in
+the thousands for a few dozen steps, measured on the recursive ARMAX filter on the robot-arm
+validation bag) is converging, not diverging, and resetting it would only restart that transient.
 """
 from __future__ import annotations
 
@@ -24,7 +29,8 @@ from .base import Estimator, StepResult
 class NISGuard:
     """Sliding sum of the last ``window`` NIS values and its chi-square alarm threshold."""
 
-    def __init__(self, window: int = 50, false_alarm: float = 1e-9, factor: float = 100.0) -> None:
+    def __init__(self, window: int = 50, false_alarm: float = 1e-9, factor: float = 100.0,
+                 warmup: int | None = None) -> None:
         if window < 1:
             raise ValueError(f"NIS guard window: expected an integer >= 1, found {window}")
         if not 0.0 < false_alarm < 1.0:
@@ -32,12 +38,15 @@ class NISGuard:
         self.window = int(window)
         self.false_alarm = float(false_alarm)
         self.factor = float(factor)
+        self.warmup = self.window if warmup is None else int(warmup)
+        self._seen = 0
         self._values: deque[tuple[float, int]] = deque(maxlen=self.window)
         self._thresholds: dict[int, float] = {}
 
     def clear(self) -> None:
-        """Forget the window (after a reset)."""
+        """Forget the window (after a reset); the warm-up starts again."""
         self._values.clear()
+        self._seen = 0
 
     def threshold(self, dof: int) -> float:
         """Alarm threshold of the NIS sum with ``dof`` degrees of freedom."""
@@ -52,6 +61,9 @@ class NISGuard:
         A non-finite NIS (an overflowing innovation) counts as beyond it.
         """
         if dof <= 0:
+            return False
+        self._seen += 1
+        if self._seen <= self.warmup:
             return False
         self._values.append((nis if math.isfinite(nis) else math.inf, int(dof)))
         if len(self._values) < self.window:
