@@ -49,7 +49,7 @@ class SoakResult:
     predictions_received: int = 0
     diagnostics_received: int = 0
     diagnostics_not_ok: int = 0
-    diagnostics_not_ok_other: int = 0      # not OK for another reason than the NIS mean outside its 95 % band
+    diagnostics_not_ok_other: int = 0      # not OK for another reason than the NIS mean outside its chi-square band
     diagnostics_messages: list[str] = field(default_factory=list)
     resets: int = 0
     nis_mean: float = float("nan")

@@ -19,7 +19,7 @@ def test_short_soak_loses_nothing_and_stays_green(node, seconds):
     assert r.sent == sent and r.received == sent and r.processed == sent
     assert r.late == 0 and r.rejected == 0 and r.buffered == 0 and r.lost == 0
     assert r.steps == seconds * 1000 and r.predictions_received == r.steps
-    # green: nothing but the NIS-band check may warn (a consistent filter's NIS mean leaves a 95 % band
+    # green: nothing but the NIS-band check may warn (a consistent filter's NIS mean leaves its 99.9 % band
     # 5 % of the time: the 600 s soak measured 5.7 % of its statuses so), and the final NIS mean is in band
     assert r.diagnostics_received >= 2 and r.diagnostics_not_ok_other == 0, r.diagnostics_messages
     assert r.resets == 0

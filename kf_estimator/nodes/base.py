@@ -601,7 +601,8 @@ class EstimatorNode(Node):
         if self.timed_out:
             problems.append(f"sensor timeout: {', '.join(self.timed_out)} (predicting only)")
         if m >= 20 and not (low <= nis_mean <= high):
-            problems.append(f"NIS mean {nis_mean:.3g} outside the 95% chi-square band [{low:.3g}, {high:.3g}]")
+            problems.append(f"NIS mean {nis_mean:.3g} outside the {100 * (1 - self.nis.alpha):g}% chi-square band "
+                            f"[{low:.3g}, {high:.3g}]")
         status = DiagnosticStatus(
             level=DiagnosticStatus.WARN if problems else DiagnosticStatus.OK,
             name=f"{self.get_fully_qualified_name()}: estimator",

@@ -106,10 +106,12 @@ class NISWindow:
     """Mean NIS over the last ``size`` corrections and its two-sided chi-square band.
 
     For M corrections with d_i measured entries, sum(NIS) ~ chi2(sum d_i) when the filter is
-    consistent, so the band of the mean is chi2.ppf([a/2, 1 - a/2], sum d) / M.
+    consistent, so the band of the mean is chi2.ppf([a/2, 1 - a/2], sum d) / M. The default
+    a = 0.001 (a 99.9 % band): with 95 % a consistent filter warned on 5.7 % of its statuses in a
+    600 s soak (bench/soak.py), a false alarm every twenty seconds.
     """
 
-    def __init__(self, size: int = 500, alpha: float = 0.05) -> None:
+    def __init__(self, size: int = 500, alpha: float = 0.001) -> None:
         self.values: deque[tuple[float, int]] = deque(maxlen=size)
         self.alpha = alpha
 
