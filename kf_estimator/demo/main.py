@@ -627,15 +627,17 @@ def read_replay(job: Job, r: Replay) -> Recorded:
 
 
 def core_trace(job: Job, spec: FilterSpec, every: int, data: Any) -> Any:
-    """The offline core run of ``spec`` on ``data`` (:func:`kf_estimator.estimators.multirate.run`)."""
+    """The offline core run of ``spec`` on ``data`` (:func:`kf_estimator.estimators.multirate.run`)
+    with the NIS divergence guard the nodes run, so the node and core columns are one computation."""
     from ..estimators.factory import build_estimator
+    from ..estimators.guard import NISGuard
     from ..estimators.multirate import run
 
     if spec.kind == "armax":
         from ..estimators import armax_tvkf  # noqa: F401  (registers the "armax" kind)
     model = load_model(job.models[spec.model])
     estimator = build_estimator(spec.kind, model, spec.period, **spec.options)
-    return run(estimator, data.u, data.y, correction_every=every)
+    return run(estimator, data.u, data.y, correction_every=every, guard=NISGuard())
 
 
 def _from_trace(data: Any, trace: Any, every: int) -> Recorded:

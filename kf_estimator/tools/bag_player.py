@@ -59,6 +59,26 @@ def _sleep_until(target: float, stop: object, tick: object) -> None:
         time.sleep(min(target - now, 0.005))
 
 
+#: at --rate 0, messages published before waiting for every subscriber's acknowledgements
+LOSSLESS_LEAD = 100
+
+
+def _publish(pub: object, data: bytes, lossless: bool, stop: object) -> None:
+    """Publish raw CDR bytes; at --rate 0 a publish refused on a full writer history is retried
+    after the subscribers acknowledged (nothing is dropped)."""
+    from rclpy.duration import Duration
+    from rclpy.impl.implementation_singleton import rclpy_implementation as impl
+
+    while True:
+        try:
+            pub.publish(data)
+            return
+        except impl.RCLError:
+            if not lossless or stop.is_set():
+                raise
+            pub.wait_for_all_acked(Duration(seconds=1))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Console script ``bag_player``; returns the exit code."""
     own, ros_args = split_ros_args(sys.argv[1:] if argv is None else argv)
@@ -165,9 +185,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                     state["clock_bag"] = stamp
                     publish_clock(stamp)
                 topic, pub = by_id[conn.id]
-                pub.publish(bytes(raw))
+                _publish(pub, bytes(raw), lossless, stop)
                 counts[topic] += 1
                 sent += 1
+                if lossless and sent % LOSSLESS_LEAD == 0:
+                    # bound the lead over the subscribers: a keep-all writer history that fills
+                    # makes publish fail (measured on the 41,700-message UAV bag), and a long lead
+                    # skews the topics against each other
+                    for p_ in unique.values():
+                        p_.wait_for_all_acked(Duration(seconds=args.wait_timeout))
             if not args.loop:
                 break
         elapsed = time.monotonic() - t_wall0
