@@ -22,11 +22,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..model.discretise import discretise
-from ..model.statespace import StateSpaceModel
+from ..model.statespace import StateSpaceModel, SystemSizes
 
 
 @dataclass(frozen=True)
-class DiscreteSystem:
+class DiscreteSystem(SystemSizes):
     """The sampled model an estimator runs on (shapes in the module docstring).
 
     ``K`` (n, p) is the model's own innovations gain when it has one in this (discrete)
@@ -47,18 +47,6 @@ class DiscreteSystem:
     P0: np.ndarray
     Ts: float
     name: str
-
-    @property
-    def n(self) -> int:
-        return int(self.A.shape[0])
-
-    @property
-    def m(self) -> int:
-        return int(self.B.shape[1])
-
-    @property
-    def p(self) -> int:
-        return int(self.C.shape[0])
 
     @property
     def g(self) -> int:

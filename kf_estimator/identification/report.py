@@ -23,7 +23,8 @@ from .validation import Coherence, Comparison, ResidualAnalysis  # noqa: E402
 DPI = 110
 
 
-def _save(fig: Any, path: Path) -> Path:
+def save_figure(fig: Any, path: Path) -> Path:
+    """Write ``fig`` as a PNG at ``path`` (folders created), close it, return the path."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     fig.savefig(path, dpi=DPI)
@@ -50,7 +51,7 @@ def plot_compare(c: Comparison, names: Sequence[str], units: Sequence[str], path
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel("time from the start of the record [s]")
     axes[0, 0].set_title(f"Comparison on {c.name} (1-step fit {', '.join(f'{v:.2f} %' for v in c.fit_1)})")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_residuals(r: ResidualAnalysis, out_names: Sequence[str], in_names: Sequence[str],
@@ -80,7 +81,7 @@ def plot_residuals(r: ResidualAnalysis, out_names: Sequence[str], in_names: Sequ
             ax.set_title(f"cross-correlation e({out_names[i]}) vs {in_names[j]}", fontsize=9)
             ax.set_xlabel("lag [samples] (positive: residual vs past input)")
             ax.legend(loc="upper right", fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_coherence(c: Coherence, out_names: Sequence[str], in_names: Sequence[str],
@@ -103,7 +104,7 @@ def plot_coherence(c: Coherence, out_names: Sequence[str], in_names: Sequence[st
     a2.set_ylabel(f"input PSD [({unit})^2/Hz]")
     a2.legend(fontsize=8)
     a2.grid(alpha=0.3, which="both")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_order_selection(rows: Sequence[Mapping[str, Any]], chosen: int | None, path: Path,
@@ -123,7 +124,7 @@ def plot_order_selection(rows: Sequence[Mapping[str, Any]], chosen: int | None, 
         ax.grid(alpha=0.3)
     axes[-1, 0].set_xlabel(key + (f" (chosen: {chosen})" if chosen is not None else ""))
     axes[0, 0].set_title("Order selection")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _is_num(v: Any) -> bool:
@@ -156,7 +157,7 @@ def plot_bode(omega: np.ndarray, magnitude: np.ndarray, phase_deg: np.ndarray,
             ap.grid(alpha=0.3, which="both")
             am.legend(fontsize=8, loc="lower left")
         axes[-1, j].set_xlabel("frequency [Hz]" if hz else "frequency [rad/s]")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_pole_zero(poles: np.ndarray, zeros: Sequence[np.ndarray], discrete: bool, path: Path,
@@ -207,7 +208,7 @@ def plot_pole_zero(poles: np.ndarray, zeros: Sequence[np.ndarray], discrete: boo
                 ax.set_xlim(cx - half, cx + half)
                 ax.set_ylim(cy - half, cy + half)
             ax.set_title("zoom on the nominal poles and zeros")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_order_sweep(table: np.ndarray, row_labels: Sequence[str], col_labels: Sequence[str],
@@ -236,7 +237,7 @@ def plot_order_sweep(table: np.ndarray, row_labels: Sequence[str], col_labels: S
         ax.set_ylabel("denominator order")
         ax.set_title(f"{value}: {out_names[i] if i < len(out_names) else i + 1}", fontsize=9)
         fig.colorbar(im, ax=ax, fraction=0.046)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _plain(value: Any) -> Any:

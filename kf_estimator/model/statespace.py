@@ -61,8 +61,31 @@ class NoiseModel:
     N: np.ndarray
 
 
+class SystemSizes:
+    """n, m, p of anything with matrices A (n, n), B (n, m), C (p, n)."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+
+    @property
+    def n(self) -> int:
+        """Number of states."""
+        return int(self.A.shape[0])
+
+    @property
+    def m(self) -> int:
+        """Number of inputs."""
+        return int(self.B.shape[1])
+
+    @property
+    def p(self) -> int:
+        """Number of outputs."""
+        return int(self.C.shape[0])
+
+
 @dataclass
-class StateSpaceModel:
+class StateSpaceModel(SystemSizes):
     """Linear state-space model with noise description (see module docstring)."""
 
     A: np.ndarray
@@ -97,22 +120,6 @@ class StateSpaceModel:
             self.inputs = [Signal(f"u{i + 1}") for i in range(self.B.shape[1])]
         if not self.outputs:
             self.outputs = [Signal(f"y{i + 1}") for i in range(self.C.shape[0])]
-
-    # -- sizes -------------------------------------------------------------------------
-    @property
-    def n(self) -> int:
-        """Number of states."""
-        return int(self.A.shape[0])
-
-    @property
-    def m(self) -> int:
-        """Number of inputs."""
-        return int(self.B.shape[1])
-
-    @property
-    def p(self) -> int:
-        """Number of outputs."""
-        return int(self.C.shape[0])
 
     @property
     def is_discrete(self) -> bool:
