@@ -245,14 +245,15 @@ def replay_speed() -> dict:
         seg = segment_bag(bag, OUT / "bags" / f"{name}_{seg_s:g}s", seg_s)
         for node in ("echo", *REPLAY_NODES[name]):
             row = {"bag": name, "node": "echo (bound for any rclpy node)" if node == "echo" else node,
-                   "real": _full(replay(node, bag, 0.0, params)),
-                   "fixed": _full(replay(node, bag, 0.0, params, player="fixed")), "identical_to_rate1": None}
+                   "real": _full(replay(node, bag, 0.0, params)), "identical_to_rate1": None}
+            if patched_player() is not None:   # the proposed fix, while bag_player does not have it
+                row["fixed"] = _full(replay(node, bag, 0.0, params, player="fixed"))
             if node != "echo":
                 slow = replay(node, seg, 1.0, params, record=True)
                 b = _steps(slow)
                 row.update(segment_s=seg_s, segment_steps_rate1=int(b.shape[0]) if b.size else 0,
                            segment_late_rate1=_late(slow))
-                for player in ("real", "fixed"):
+                for player in ("real", "fixed") if "fixed" in row else ("real",):
                     fast = replay(node, seg, 0.0, params, record=True, player=player)
                     a = _steps(fast)
                     same_shape = a.shape == b.shape
@@ -261,11 +262,12 @@ def replay_speed() -> dict:
                     row[f"segment_{player}"] = {"steps": int(a.shape[0]) if a.size else 0, "late": _late(fast),
                                                 "max_abs_diff": diff,
                                                 "identical": bool(same_shape and nan_same and diff == 0.0)}
-                row["identical_to_rate1"] = all(row[f"segment_{p}"]["identical"] for p in ("real", "fixed"))
+                row["identical_to_rate1"] = all(v["identical"] for k, v in row.items() if k.startswith("segment_")
+                                                if isinstance(v, dict))
             rows.append(row)
     ours = [r for r in rows if r["identical_to_rate1"] is not None]
     goals = {}
-    for player in ("real", "fixed"):
+    for player in ("real", "fixed") if any("fixed" in r for r in ours) else ("real",):
         ok = [r[player] for r in ours if "failed" not in r[player]]
         worst = min((r["x_real_time"] for r in ok), default=None)
         failed = len(ours) - len(ok)
@@ -305,8 +307,8 @@ def memory() -> dict:
                                                  "met": worst < 5.0}}}
 
 
-def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
-    """Markdown sections of items 2, 3 and 5."""
+def markdown(thr: dict | None, rep: dict | None, mem: dict | None, fixed_differs: bool = True) -> str:
+    """Markdown sections of items 2, 3 and 5 (``fixed_differs``: the fixed player is not bag_player itself)."""
     parts = []
     if thr:
         e = thr["nodes"]["echo"]
@@ -314,26 +316,28 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
                  fmt(r["msgs_per_cpu_s"] / e["msgs_per_cpu_s"]),
                  fmt(r["latency_p50_us"]), fmt(r["latency_p99_us"]), fmt(r["busy_fraction"]), fmt(r["idle_fraction"])]
                 for n, r in thr["nodes"].items()]
-        parts.append(f"### 2. Node throughput ({thr['messages']:,} messages of {thr['bag']} at --rate 0 (bag_player + proposed "
-                     f"fix), "
+        parts.append(f"### 2. Node throughput ({thr['messages']:,} messages of {thr['bag']} at bag_player --rate 0"
+                     f"{' + proposed fix' if fixed_differs else ''}, "
                      f"median of {thr['repeats']} interleaved runs)\n\n"
                      + table(["node", "messages/s", "x echo", "messages per CPU s", "x echo", "latency p50 us", "latency p99 us",
                               "in callbacks (fraction of wall)", "waiting for data (fraction)"],
                              rows))
     if rep:
+        players = ["real"] + (["fixed"] if any("fixed" in r for r in rep["rows"]) and fixed_differs else [])
+        label = {"real": "bag_player", "fixed": "bag_player + proposed fix"}
         rows = []
         for r in rep["rows"]:
             if r["identical_to_rate1"] is None:
                 same = "-"
             else:
                 same = f"{r['segment_s']:g} s, {r['segment_steps_rate1']} steps: " + "; ".join(
-                    f"{'fix' if p == 'fixed' else 'bag_player'} "
-                    + ("yes" if r[f"segment_{p}"]["identical"] else
-                       f"NO (max diff {fmt(r[f'segment_{p}']['max_abs_diff'])}, {r[f'segment_{p}']['late']} late)")
-                    for p in ("real", "fixed"))
+                    f"{label[p]} " + ("yes" if r[f"segment_{p}"]["identical"] else
+                                      f"NO (max diff {fmt(r[f'segment_{p}']['max_abs_diff'])}, "
+                                      f"{r[f'segment_{p}']['late']} late)")
+                    for p in players if f"segment_{p}" in r)
             cells = [r["bag"], r["node"]]
-            for player in ("real", "fixed"):
-                f = r[player]
+            for player in players:
+                f = r.get(player, {"failed": "not run", "after_s": float("nan")})
                 if "failed" in f:
                     cells += [f"fails after {fmt(f['after_s'])} s", "-"]
                     continue
@@ -341,15 +345,18 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
                 cells += [f"{fmt(f['x_real_time'])}x ({fmt(f['node_span_s'])} s)",
                           f"{f['messages']}/{f['expected']}{late}"]
             rows.append(cells + [same])
-        parts.append("### 3. Replay at --rate 0 (x real time = data s / node wall s)\n\n" + table(
-            ["bag", "node", "bag_player", "messages (late, corrected steps)", "bag_player + proposed fix",
-             "messages (late, corrected steps)", "segment at rate 0 identical to rate 1"], rows))
+        head = ["bag", "node"]
+        for p in players:
+            head += [f"{label[p]}: x real time (node wall s)", "messages (late, corrected steps)"]
+        parts.append("### 3. Replay at --rate 0 (x real time = data s / node wall s)\n\n"
+                     + table(head + ["segment at rate 0 identical to rate 1"], rows))
     if mem:
         rows = [[r["node"], f"{r['messages']:,}", fmt(r["data_s"]), fmt(r["msgs_per_s"]), fmt(r["rss_ready_mb"]),
                  fmt(r["rss_after_warmup_mb"]), fmt(r["rss_end_mb"]),
                  f"{fmt(r['peak_rss_mb'])} ({fmt(r['peak_rss_at_ready_mb'])} at start-up)",
                  fmt(r["growth_after_warmup_mb"])] for r in mem["rows"]]
-        parts.append(f"### 5. Memory ({mem['bag']}: 10 minutes of data at --rate 0, bag_player + proposed fix)\n\n"
+        parts.append(f"### 5. Memory ({mem['bag']}: 10 minutes of data at bag_player --rate 0"
+                     f"{' + proposed fix' if fixed_differs else ''})\n\n"
                      + table(
             ["node", "messages", "data s", "messages/s", "RSS ready MB", "RSS after warm-up MB", "RSS end MB",
              "peak RSS MB", "growth after warm-up MB"], rows))

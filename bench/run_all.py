@@ -80,9 +80,12 @@ def markdown(res: dict) -> str:
            f"({m['cpus']} CPUs, load average {m['load_average']} at the start, {m['load_average_end']} at the end; "
            f"{res['seconds']:.0f} s). Every figure is a ratio or a comparison measured in the same run on the "
            f"same data; the machine is shared, so absolute times are only meaningful next to their peer's.\n"]
+    fixed_differs = res.get("fixed_player", "").endswith(".py")
     goals = []
     for name, s in sec.items():
         for g, v in s.get("goals", {}).items():
+            if "fixed_player" in g and not fixed_differs:
+                continue
             val = v["value"]
             goals.append([name, g.replace("_", " "), fmt(val) if isinstance(val, float) else val, v["target"],
                           "met" if v["met"] else "**missed**"])
@@ -92,7 +95,7 @@ def markdown(res: dict) -> str:
         out.append(bench_filters.markdown(sec["filters"]))
     thr, rep, mem = sec.get("nodes"), sec.get("replay"), sec.get("memory")
     if thr or rep or mem:
-        out.append(bench_nodes.markdown(thr, rep, mem))
+        out.append(bench_nodes.markdown(thr, rep, mem, fixed_differs=fixed_differs))
     if res.get("player_failures"):
         f = res["player_failures"][0]
         out.append(f"bag_player --rate 0 failed {len(res['player_failures'])}x (first: {f['node']} on {f['bag']} "
@@ -100,6 +103,10 @@ def markdown(res: dict) -> str:
                    "`bench/out/bag_player_fixed.py`, generated from the package's bag_player with one change at rate "
                    "0: wait for every subscriber's acknowledgements after each 100 messages (and retry a publish "
                    "that failed on a full writer history).\n")
+    if (thr or rep or mem) and not fixed_differs:
+        out.append("bag_player already bounds its lead at --rate 0 (acknowledgements every 100 messages, retry on "
+                   "a full writer history): the bench's patch no longer applies, every node run used bag_player "
+                   "as it is.\n")
     if "ident" in sec:
         out.append(bench_ident.markdown(sec["ident"]))
     if res["errors"]:

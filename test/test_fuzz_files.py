@@ -52,7 +52,8 @@ def _mutations() -> st.SearchStrategy:
     bad_values = st.sampled_from(["a string", True, {"a": 1}, 3.5])
     wrong_type = st.tuples(st.sampled_from(MATRICES + ("name", "inputs", "Ts", "domain", "format", "provenance")),
                            bad_values).filter(lambda t: not (t[0] in ("Ts",) and t[1] == 3.5)
-                                              and not (t[0] in ("A", "noise_variance") and t[1] == 3.5)
+                                              # a bare number is a valid 1 x 1 matrix (D, noise_variance)
+                                              and not (t[0] in ("A", "D", "noise_variance") and t[1] == 3.5)
                                               and not (t[0] == "name" and t[1] == "a string")
                                               and not (t[0] == "provenance" and isinstance(t[1], dict))).map(
         lambda t: ("type", t[0], lambda d, t=t: d.__setitem__(t[0], t[1]), ["found"]))
