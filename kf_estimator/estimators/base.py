@@ -100,15 +100,17 @@ class Estimator(ABC):
         Does not change the estimator.
         """
 
+    # Gaussian filters keep their state in ``_x`` (n,) and ``_P`` (n, n); others (the particle
+    # filter's moments) override these two properties.
     @property
-    @abstractmethod
     def x(self) -> np.ndarray:
         """Current state estimate (n,)."""
+        return self._x
 
     @property
-    @abstractmethod
     def P(self) -> np.ndarray:
         """Current state covariance (n, n)."""
+        return self._P
 
     # -- shared ------------------------------------------------------------------------
     def clean_input(self, u: np.ndarray | None) -> np.ndarray:

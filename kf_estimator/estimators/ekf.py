@@ -74,14 +74,6 @@ class ExtendedKalmanFilter(Estimator):
         self._P = (self.system.P0 if P0 is None else np.asarray(P0, dtype=float).reshape(self.n, self.n)).copy()
         self._pending = None
 
-    @property
-    def x(self) -> np.ndarray:
-        return self._x
-
-    @property
-    def P(self) -> np.ndarray:
-        return self._P
-
     def _h(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         return np.asarray(self.h(x, u), dtype=float).reshape(self.p)
 

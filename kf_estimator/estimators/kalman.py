@@ -196,14 +196,6 @@ class KalmanFilter(Estimator):
         self._P_last_prior: np.ndarray | None = None
         self._still = 0
 
-    @property
-    def x(self) -> np.ndarray:
-        return self._x
-
-    @property
-    def P(self) -> np.ndarray:
-        return self._P
-
     def _y(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         y = self._C.dot(x)
         if self._has_D:

@@ -103,14 +103,6 @@ class UnscentedKalmanFilter(Estimator):
         self._P = (self.system.P0 if P0 is None else np.asarray(P0, dtype=float).reshape(self.n, self.n)).copy()
         self._pending: tuple | None = None
 
-    @property
-    def x(self) -> np.ndarray:
-        return self._x
-
-    @property
-    def P(self) -> np.ndarray:
-        return self._P
-
     def _h(self, X: np.ndarray, u: np.ndarray) -> np.ndarray:
         return np.asarray(self._hv(X, u), dtype=float).reshape(X.shape[0], self.p)
 
