@@ -7,9 +7,26 @@ received and processed, every step published), /diagnostics raises no problem bu
 """
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
 import pytest
 
-from soak_run import soak
+HERE = Path(__file__).resolve().parent
+
+
+def soak(node: str, **kwargs: object) -> SimpleNamespace:
+    """:func:`soak_run.soak` in a fresh interpreter, so the resident-memory figures are the
+    node's alone and not those of whatever the pytest process ran before (measured: +5.4 MB
+    between two samples in-process after 460 other tests, flat in a process of its own)."""
+    code = ("import json, sys; sys.path.insert(0, %r); from soak_run import soak; "
+            "print(json.dumps(soak(%r, **%r).as_dict()))" % (str(HERE), node, kwargs))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return SimpleNamespace(**json.loads(out.stdout.strip().splitlines()[-1]))
 
 
 @pytest.mark.parametrize("node,seconds", [("kalman", 4.0), ("pf", 2.0)])
