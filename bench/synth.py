@@ -13,6 +13,7 @@ import numpy as np
 
 from kf_estimator.data.dataset import IOData
 from kf_estimator.demo import robot_arm_sim
+from kf_estimator.demo.bag_trim import trim_bag
 from kf_estimator.demo.bag_writer import write_bag
 from kf_estimator.demo.make_bags import robot_arm_topics
 from kf_estimator.demo.simulation import Simulation
@@ -34,11 +35,12 @@ def long_arm_bag(path: Path, seconds: float) -> Path:
 
 
 def segment_bag(src: Path, path: Path, seconds: float) -> Path:
-    """The first ``seconds`` of the bag ``src`` (raw messages copied with rosbags) at ``path``."""
-    from rosbags.rosbag2 import Reader, Writer
-
-    if (path / "metadata.yaml").is_file():
-        return path
+    """The first ``seconds`` of the bag ``src`` (raw messages copied with rosbags) at ``path``;
+    kept when it already exists."""
+    if not (path / "metadata.yaml").is_file():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        trim_bag(src, path, seconds)
+    return path
     path.parent.mkdir(parents=True, exist_ok=True)
     with Reader(src) as reader:
         end = reader.start_time + int(round(seconds * 1e9))
