@@ -239,7 +239,7 @@ class ArmaxTVKF(Estimator):
         self._Pc = self._P
         self._w_hat = self._X = self._Qw = None
         if not (np.all(np.isfinite(self._x)) and np.all(np.isfinite(self._P))):
-            self._diverged()
+            self.reset_diverged()
 
     # -- divergence guard (issue 8) ----------------------------------------------------------
     def _guarded_rls_update(self, u: np.ndarray) -> bool:
@@ -258,13 +258,8 @@ class ArmaxTVKF(Estimator):
         except (np.linalg.LinAlgError, ValueError):
             ok = False
         if not ok:
-            self._diverged()
+            self.reset_diverged()
         return ok
-
-    def _diverged(self) -> None:
-        """Reset to theta(0) and the Kalman prior, counted in ``health.resets``."""
-        self.health.resets += 1
-        self._start()
 
     def forecast(self, u: np.ndarray, horizon: int) -> np.ndarray:
         """y for the next ``horizon`` steps (horizon, 1) with the current model (noise-free), ``u`` (m,)

@@ -113,6 +113,17 @@ class Estimator(ABC):
         return self._P
 
     # -- shared ------------------------------------------------------------------------
+    def reset_diverged(self) -> None:
+        """Reset after a divergence (non-finite state, or the NIS guard), counted in ``health.resets``."""
+        self.health.resets += 1
+        self.reset()
+
+    def _accept_prediction(self, x_next: np.ndarray, P_next: np.ndarray) -> None:
+        """Take x(k+1|k), P(k+1|k) as the new state, or :meth:`reset_diverged` when not finite."""
+        if np.all(np.isfinite(x_next)) and np.all(np.isfinite(P_next)):
+            self._x, self._P = x_next, P_next
+        else:
+            self.reset_diverged()
     def clean_input(self, u: np.ndarray | None) -> np.ndarray:
         """``u`` (m,) with non-finite entries replaced by the last good value (counted)."""
         if u is None:

@@ -118,11 +118,7 @@ class ExtendedKalmanFilter(Estimator):
             P_next = predict_covariance(F, self._P, self._G, self._GQG, corr.X, corr.Qw)
         else:
             P_next = predict_covariance(F, self._P, self._G, self._GQG)
-        if not (np.all(np.isfinite(x_next)) and np.all(np.isfinite(P_next))):
-            self.health.resets += 1
-            self.reset()
-            return
-        self._x, self._P = x_next, P_next
+        self._accept_prediction(x_next, P_next)
 
     def forecast(self, u: np.ndarray, horizon: int) -> np.ndarray:
         """Outputs of the next ``horizon`` steps (horizon, p) (see KalmanFilter.forecast)."""

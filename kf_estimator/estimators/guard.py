@@ -79,8 +79,7 @@ def guarded_step(estimator: Estimator, guard: NISGuard, u: np.ndarray | None, y:
     """
     result = estimator.step(u, y)
     if result.corrected and guard.update(result.nis, result.n_measured):
-        estimator.reset()
+        estimator.reset_diverged()
         guard.clear()
-        estimator.health.resets += 1
         estimator.health.extra["nis_resets"] = estimator.health.extra.get("nis_resets", 0) + 1
     return result

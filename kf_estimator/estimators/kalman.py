@@ -332,8 +332,7 @@ class KalmanFilter(Estimator):
         """Divergence guard: a non-finite state or covariance resets the filter (counted)."""
         if not math.isfinite(sum(self._x.tolist())) or (
                 self._P is not self._P_fixed and not math.isfinite(float(self._P.sum()))):
-            self.health.resets += 1
-            self.reset()
+            self.reset_diverged()
 
     def step(self, u: np.ndarray | None, y: np.ndarray | None) -> StepResult:
         """``Estimator.step`` with a fused fast path once the gains are constant (same numbers)."""

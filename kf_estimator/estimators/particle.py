@@ -243,8 +243,7 @@ class ParticleFilter(Estimator):
         logw = self._logw + loglik
         top = float(logw.max())
         if not math.isfinite(top):   # no particle explains y (or y overflows): divergence guard
-            self.health.resets += 1
-            self.reset()
+            self.reset_diverged()
             self._restarted = True   # the fresh cloud is the prior of the NEXT step: no predict now
             x, P = self._moments()
             return StepResult(y_pred=y_pred, innovation=np.full(self.p, np.nan), S=S_full, nis=float("nan"),
@@ -313,8 +312,7 @@ class ParticleFilter(Estimator):
             X += factor @ self._rng.standard_normal((factor.shape[1], self.particles))
         self._stats = None
         if not math.isfinite(float(X.sum())):
-            self.health.resets += 1
-            self.reset()
+            self.reset_diverged()
             return
         self._X = X
 

@@ -177,11 +177,7 @@ class UnscentedKalmanFilter(Estimator):
             dX = X - x_next
             P_next = (dX.T * Wc) @ dX
         P_next = 0.5 * (P_next + P_next.T)
-        if not (np.all(np.isfinite(x_next)) and np.all(np.isfinite(P_next))):
-            self.health.resets += 1
-            self.reset()
-            return
-        self._x, self._P = x_next, P_next
+        self._accept_prediction(x_next, P_next)
 
     def forecast(self, u: np.ndarray, horizon: int) -> np.ndarray:
         """Outputs of the next ``horizon`` steps (horizon, p) propagating the mean (see KalmanFilter.forecast)."""
