@@ -20,6 +20,7 @@ EXECUTABLES = {
     "armax_rls_node": "kf_estimator.nodes.armax_rls_node:main",
     "bag_player": "kf_estimator.tools.bag_player:main",
     "bag_recorder": "kf_estimator.tools.bag_recorder:main",
+    "replay": "kf_estimator.tools.replay:main",
     "smoke": "kf_estimator.demo.smoke:main",
     "demo": "kf_estimator.demo.main:main",
     "make_demo_bags": "kf_estimator.demo.make_bags:main",

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 from conftest import JOINTS, REPO, simulate_linsys2, spin_until, write_arm_bag
 
-EXECUTABLES = ("kalman_node", "ekf_node", "ukf_node", "pf_node", "bag_player", "bag_recorder")
+EXECUTABLES = ("kalman_node", "ekf_node", "ukf_node", "pf_node", "bag_player", "bag_recorder", "replay")
 COLCON = Path(sys.executable).with_name("colcon")
 
 

@@ -1,0 +1,226 @@
+"""``replay NODE BAG [options] [--ros-args ...]``: run an estimator node on a bag in one process.
+
+The node (``kalman_node``, ``ekf_node``, ``ukf_node``, ``pf_node`` or ``armax_rls_node``, with
+its usual ROS arguments: ``-p``, ``--params-file``, remapping) is built in this process and
+every bag message on one of its input topics is handed, deserialised, to the node's own
+subscription callback (the function an executor would call on delivery), in the bag's log-time
+order, as fast as the node goes. No DDS transport is involved on the way in, so the replay
+is limited by the estimator's step cost rather than by rclpy's per-message cost (the
+same node fed by ``bag_player --rate 0`` in another process: see the README's Performance
+section). The node still publishes its outputs, /diagnostics and its ``~/reset`` service on
+ROS (the executor is spun without waiting every ``--spin-period`` s of wall time), and at the
+end the reorder buffer is flushed and the node's summary printed.
+
+The outputs equal those of the node fed by ``bag_player`` at ``--rate 1`` when the player
+delivers every message in log-time order (tested). Only ``mode: data`` nodes can be replayed
+this way: a ``mode: timer`` node steps on its clock, use ``bag_player --clock`` and
+``use_sim_time`` for it.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+from .ros_env import init_ros, split_ros_args, stop_event
+
+PROG = "replay"
+
+#: the node executables and their classes (module:class)
+NODES = {
+    "kalman_node": "kf_estimator.nodes.kalman_node:KalmanNode",
+    "ekf_node": "kf_estimator.nodes.ekf_node:EKFNode",
+    "ukf_node": "kf_estimator.nodes.ukf_node:UKFNode",
+    "pf_node": "kf_estimator.nodes.pf_node:PFNode",
+    "armax_rls_node": "kf_estimator.nodes.armax_rls_node:ArmaxRlsNode",
+}
+
+
+class ReplayError(RuntimeError):
+    """The bag does not fit the node (no input topic in it, a topic of another type)."""
+
+
+@dataclass
+class ReplayStats:
+    """What one replay did: messages fed per topic, bag topics the node does not read,
+    data seconds (first to last fed message, log time) and wall seconds of the feeding loop."""
+
+    fed: dict[str, int] = field(default_factory=dict)
+    ignored: list[str] = field(default_factory=list)
+    data_s: float = 0.0
+    wall_s: float = 0.0
+    stopped: bool = False
+
+    @property
+    def messages(self) -> int:
+        return sum(self.fed.values())
+
+    @property
+    def x_real_time(self) -> float:
+        """Data seconds per wall second of the feeding loop (inf for an instant replay)."""
+        return self.data_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+def node_class(name: str) -> type:
+    """The node class of executable ``name`` (a key of :data:`NODES`); raises KeyError naming them."""
+    if name not in NODES:
+        raise KeyError(f"node {name!r}: expected one of {', '.join(NODES)}")
+    module, cls = NODES[name].split(":")
+    return getattr(importlib.import_module(module), cls)
+
+
+def _callbacks(node: Any) -> dict[str, tuple[Callable[[Any], None], type, str]]:
+    """Resolved input topic -> (subscription callback, message class, type name) of ``node``."""
+    by_cls = {g.cls: g.type_name for g in node.groups.values()}
+    return {sub.topic_name: (sub.callback, sub.msg_type, by_cls[sub.msg_type]) for sub in node.input_subscriptions}
+
+
+def feed_bag(node: Any, bag: Path | str, *, remap: dict[str, str] | None = None, start_offset: float = 0.0,
+             spin: Callable[[], None] | None = None, spin_period: float = 0.05,
+             stop: Any = None) -> ReplayStats:
+    """Feed every message of ``bag`` on one of ``node``'s input topics (after ``remap``: bag topic
+    -> node topic) to the node's subscription callback, in log-time order from ``start_offset`` s;
+    ``spin()`` (e.g. an executor's zero-timeout spin_once) runs every ``spin_period`` s of wall
+    time; ``stop`` (an Event) ends the loop early. Flushes the node's reorder buffer at the end.
+    Raises :class:`ReplayError` when the bag has none of the node's input topics, or one of
+    them with another message type."""
+    from rclpy.serialization import deserialize_message
+    from rosbags.rosbag2 import Reader
+
+    remap = remap or {}
+    wanted = _callbacks(node)
+    stats = ReplayStats()
+    with Reader(Path(bag)) as reader:
+        conns, plan = [], {}
+        for c in reader.connections:
+            topic = remap.get(c.topic, c.topic)
+            if topic not in wanted:
+                stats.ignored.append(c.topic)
+                continue
+            callback, cls, type_name = wanted[topic]
+            if c.msgtype != type_name:
+                raise ReplayError(f"bag {bag}: topic {c.topic} is {c.msgtype}, node {node.get_name()} reads "
+                                  f"{topic} as {type_name}")
+            conns.append(c)
+            plan[c.id] = (topic, callback, cls)
+            stats.fed.setdefault(topic, 0)
+        if not conns:
+            raise ReplayError(f"bag {bag}: none of the node's input topics {sorted(wanted)} "
+                              f"(the bag has {sorted({c.topic for c in reader.connections})}; see --remap)")
+        start = reader.start_time + int(round(start_offset * 1e9))
+        first = last = None
+        fed = stats.fed
+        clock = time.perf_counter
+        t0 = next_spin = clock()
+        for conn, stamp, raw in reader.messages(connections=conns, start=start):
+            topic, callback, cls = plan[conn.id]
+            callback(deserialize_message(bytes(raw), cls))
+            fed[topic] += 1
+            if first is None:
+                first = stamp
+            last = stamp
+            if spin is not None and clock() >= next_spin:
+                spin()
+                next_spin = clock() + spin_period
+            if stop is not None and stop.is_set():
+                stats.stopped = True
+                break
+        node.flush()
+        stats.wall_s = clock() - t0
+    stats.data_s = (last - first) * 1e-9 if first is not None else 0.0
+    return stats
+
+
+def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+    """Command line (without ROS arguments)."""
+    p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
+    p.add_argument("node", choices=sorted(NODES), help="the node executable to run")
+    p.add_argument("bag", help="rosbag2 folder (or .db3 / .mcap file)")
+    p.add_argument("--remap", nargs="+", default=[], metavar="FROM:=TO", help="feed bag topic FROM as TO")
+    p.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds")
+    p.add_argument("--spin-period", type=float, default=0.05, metavar="S",
+                   help="wall seconds between executor spins (timers, services, /diagnostics)")
+    args = p.parse_args(list(argv))
+    for rule in args.remap:
+        if ":=" not in rule:
+            p.error(f"--remap {rule!r}: expected FROM:=TO")
+    if args.spin_period <= 0:
+        p.error(f"--spin-period must be > 0 s, found {args.spin_period}")
+    return args
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Console script ``replay``; returns the exit code."""
+    own, ros_args = split_ros_args(sys.argv[1:] if argv is None else argv)
+    args = parse_args(own)
+    if not Path(args.bag).exists():
+        print(f"{PROG}: error: bag {args.bag} does not exist", file=sys.stderr)
+        return 2
+    cls = node_class(args.node)
+    from ..nodes.base import STARTUP_ERRORS, check_params_files
+
+    problem = check_params_files([PROG, *ros_args], cls.common_specs() + tuple(cls.PARAMETERS))
+    if problem:
+        print(f"{PROG}: error: {problem}", file=sys.stderr)
+        return 2
+    if not init_ros(PROG, ros_args):
+        return 2
+    import rclpy
+
+    from ..nodes.executor import ExecutorChoiceError, make_executor
+
+    stop = stop_event()
+    node = executor = None
+    try:
+        try:
+            node = cls()
+        except STARTUP_ERRORS as exc:
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
+            return 2
+        if node.values["mode"] != "data":
+            print(f"{PROG}: error: parameter 'mode': replay feeds messages by their stamps and needs 'data', "
+                  f"found {node.values['mode']!r} (a timer-mode node steps on its clock: use bag_player --clock "
+                  "with use_sim_time)", file=sys.stderr)
+            return 2
+        try:
+            executor, _ = make_executor(timers=True)
+        except ExecutorChoiceError as exc:
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
+            return 2
+        executor.add_node(node)
+        try:
+            stats = feed_bag(node, args.bag, remap=dict(r.split(":=", 1) for r in args.remap),
+                             start_offset=args.start_offset, spin=lambda: executor.spin_once(timeout_sec=0.0),
+                             spin_period=args.spin_period, stop=stop)
+        except ReplayError as exc:
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
+            return 2
+        except Exception as exc:   # an unreadable bag
+            print(f"{PROG}: error: cannot read bag {args.bag}: {exc}", file=sys.stderr)
+            return 2
+        node.publish_diagnostics()
+        for _ in range(5):
+            executor.spin_once(timeout_sec=0.0)
+        print(f"{PROG}: fed {stats.messages} messages ({stats.data_s:.3f} s of data) in {stats.wall_s:.3f} s: "
+              f"{stats.x_real_time:.1f}x real time" + (" (stopped)" if stats.stopped else ""), flush=True)
+        for topic in sorted(stats.fed):
+            print(f"{PROG}:   {topic}: {stats.fed[topic]}", flush=True)
+        if stats.ignored:
+            print(f"{PROG}: not read by {args.node}: {', '.join(sorted(stats.ignored))}", flush=True)
+        print(f"{PROG}: {node.summary()}", flush=True)
+        return 0
+    finally:
+        if executor is not None:
+            executor.shutdown(timeout_sec=1.0)
+        if node is not None:
+            node.destroy_node()
+        if rclpy.ok():
+            rclpy.shutdown()
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,122 @@
+"""``replay``: a node run on a bag in one process (messages handed to its subscription callbacks).
+
+Oracles: the offline core (multirate.run on the bag's samples, the same oracle the DDS replays
+of test_bag_tools are held to), and the bag's own message counts. Every wait is bounded.
+"""
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import JOINTS, LINSYS2, TORQUE, Harness, simulate_linsys2, spin_until, write_arm_bag
+
+from kf_estimator.estimators.factory import build_estimator
+from kf_estimator.estimators.multirate import run
+from kf_estimator.model.model_file import load_model
+from kf_estimator.nodes.ekf_node import EKFNode
+from kf_estimator.nodes.kalman_node import KalmanNode
+from kf_estimator.nodes.pf_node import PFNode
+from kf_estimator.nodes.ukf_node import UKFNode
+from kf_estimator.tools.replay import NODES, ReplayError, feed_bag, node_class
+
+PY = sys.executable
+
+
+@pytest.fixture(scope="module")
+def arm_bag(tmp_path_factory) -> tuple[Path, np.ndarray, np.ndarray]:
+    """1 s of the default model at 5 ms (200 torque + 200 joint messages), sqlite3."""
+    u, y, _ = simulate_linsys2(200, seed=5)
+    path = tmp_path_factory.mktemp("bags") / "arm"
+    write_arm_bag(path, u, y, 0.005)
+    return path, u, y
+
+
+def replay_cli(*args: str, timeout: float = 90.0) -> subprocess.CompletedProcess:
+    return subprocess.run([PY, "-m", "kf_estimator.tools.replay", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_every_node_executable_has_its_class():
+    for name, cls in ((n, node_class(n)) for n in NODES):
+        assert cls.NODE_NAME == name
+    with pytest.raises(KeyError, match="expected one of kalman_node"):
+        node_class("kalman")
+
+
+@pytest.mark.parametrize("kind, cls, opts", [
+    ("kalman", KalmanNode, {}), ("ekf", EKFNode, {}), ("ukf", UKFNode, {"alpha": 0.5, "kappa": 1.0}),
+    ("pf", PFNode, {"particles": 300, "seed": 3})])
+def test_in_process_replay_publishes_the_core_numbers(ros_context, executor, arm_bag, kind, cls, opts):
+    """Each node fed in-process publishes (on ROS, to a subscriber in another node) the
+    predictions and innovations of its offline core estimator, every message accounted for."""
+    bag, u, y = arm_bag
+    h = Harness(ros_context, executor, cls, flush_timeout=1.0, **opts)
+    try:
+        stats = feed_bag(h.node, bag, spin=lambda: executor.spin_once(timeout_sec=0.0), spin_period=0.01)
+        assert stats.fed == {TORQUE: 200, JOINTS: 200} and stats.ignored == [] and not stats.stopped
+        assert stats.data_s == pytest.approx(399 * 0.0025) and stats.wall_s > 0
+        assert spin_until(executor, lambda: len(h.out["predicted"]) == 200 and len(h.out["innovation"]) == 200,
+                          20.0), h.node.summary()
+        tr = run(build_estimator(kind, load_model(LINSYS2), **opts), u, y)
+        np.testing.assert_allclose(h.values("predicted"), tr.y_pred[:, 0], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(h.values("innovation"), tr.innovation[:, 0], rtol=0, atol=1e-12)
+        c = h.node.counters
+        assert (c.received, c.processed, c.late, c.rejected_total, c.steps, c.time_jumps) == (400, 400, 0, 0, 200, 0)
+    finally:
+        h.close()
+
+
+def test_replay_checks_the_bag_against_the_node(ros_context, executor, arm_bag, tmp_path):
+    """A bag without the node's topics, or with one of another type, is refused with both named;
+    --remap feeds a bag topic under the node's name; a bag topic the node does not read is listed."""
+    bag, u, y = arm_bag
+    h = Harness(ros_context, executor, KalmanNode, flush_timeout=1.0)
+    try:
+        with pytest.raises(ReplayError, match=r"topic /robot_arm/motor_torque is geometry_msgs/msg/WrenchStamped.*"
+                                              r"/robot_arm/joint_states as sensor_msgs/msg/JointState"):
+            feed_bag(h.node, bag, remap={TORQUE: JOINTS})
+        with pytest.raises(ReplayError, match=r"none of the node's input topics .*the bag has \['/robot_arm/"):
+            feed_bag(h.node, bag, remap={TORQUE: "/elsewhere/torque", JOINTS: "/elsewhere/joints"})
+        other = tmp_path / "renamed"
+        write_arm_bag(other, u[:50], y[:50], 0.005)
+        stats = feed_bag(h.node, other, remap={JOINTS: "/not/read"})
+        assert stats.fed == {TORQUE: 50} and stats.ignored == [JOINTS]
+        assert h.node.counters.received == 50 and h.node.counters.corrections == 0
+    finally:
+        h.close()
+
+
+def test_replay_command_runs_a_node_on_a_bag(arm_bag):
+    bag, u, y = arm_bag
+    proc = replay_cli("kalman_node", str(bag), "--ros-args", "-p", f"model_file:={LINSYS2}")
+    assert proc.returncode == 0, proc.stderr
+    m = re.search(r"replay: fed (\d+) messages \(([\d.]+) s of data\) in ([\d.]+) s: ([\d.]+)x real time",
+                  proc.stdout)
+    assert m and int(m.group(1)) == 400 and float(m.group(2)) == pytest.approx(0.9975, abs=1e-3), proc.stdout
+    assert f"{TORQUE}: 200" in proc.stdout and f"{JOINTS}: 200" in proc.stdout
+    summary = dict(kv.split("=") for kv in proc.stdout.strip().splitlines()[-1].split(": ", 1)[1].split())
+    assert (summary["received"], summary["steps"], summary["corrections"], summary["late"]) == ("400", "200", "200", "0")
+
+
+@pytest.mark.parametrize("args, message", [
+    (["kalman_node", "/no/such/bag"], "bag /no/such/bag does not exist"),
+    (["kalman_node", "{bag}", "--ros-args", "-p", "mode:=timer", "-p", "model_file:={model}"],
+     "parameter 'mode': replay feeds messages by their stamps and needs 'data', found 'timer'"),
+    (["kalman_node", "{bag}", "--ros-args", "-p", "horizon:=-1"], "horizon"),
+    (["kalman_node", "{bag}", "--remap", "/robot_arm/motor_torque:=/robot_arm/joint_states", "--ros-args",
+      "-p", "model_file:={model}"], "is geometry_msgs/msg/WrenchStamped"),
+])
+def test_replay_command_errors_name_the_problem(arm_bag, args, message):
+    bag, _, _ = arm_bag
+    proc = replay_cli(*[a.format(bag=bag, model=LINSYS2) for a in args])
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert message in proc.stderr, proc.stderr
+
+
+def test_replay_command_refuses_an_unknown_node(arm_bag):
+    proc = replay_cli("kalman", str(arm_bag[0]))
+    assert proc.returncode == 2 and "invalid choice: 'kalman'" in proc.stderr
