@@ -157,6 +157,24 @@ def test_bag_imu_world_rotation_matches_scipy(bag):
     assert not np.allclose(series[0].values, series[1].values)
 
 
+def test_world_rotation_equals_scipy_for_any_quaternion_scale():
+    """The closed-form body -> world rotation against scipy's Rotation (which normalises too), on
+    random quaternions scaled by 1e-6 .. 1e6 and random vectors; bad quaternions are named."""
+    from types import SimpleNamespace
+
+    from kf_estimator.data.channels import rotate_to_world
+
+    rng = np.random.default_rng(4)
+    quats = Rotation.random(500, random_state=5).as_quat() * 10.0 ** rng.uniform(-6, 6, (500, 1))
+    vecs = rng.standard_normal((500, 3)) * 10.0
+    got = np.array([rotate_to_world(SimpleNamespace(x=q[0], y=q[1], z=q[2], w=q[3]), tuple(v))
+                    for q, v in zip(quats, vecs)])
+    np.testing.assert_allclose(got, Rotation.from_quat(quats).apply(vecs), rtol=0, atol=1e-12)
+    for bad in ((0.0, 0.0, 0.0, 0.0), (float("nan"), 0.0, 0.0, 1.0), (float("inf"), 0.0, 0.0, 1.0)):
+        with pytest.raises(ChannelError, match="is not a finite non-zero quaternion"):
+            rotate_to_world(SimpleNamespace(x=bad[0], y=bad[1], z=bad[2], w=bad[3]), (1.0, 0.0, 0.0))
+
+
 def test_bag_unstamped_messages_use_receive_time(bag):
     folder, _ = bag
     (s,) = read_series(folder, ["/cmd:data"])

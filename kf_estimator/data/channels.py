@@ -19,8 +19,6 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-from scipy.spatial.transform import Rotation
 
 _PART = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)$")
 _INDEX = re.compile(r"\[(\d+)\]")
@@ -90,13 +88,23 @@ def parse_channel(text: str, *, need_topic: bool = True) -> Channel:
     return Channel(topic=topic, path=tuple(path), frame=frame, text=text.strip())
 
 
-def field_names(msg: Any) -> list[str]:
-    """Field names of a message object (rclpy: get_fields_and_field_types; rosbags: dataclass)."""
+_FIELDS: dict[type, tuple[str, ...]] = {}   # message class -> its field names (rclpy and rosbags types)
+
+
+def field_names(msg: Any) -> tuple[str, ...]:
+    """Field names of a message object (rclpy: get_fields_and_field_types; rosbags: dataclass;
+    looked up once per class), else its public attributes."""
+    cls = type(msg)
+    names = _FIELDS.get(cls)
+    if names is not None:
+        return names
     if hasattr(msg, "get_fields_and_field_types"):
-        return list(msg.get_fields_and_field_types())
-    if hasattr(msg, "__dataclass_fields__"):
-        return [f for f in msg.__dataclass_fields__ if f != "__msgtype__"]
-    return [a for a in dir(msg) if not a.startswith("_")]
+        names = _FIELDS[cls] = tuple(msg.get_fields_and_field_types())
+    elif hasattr(msg, "__dataclass_fields__"):
+        names = _FIELDS[cls] = tuple(f for f in msg.__dataclass_fields__ if f != "__msgtype__")
+    else:   # a plain object: its attributes may differ per instance
+        names = tuple(a for a in dir(msg) if not a.startswith("_"))
+    return names
 
 
 def _walk(msg: Any, path: tuple[str | int, ...], channel: Channel) -> Any:
@@ -118,12 +126,19 @@ def _walk(msg: Any, path: tuple[str | int, ...], channel: Channel) -> Any:
     return obj
 
 
-def quaternion_rotation(orientation: Any) -> Rotation:
-    """scipy Rotation from a geometry_msgs/Quaternion-like object (x, y, z, w); body -> world."""
-    q = [orientation.x, orientation.y, orientation.z, orientation.w]
-    if not all(math.isfinite(v) for v in q) or np.linalg.norm(q) < 1e-9:
-        raise ChannelError(f"orientation quaternion {q} is not a finite non-zero quaternion")
-    return Rotation.from_quat(q)
+def rotate_to_world(orientation: Any, v: tuple[float, float, float]) -> tuple[float, float, float]:
+    """``v`` (3,) rotated body -> world by a geometry_msgs/Quaternion-like ``orientation`` (x, y, z, w),
+    normalised first (as scipy's ``Rotation.from_quat``, the tests' oracle); raises ChannelError for
+    a non-finite or zero quaternion. Closed form ``v + w t + q x t`` with ``t = 2 q x v`` (q the
+    vector part): a scipy Rotation costs ~30 us per message, this ~2 us."""
+    x, y, z, w = orientation.x, orientation.y, orientation.z, orientation.w
+    norm = math.sqrt(x * x + y * y + z * z + w * w)
+    if not math.isfinite(norm) or norm < 1e-9:
+        raise ChannelError(f"orientation quaternion {[x, y, z, w]} is not a finite non-zero quaternion")
+    x, y, z, w = x / norm, y / norm, z / norm, w / norm
+    vx, vy, vz = v
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx))
 
 
 def read_channel(msg: Any, channel: Channel) -> float:
@@ -139,8 +154,8 @@ def read_channel(msg: Any, channel: Channel) -> float:
             raise ChannelError(f"channel {channel.text!r}: '@world' needs a component x, y or z, found '{comp}'")
         if "orientation" not in field_names(msg):
             raise ChannelError(f"channel {channel.text!r}: '@world' needs a message with an 'orientation' quaternion")
-        world = quaternion_rotation(msg.orientation).apply([vec.x, vec.y, vec.z])
-        return float(world["xyz".index(comp)])
+        world = rotate_to_world(msg.orientation, (float(vec.x), float(vec.y), float(vec.z)))
+        return world["xyz".index(comp)]
     value = _walk(msg, channel.path, channel)
     try:
         return float(value)
