@@ -151,12 +151,10 @@ class ExtendedKalmanFilter(Estimator):
             return result
         if self._joseph is None:
             return self._fused_step(u, y)
-        out, e, S, nis, P_c, P_next, finite = self._joseph.step(self._x, self._P, u, y)
-        n, p = self.n, self.p
-        self._x, self._P = out[p + n:p + 2 * n], P_next
+        result, self._x, self._P, finite = self._joseph.step(self._x, self._P, u, y)
         if not finite:
             self.reset_diverged()
-        return StepResult(out[:p], e, S, nis, p, out[p + 2 * n:], out[p:p + n], P_c, True)
+        return result
 
     def _fused_step(self, u: np.ndarray, y: np.ndarray) -> StepResult:
         """``correct`` + ``predict`` with user functions and every output measured: H at x(k|k-1),

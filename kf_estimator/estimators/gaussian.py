@@ -26,6 +26,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg import lapack
 
+from .base import StepResult
+
 
 @dataclass
 class Correction:
@@ -162,52 +164,116 @@ class JosephStep:
     """One fused step (correction with every output measured, then time update) of the Gaussian
     filter on a constant model ``x+ = A x + B u + G w``, ``y = C x + D u + v`` (E[wv'] = N).
 
-    The numbers of :func:`joseph_correct` followed by :func:`predict_covariance`, in about 16
-    numpy calls on preallocated constants: covariances by :class:`JosephCovariance` (F = A, H = C);
-    states and outputs from one product
-    ``[y(k|k-1); x(k|k); x(k+1|k); y(k|k)] = W [x; u] + [0; M; Kp; C M] e``.
+    The numbers of :func:`joseph_correct` followed by :func:`predict_covariance` (Joseph form, the
+    joint ``J Pa J'`` of :class:`JosephCovariance`) in 12 numpy calls on preallocated buffers.
+    Every product runs over the L = 2p + 2n quantities ``r = [y(k|k); x(k|k); x(k+1|k);
+    C x(k+1|k)]`` of the step, each affine, ``r = Wx x + Wu u + (E P C' + GNe) S^-1 e`` with
+    ``E = [C; I; A; CA]`` and ``GNe = [0; 0; G N; C G N]`` (correlated noise only):
+
+    * buffer ``_F`` stacks, as rows of length L: ``E0' / sqrt(2)`` (na = n + 2p + g rows: the errors
+      of r in ``a = [x~; v; w; v(k+1)]`` before the correction), the gain rows ``(E P C')'`` (p,
+      written per step), ``GNe'`` (p rows, when correlated), ``Wx'`` (n), ``Wu'`` (m);
+    * states: ``r = z F[na:]`` with ``z = [S^-1 e; (S^-1 e); x; u]`` (one product);
+    * ``J / sqrt(2) = F[:na + 2p]' [I; V'; V']  = (E0 - (E P C' + GNe) S^-1 Ca) / sqrt(2)``
+      (``V' = -S^-1 Ca / sqrt(2)``, ``Ca = [C, I, 0, 0]``), ``B = J Pa J' / 2`` with
+      ``Pa = blkdiag(P, [[R, N'], [N, Q]], R)`` and ``J Pa J' = B + B'`` (exactly symmetric; the
+      v(k+1) block makes its C x(k+1|k) rows the next step's ``C P(k+1|k)`` and
+      ``S(k+1) = C P(k+1|k) C' + R``, kept for the next call when it gets the same P object back,
+      else computed from P).
     """
 
     def __init__(self, A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, G: np.ndarray,
                  Q: np.ndarray, R: np.ndarray, N: np.ndarray, correlated: bool) -> None:
         n, m = B.shape
-        p = C.shape[0]
+        p, g = C.shape[0], G.shape[1]
+        na, L = n + 2 * p + g, 2 * p + 2 * n
+        nc = p if correlated else 0                                   # noise-gain rows
+        h = math.sqrt(0.5)
+        self.n, self.p, self.nc = n, p, nc
         eye = np.eye(n)
-        self.n, self.p = n, p
-        self._z = np.zeros(n + m)                                   # [x; u]
-        self._W = np.block([[C, D], [eye, np.zeros((n, m))], [A, B], [C, D]])
-        self._Ct = np.ascontiguousarray(C.T)
-        self._E = np.vstack([eye, A, C])                            # E P C' = [P C'; A P C'; C P C']
-        self._GN = np.vstack([np.zeros((n, p)), G @ N, np.zeros((p, p))]) if correlated else None
-        self._cov = JosephCovariance(G, Q, R, N, A, C)
-        self._R = R
+        Ex = np.hstack([C.T, eye, A.T, (C @ A).T])                    # E' (n, L)
+        E0t = np.zeros((na, L))
+        E0t[:n] = h * Ex
+        E0t[n + p:n + p + g, p + n:] = h * np.hstack([G.T, (C @ G).T])
+        E0t[n + p + g:, p + 2 * n:] = h * np.eye(p)
+        rows = [E0t, np.zeros((p, L))]
+        if correlated:
+            GN = G @ N
+            rows.append(np.hstack([np.zeros((p, p + n)), GN.T, (C @ GN).T]))
+        rows += [Ex, np.hstack([D.T, np.zeros((m, n)), B.T, (C @ B).T])]
+        self._F = np.vstack(rows)
+        self._F_gain = self._F[na:na + p]
+        self._F_J = self._F[:na + p + nc].T                           # (L, na + p + nc)
+        self._F_out = self._F[na:]
+        self._ExT = np.ascontiguousarray(Ex)
+        self._z = np.zeros(p + nc + n + m)                            # [S^-1 e; (S^-1 e); x; u]
+        self._zx = slice(p + nc, p + nc + n)
+        self._zu = slice(p + nc + n, p + nc + n + m)
+        self._LT = np.zeros((na + p + nc, na))                        # [I; V'; V']
+        self._LT[:na] = np.eye(na)
+        self._LV = self._LT[na:]
+        self._LV1 = self._LT[na:na + p]
+        Ca = np.zeros((p, na))
+        Ca[:, :n], Ca[:, n:n + p] = C, np.eye(p)
+        self._Ca_h = -h * Ca                                          # V' = S^-1 Ca_h
+        self._Ca_h2 = np.vstack([self._Ca_h] * (2 if correlated else 1))
+        self._Pa = np.zeros((na, na))
+        self._Pa[n:n + p, n:n + p], self._Pa[n:n + p, n + p:n + p + g] = R, N.T
+        self._Pa[n + p:n + p + g, n:n + p], self._Pa[n + p:n + p + g, n + p:n + p + g] = N, Q
+        self._Pa[n + p + g:, n + p + g:] = R
+        self._Pa_P = self._Pa[:n, :n]
+        self._C, self._Ct, self._D, self._R = C, np.ascontiguousarray(C.T), D, R
+        self._has_D = bool(np.any(D != 0.0))
+        # carried from the last step: x(k+1|k), C x(k+1|k), P(k+1|k), C P(k+1|k), S(k+1)
+        self._x_last = self._cx = self._P_last = self._CP = self._S = None
 
     def step(self, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, np.ndarray, np.ndarray, bool]:
-        """(out = [y(k|k-1); x(k|k); x(k+1|k); y(k|k)] (2n + 2p,), e (p,), S (p, p), nis, P(k|k),
-        P(k+1|k), finite (:func:`step_is_finite`)) from the prior x (n,), P (n, n), input u (m,)
-        and a finite measurement y (p,)."""
+             ) -> tuple[StepResult, np.ndarray, np.ndarray, bool]:
+        """(StepResult of the correction, x(k+1|k) (n,), P(k+1|k) (n, n), finite
+        (:func:`step_is_finite`)) from the prior x (n,), P (n, n), input u (m,) and a finite
+        measurement y (p,)."""
         n, p = self.n, self.p
+        if P is self._P_last:
+            CP, S = self._CP, self._S
+        else:
+            CP = self._C.dot(P)
+            S = CP.dot(self._Ct) + self._R
+            if p > 1:
+                S = 0.5 * (S + S.T)
+        y_pred = self._cx if x is self._x_last else self._C.dot(x)
+        if self._has_D:
+            y_pred = y_pred + self._D.dot(u)
+        e = y - y_pred
         z = self._z
-        z[:n] = x
-        z[n:] = u
-        out = self._W.dot(z)
-        Eb = self._E.dot(P.dot(self._Ct))
-        S = Eb[2 * n:] + self._R
-        e = y - out[:p]
-        if self._GN is not None:
-            Eb += self._GN
+        z[self._zx] = x
+        z[self._zu] = u
         if p == 1:
             s = S.item(0)
             si = 1.0 / s if s > 0.0 else 0.0
             e0 = e.item(0)
             nis = e0 * e0 * si
-            K = Eb * si
+            z[0] = g = e0 * si
+            if self.nc:
+                z[1] = g
+            np.multiply(self._Ca_h2, si, out=self._LV)
         else:
-            S = 0.5 * (S + S.T)
             Si = inverse_spd(S)
-            nis = float(e.dot(Si.dot(e)))
-            K = Eb.dot(Si)
-        out[p:] += K.dot(e)
-        Bs = self._cov.joint(P, K[:2 * n])
-        return out, e, S, nis, Bs[:n, :n], Bs[n:, n:], step_is_finite(out, Bs)
+            sie = Si.dot(e)
+            nis = float(e.dot(sie))
+            z[:p] = sie
+            np.dot(Si, self._Ca_h, out=self._LV1)
+            if self.nc:
+                z[p:2 * p] = sie
+                self._LV[p:] = self._LV1
+        np.dot(CP, self._ExT, out=self._F_gain)                       # (E P C')'
+        out = z.dot(self._F_out)                                      # [y(k|k); x(k|k); x(k+1|k); C x(k+1|k)]
+        J = self._F_J.dot(self._LT)                                   # J / sqrt(2)  (L, na)
+        self._Pa_P[...] = P
+        Bh = J.dot(self._Pa).dot(J.T)
+        Bs = Bh + Bh.T                                                # J Pa J'  (L, L), exactly symmetric
+        i1, i2 = p + n, p + 2 * n
+        x_next, P_next = out[i1:i2], Bs[i1:i2, i1:i2]
+        self._x_last, self._cx, self._P_last = x_next, out[i2:], P_next
+        self._CP, self._S = Bs[i2:, i1:i2], Bs[i2:, i2:]
+        result = StepResult(y_pred, e, S, nis, p, out[:p], out[p:i1], Bs[p:i1, p:i1], True)
+        return result, x_next, P_next, step_is_finite(out, Bs)

@@ -389,14 +389,13 @@ class KalmanFilter(Estimator):
     def _riccati_step(self, u: np.ndarray, y: np.ndarray) -> StepResult:
         """Time-varying step with every output measured: :class:`JosephStep` (the numbers of
         ``correct`` + ``predict``)."""
-        out, e, S, nis, P_c, P_next, finite = self._joseph.step(self._x, self._P, u, y)
-        n, p = self.n, self.p
-        self._x = out[p + n:p + 2 * n]
-        self._update_freeze(P_next, True)
+        result, self._x, P_next, finite = self._joseph.step(self._x, self._P, u, y)
+        if self.freeze_tol > 0.0:
+            self._update_freeze(P_next, True)
         self._P = P_next
         if not finite:
             self.reset_diverged()
-        return StepResult(out[:p], e, S, nis, p, out[p + 2 * n:], out[p:p + n], P_c, True)
+        return result
 
     def _step_no_measurement(self, u: np.ndarray) -> StepResult:
         y_pred, S = self.output(u)
