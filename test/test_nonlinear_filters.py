@@ -86,7 +86,7 @@ def test_ekf_fused_steps_equal_correct_then_predict(name: str, model: StateSpace
 @pytest.mark.parametrize("name,model,options,std", cases())
 def test_ukf_equals_kf_on_linear_models(name: str, model: StateSpaceModel, options: dict, std: float) -> None:
     """Including the correlated-noise (augmented sigma point) path and the singular covariance of the
-    innovations model (P -> 0, Cholesky fails, clipped eigen square root)."""
+    innovations model (P -> 0, Cholesky fails, pivoted Cholesky square root)."""
     u, y = _record(model, 500, 12, std, holes=True)
     kf = run(KalmanFilter(model, freeze_tol=0.0, **options), u, y)
     ukf = run(UnscentedKalmanFilter(model, **options), u, y)
@@ -168,6 +168,29 @@ def test_robust_sqrt_on_singular_and_zero_covariances() -> None:
     for P in (np.outer(v, v), np.zeros((3, 3)), np.diag([1.0, 0.0, 2.0])):
         L = robust_sqrt(P)
         np.testing.assert_allclose(L @ L.T, P, atol=1e-12)
+    rng = np.random.default_rng(3)
+    for k in (1, 2, 5, 10):
+        for r in range(k + 1):
+            V = rng.standard_normal((k, r)) * 10.0 ** rng.uniform(-2, 2, r)   # rank r, spread scales
+            P = V @ V.T
+            L = robust_sqrt(P)
+            np.testing.assert_allclose(L @ L.T, P, rtol=0, atol=1e-13 * max(np.abs(P).max(), 1e-300))
+            if r == k:      # positive definite: the Cholesky factor itself
+                np.testing.assert_allclose(L, np.linalg.cholesky(P), rtol=0, atol=1e-13 * np.abs(L).max())
+            else:           # singular: r columns above rounding size (Cholesky may succeed on rounding)
+                col = np.linalg.norm(L, axis=0)
+                assert int(np.count_nonzero(col > 1e-6 * col.max(initial=1e-300))) == r
+    # indefinite by rounding (the innovations model's P(k|k-1) ~ 0): no exception, rounding-size error
+    P = 1e-16 * np.outer(rng.standard_normal(9), rng.standard_normal(9))
+    P = P + P.T
+    with pytest.raises(np.linalg.LinAlgError):
+        np.linalg.cholesky(P)
+    L = robust_sqrt(P)
+    lam = np.linalg.eigvalsh(P)
+    assert np.abs(L @ L.T - P).max() <= 1.0001 * np.abs(lam).max()
+    for bad in (np.array([[1.0, np.nan], [np.nan, 1.0]]), np.diag([1.0, np.inf]), np.diag([1.0, -np.inf]),
+                np.array([[0.0, np.nan], [np.nan, 0.0]])):
+        assert not np.isfinite(robust_sqrt(bad)).all()     # for the caller's non-finite guard
     Wm, Wc, c = sigma_weights(3, 1.0, 2.0, 0.0)
     X = sigma_points(np.ones(3), np.outer(v, v), c)
     np.testing.assert_allclose(Wm @ X, np.ones(3), atol=1e-12)

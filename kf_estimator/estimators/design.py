@@ -20,10 +20,12 @@ reported as numbers (ranks out of n), together with the predictor's closed-loop 
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import control
 import numpy as np
+from scipy.linalg import lapack
 
 from ..model.statespace import StateSpaceModel
 from .common import DiscreteSystem
@@ -66,12 +68,29 @@ def psd_sqrt(M: np.ndarray) -> np.ndarray:
     return V * np.sqrt(np.clip(lam, 0.0, None))
 
 
+_LOWER: dict[int, np.ndarray] = {}   # k -> np.tri(k): lower-triangle masks
+
+
 def robust_sqrt(P: np.ndarray) -> np.ndarray:
-    """Lower factor L with L L' = P: Cholesky, else :func:`psd_sqrt` (PSD-but-singular P)."""
-    try:
-        return np.linalg.cholesky(P)
-    except np.linalg.LinAlgError:
-        return psd_sqrt(P)
+    """A factor L (k, k) with L L' = P of a symmetric PSD ``P`` (k, k) (its lower triangle is read);
+    never raises. Cholesky (LAPACK dpotrf, L lower triangular), else - P singular, or indefinite by
+    rounding - the pivoted Cholesky (dpstrf): L = Pi [L11 0; L21 0] with the rank r it reveals,
+    stopping once no pivot above k eps max(diag P) is left (exact to rounding for a PSD P; of an
+    indefinite P the rest is dropped). A non-finite ``P`` gives a non-finite factor (for the caller's
+    non-finite guard)."""
+    L, info = lapack.dpotrf(P, lower=1)
+    if info == 0:
+        return L
+    if not math.isfinite(float(P.sum())):
+        return np.full(P.shape, np.nan)
+    F, piv, rank, _ = lapack.dpstrf(P, lower=1)
+    k = P.shape[0]
+    lower = _LOWER.get(k)
+    if lower is None:
+        lower = _LOWER[k] = np.tri(k)
+    F *= lower             # its lower triangle (np.tril: 5x slower on small matrices)
+    F[:, rank:] = 0.0
+    return F.take(piv.argsort(), axis=0)   # rows back in P's order
 
 
 def rank_checks(A: np.ndarray, C: np.ndarray, G: np.ndarray, Q: np.ndarray) -> tuple[int, int]:

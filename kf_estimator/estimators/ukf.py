@@ -14,8 +14,8 @@ are exact, and alpha = 1 spreads the points over the 1-sigma ellipsoid scaled by
 reasonable probe of mild nonlinearity. Pass alpha=1e-3 for MATLAB's spread.
 
 Square root: Cholesky, and on failure (PSD-but-singular covariance, e.g. an innovations model
-whose covariance converges to zero) the eigen-decomposition with negative eigenvalues clipped to
-zero (:func:`kf_estimator.estimators.design.psd_sqrt`).
+whose covariance converges to zero) the pivoted, rank-revealing Cholesky
+(:func:`kf_estimator.estimators.design.robust_sqrt`; any factor S S' = P is a valid spread).
 
 Correlated noise is handled exactly for additive noise: after a correction, w has mean
 ``Ns S^-1 e``, covariance ``Q - Ns S^-1 Ns'`` and cross covariance ``-M Ns'`` with x(k|k); the
