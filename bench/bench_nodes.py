@@ -126,6 +126,29 @@ def env() -> dict[str, str]:
     return e
 
 
+def replay_in_process(node: str, bag: Path, params: dict | None = None, record: bool = False,
+                      timeout: float = 900.0) -> dict:
+    """``bag`` fed to ``node`` in its own process (node_host --bag: the ``replay`` command's
+    feed_bag); the node host's JSON with the bag's figures."""
+    count, duration, _ = bag_info(bag)
+    tag = f"{node}_{bag.name}_inproc_{time.monotonic_ns()}"
+    out = OUT / "runs" / f"{tag}.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cmd = [PY, HOST, "--node", node, "--expect", str(count), "--out", str(out), "--timeout", str(timeout),
+           "--bag", str(bag)]
+    for k, v in {**COMMON_PARAMS, **(params or {})}.items():
+        cmd += ["--param", f"{k}={json.dumps(v)}"]
+    if record:
+        cmd.append("--record")
+    proc = subprocess.run(cmd, env=env(), capture_output=True, text=True, timeout=timeout + 60)
+    if proc.returncode != 0 or not out.exists():
+        raise RuntimeError(f"{node} in-process on {bag.name}: rc {proc.returncode} {proc.stderr[-2000:]}")
+    res = json.loads(out.read_text())
+    out.unlink()
+    res.update(bag=bag.name, bag_messages=count, bag_seconds=duration)
+    return res
+
+
 def replay(node: str, bag: Path, rate: float = 0.0, params: dict | None = None, record: bool = False,
            timeout: float = 900.0, player: str = "real", executor: str = "auto") -> dict:
     """Play ``bag`` at ``rate`` through ``node`` spun by ``executor`` (node_host --executor) with the
@@ -256,6 +279,28 @@ def _full(res: dict) -> dict:
             "steps": int(c["steps"]) if "steps" in c else None, "summary": res["summary"]}
 
 
+def _in_process(res: dict) -> dict:
+    """The figures of one full in-process replay (x real time = data s / wall s of the feeding loop:
+    bag reading, deserialisation and the node's callbacks)."""
+    c = dict(kv.split("=", 1) for kv in res["summary"].split()) if res["summary"] else {}
+    ip = res["in_process"]
+    return {"messages": res["received"], "expected": res["expected"], "data_s": res["bag_seconds"],
+            "wall_s": ip["wall_s"], "x_real_time": res["bag_seconds"] / ip["wall_s"],
+            "late": int(c["late"]) if "late" in c else None,
+            "time_jumps": int(c["time_jumps"]) if "time_jumps" in c else None,
+            "corrections": int(c["corrections"]) if "corrections" in c else None,
+            "steps": int(c["steps"]) if "steps" in c else None, "summary": res["summary"]}
+
+
+def _same_steps(a: np.ndarray, b: np.ndarray) -> dict:
+    """Step-by-step comparison of two recorded runs (stamps, predictions, innovations, S)."""
+    same_shape = a.shape == b.shape
+    diff = float(np.nanmax(np.abs(a - b))) if same_shape and a.size else None
+    nan_same = bool(same_shape and np.array_equal(np.isnan(a), np.isnan(b)))
+    return {"steps": int(a.shape[0]) if a.size else 0, "max_abs_diff": diff,
+            "identical": bool(same_shape and nan_same and diff == 0.0)}
+
+
 def replay_speed() -> dict:
     """Item 3: every full replay with the real bag_player and with the fixed copy."""
     cases = [("robot_arm_validation", BAGS / "robot_arm_validation", {}, 2.0),
@@ -275,13 +320,10 @@ def replay_speed() -> dict:
                            segment_late_rate1=_late(slow))
                 for player in ("real", "fixed") if "fixed" in row else ("real",):
                     fast = replay(node, seg, 0.0, params, record=True, player=player, executor=REPLAY_EXECUTOR)
-                    a = _steps(fast)
-                    same_shape = a.shape == b.shape
-                    diff = float(np.nanmax(np.abs(a - b))) if same_shape and a.size else None
-                    nan_same = bool(same_shape and np.array_equal(np.isnan(a), np.isnan(b)))
-                    row[f"segment_{player}"] = {"steps": int(a.shape[0]) if a.size else 0, "late": _late(fast),
-                                                "max_abs_diff": diff,
-                                                "identical": bool(same_shape and nan_same and diff == 0.0)}
+                    row[f"segment_{player}"] = {**_same_steps(_steps(fast), b), "late": _late(fast)}
+                row["in_process"] = _in_process(replay_in_process(node, bag, params))
+                fast = replay_in_process(node, seg, params, record=True)
+                row["segment_in_process"] = {**_same_steps(_steps(fast), b), "late": _late(fast)}
                 row["identical_to_rate1"] = all(v["identical"] for k, v in row.items() if k.startswith("segment_")
                                                 if isinstance(v, dict))
             rows.append(row)
@@ -298,6 +340,12 @@ def replay_speed() -> dict:
         goals[f"no_late_message_full_replay_{player}_player"] = {
             "value": late, "target": "0" + (f"; {failed} run(s) failed" if failed else ""),
             "met": late == 0 and not failed}
+    worst = min(r["in_process"]["x_real_time"] for r in ours)
+    goals["replay_at_least_50x_in_process"] = {
+        "value": worst, "target": ">= 50 (worst node/bag; the replay command, not bag_player: information)",
+        "met": worst >= 50, "information": True}
+    late = sum(r["in_process"]["late"] or 0 for r in ours)
+    goals["no_late_message_full_replay_in_process"] = {"value": late, "target": "0", "met": late == 0}
     same = all(r["identical_to_rate1"] for r in ours)
     goals["segment_identical_to_rate1"] = {"value": same, "target": "all", "met": same}
     return {"rows": rows, "goals": goals}
@@ -377,6 +425,22 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None, fixed_differs
         parts.append(f"### 3. Replay at --rate 0 (x real time = data s / node wall s; nodes spun by the "
                      f"{', '.join(kinds)} executor)\n\n"
                      + table(head + ["segment at rate 0 identical to rate 1"], rows))
+        rows = []
+        for r in rep["rows"]:
+            if "in_process" not in r:
+                continue
+            f, g = r["in_process"], r["segment_in_process"]
+            rows.append([r["bag"], r["node"], f"{fmt(f['x_real_time'])}x ({fmt(f['wall_s'])} s)",
+                         f"{f['messages']}/{f['expected']}, {f['late']} late, {f['time_jumps']} time jumps, "
+                         f"{f['corrections']}/{f['steps']} corrected",
+                         f"{r['segment_s']:g} s, {g['steps']} steps: " + (
+                             "yes" if g["identical"] else f"NO (max diff {fmt(g['max_abs_diff'])})")])
+        if rows:
+            parts.append("In one process (`replay NODE BAG`: the bag read and deserialised in the node's process "
+                         "and handed to its subscription callbacks; x real time = data s / wall s of that loop)"
+                         "\n\n" + table(["bag", "node", "x real time (wall s)",
+                                          "messages (late, time jumps, corrected steps)",
+                                          "segment identical to bag_player at rate 1"], rows))
     if mem:
         rows = [[r["node"], f"{r['messages']:,}", fmt(r["data_s"]), fmt(r["msgs_per_s"]), fmt(r["rss_ready_mb"]),
                  fmt(r["rss_after_warmup_mb"]), fmt(r["rss_end_mb"]),

@@ -1,7 +1,7 @@
 """One node under test in its own process, instrumented from outside its code (items 2, 3, 5).
 
 ``python bench/node_host.py --node {echo,kalman,pf,ekf,ukf} --expect N --out RESULT.json
-[--topic TOPIC:pkg/msg/Type ...] [--param NAME=YAML ...] [--record] [--executor KIND]``
+[--topic TOPIC:pkg/msg/Type ...] [--param NAME=YAML ...] [--record] [--executor KIND] [--bag BAG]``
 
 The node (echo or estimator alike) is spun by the executor its console script would use
 (:func:`kf_estimator.nodes.executor.make_executor`; ``--executor`` auto / events /
@@ -14,7 +14,9 @@ callback that released it; idle = time in executor spins that ran no subscriptio
 end, so messages per CPU second compares nodes independently of how fast the player feeds them. RSS (``/proc/self/statm``) is sampled every 1000 messages and the
 peak is VmHWM of ``/proc/self/status``. It stops once ``--expect`` messages were received
 (then flushes the reorder buffer) or after ``--timeout`` seconds; ``--record`` keeps the
-published prediction / innovation / std per step (stamp ns) for the identity checks.
+published prediction / innovation / std per step (stamp ns) for the identity checks. ``--bag``
+feeds a bag in this process (the ``replay`` command's ``feed_bag``: deserialised messages handed
+to the node's subscription callbacks) instead of waiting for a player.
 """
 from __future__ import annotations
 
@@ -148,6 +150,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ready", help="file to create once the node is subscribed")
     ap.add_argument("--executor", default=None, choices=("auto", "events", "single_threaded"),
                     help="executor of the node (default: KF_ESTIMATOR_EXECUTOR or auto)")
+    ap.add_argument("--bag", default=None,
+                    help="feed this bag in-process (kf_estimator.tools.replay.feed_bag) instead of waiting for DDS")
     args = ap.parse_args(argv)
 
     import rclpy
@@ -176,7 +180,13 @@ def main(argv: list[str] | None = None) -> int:
     deadline = time.monotonic() + args.timeout
     idle = 0  # ns spent in spin_once calls that ran no subscription callback (waiting for data)
     clock = time.perf_counter_ns
-    while probe.n < args.expect and time.monotonic() < deadline:
+    in_process = None
+    if args.bag:   # the node fed in this process, as the replay command does
+        from kf_estimator.tools.replay import feed_bag
+
+        stats = feed_bag(node, args.bag, spin=lambda: ex.spin_once(timeout_sec=0.0))
+        in_process = {"wall_s": stats.wall_s, "data_s": stats.data_s, "fed": stats.messages}
+    while probe.n < args.expect and time.monotonic() < deadline and not args.bag:
         n0, t0 = probe.n, clock()
         ex.spin_once(timeout_sec=0.05)
         if probe.n == n0 and probe.first is not None:
@@ -202,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
                        "count": len(lat)},
         "rss_mb": {"start": rss0, "ready": rss_ready, "peak_at_ready": peak_ready, "samples": probe.rss,
                    "peak": peak_rss_mb()},
-        "summary": summary, "steps": probe.steps if args.record else None,
+        "summary": summary, "steps": probe.steps if args.record else None, "in_process": in_process,
     }
     with open(args.out, "w") as fh:
         json.dump(out, fh)
