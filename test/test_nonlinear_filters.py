@@ -196,3 +196,75 @@ def test_robust_sqrt_on_singular_and_zero_covariances() -> None:
     np.testing.assert_allclose(Wm @ X, np.ones(3), atol=1e-12)
     d = X - 1.0
     np.testing.assert_allclose((d.T * Wc) @ d, np.outer(v, v), atol=1e-12)
+
+
+@pytest.mark.parametrize("rank", [None, 3], ids=["dare_prior", "rank3_prior"])
+def test_ukf_on_the_innovations_model_with_singular_covariances(rank: int | None) -> None:
+    """The shipped robot-arm model (innovations form, process noise K R K' of rank 1) from the default
+    P0 (the DARE prior, ~ 0) or a rank-3 P0: P(k|k-1) is singular or indefinite by rounding, Cholesky
+    fails on many steps and the pivoted factor is used; the UKF still equals the KF, partial and
+    skipped corrections included."""
+    from scipy.linalg import lapack
+
+    model = seed_model("robot_arm_demo")
+    V = np.random.default_rng(17).standard_normal((model.n, rank or 1))
+    options = {} if rank is None else {"P0": 0.01 * V @ V.T}
+    u, y = _record(model, 600, 15, 1.0, holes=True)
+    kf = run(KalmanFilter(model, freeze_tol=0.0, **options), u, y)
+    est = UnscentedKalmanFilter(model, **options)
+    failed = 0
+    for k in range(200):
+        failed += lapack.dpotrf(est.P, lower=1)[1] != 0
+        est.step(u[k], y[k])
+    assert failed > 20
+    ukf = run(UnscentedKalmanFilter(model, **options), u, y)
+    for key in ("x", "y_pred", "y_corr", "S"):
+        _close(getattr(ukf, key), getattr(kf, key), 1e-9)
+    np.testing.assert_allclose(ukf.P_diag, kf.P_diag, rtol=0, atol=1e-12 * np.abs(kf.S).max())
+    ok = np.isfinite(kf.nis)
+    np.testing.assert_allclose(ukf.nis[ok], kf.nis[ok], rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("name,model,options,std", cases())
+def test_ukf_results_are_not_overwritten_by_later_steps(name: str, model: StateSpaceModel, options: dict,
+                                                        std: float) -> None:
+    """The UKF reuses its sigma-point buffers: what a step returned (and x, P read between steps) must
+    stay as it was after the following steps; forecast() between correct() and predict() equals the
+    forecast after predict() (linear model: the propagated mean)."""
+    u, y = _record(model, 60, 16, std, holes=True)
+    est = UnscentedKalmanFilter(model, **options)
+    kept, copies = [], []
+    for k in range(len(u)):
+        r = est.step(u[k], y[k])
+        x, P = est.x, est.P
+        kept.append((r, x, P))
+        copies.append(({key: np.copy(getattr(r, key)) for key in ("y_pred", "innovation", "S", "y_corr", "x", "P")},
+                       x.copy(), P.copy()))
+    for (r, x, P), (c, xc, Pc) in zip(kept, copies):
+        for key, value in c.items():
+            np.testing.assert_array_equal(getattr(r, key), value)
+        np.testing.assert_array_equal(x, xc)
+        np.testing.assert_array_equal(P, Pc)
+    k = len(u) - 1
+    est.correct(np.nan_to_num(y[k]), u[k])
+    before = est.forecast(u[k], 4)
+    est.predict(u[k])
+    after = est.forecast(u[k], 4)
+    _close(before, after, 1e-12)
+
+
+@pytest.mark.parametrize("vectorized", [False, True], ids=["per_point", "vectorized"])
+def test_ukf_user_functions_equal_the_default_linear_ones(vectorized: bool) -> None:
+    """The model's own f, h given as user functions (one point, or all points at once) on the
+    correlated model (augmented [x; w] propagation through the user f): the default UKF's numbers."""
+    m = correlated_model()
+    s = UnscentedKalmanFilter(m).system
+    if vectorized:
+        f, h = (lambda X, u: X @ s.A.T + s.B @ u), (lambda X, u: X @ s.C.T + s.D @ u)
+    else:
+        f, h = (lambda x, u: s.A @ x + s.B @ u), (lambda x, u: s.C @ x + s.D @ u)
+    u, y = _record(m, 300, 18, 1.0, holes=True)
+    ref = run(UnscentedKalmanFilter(m), u, y)
+    got = run(UnscentedKalmanFilter(m, f=f, h=h, vectorized=vectorized), u, y)
+    for key in ("x", "y_pred", "y_corr", "P_diag", "S"):
+        _close(getattr(got, key), getattr(ref, key), 1e-12)

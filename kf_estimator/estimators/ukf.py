@@ -17,12 +17,14 @@ Square root: Cholesky, and on failure (PSD-but-singular covariance, e.g. an inno
 whose covariance converges to zero) the pivoted, rank-revealing Cholesky
 (:func:`kf_estimator.estimators.design.robust_sqrt`; any factor S S' = P is a valid spread).
 
-Correlated noise is handled exactly for additive noise: after a correction, w has mean
-``Ns S^-1 e``, covariance ``Q - Ns S^-1 Ns'`` and cross covariance ``-M Ns'`` with x(k|k); the
-time update then propagates sigma points of the augmented [x; w] (dimension n + g).
+Correlated noise is handled exactly for additive noise: the correction updates the augmented
+z = [x; w] (dimension n + g) jointly, from the prior [x; 0], [[P, 0], [0, Q]] and its cross
+covariance with y, [Pxy; N] (so w(k|k) has mean ``N S^-1 e``, covariance ``Q - N S^-1 N'`` and
+cross covariance ``-M N'`` with x(k|k)); the time update then propagates sigma points of z.
 """
 from __future__ import annotations
 
+import math
 from typing import Callable
 
 import numpy as np
@@ -49,10 +51,24 @@ def sigma_weights(L: int, alpha: float, beta: float, kappa: float) -> tuple[np.n
     return Wm, Wc, c
 
 
-def sigma_points(x: np.ndarray, P: np.ndarray, c: float) -> np.ndarray:
-    """Sigma points (2L+1, L) of mean x (L,) and covariance P (L, L) with spread factor c = L + lambda."""
-    S = robust_sqrt(c * P)
-    return np.vstack([x, x + S.T, x - S.T])
+def sigma_points(x: np.ndarray, P: np.ndarray, c: float, out: np.ndarray | None = None) -> np.ndarray:
+    """Sigma points (2L+1, L) of mean x (L,) and covariance P (L, L) with spread factor c = L + lambda,
+    written into ``out`` (2L+1, L) when given."""
+    St = robust_sqrt(c * P).T
+    L = x.shape[0]
+    X = np.empty((2 * L + 1, L)) if out is None else out
+    X[0] = x
+    np.add(x, St, out=X[1:L + 1])
+    np.subtract(x, St, out=X[L + 1:])
+    return X
+
+
+def _points_function(fn: Callable, vectorized: bool, k: int) -> Function:
+    """A user function of one point (x (n,), u (m,)), or of points (``vectorized``), as a function of
+    points X (N, n) -> (N, k)."""
+    if vectorized:
+        return lambda X, u: np.asarray(fn(X, u), dtype=float).reshape(X.shape[0], k)
+    return lambda X, u: np.array([np.asarray(fn(x, u), dtype=float).reshape(-1) for x in X]).reshape(X.shape[0], k)
 
 
 class UnscentedKalmanFilter(Estimator):
@@ -73,45 +89,53 @@ class UnscentedKalmanFilter(Estimator):
         if not alpha > 0:
             raise ValueError(f"option 'alpha': expected a number > 0, found {alpha!r}")
         self.alpha, self.beta, self.kappa = float(alpha), float(beta), float(kappa)
-        A, B, C, D = sys.A, sys.B, sys.C, sys.D
-        if f is None:
-            self._fv: Function = lambda X, u: X @ A.T + B @ u
-        else:
-            self._fv = f if vectorized else (lambda X, u: np.array([np.asarray(f(x, u), dtype=float).reshape(-1) for x in X]))
-        if h is None:
-            self._hv: Function = lambda X, u: X @ C.T + D @ u
-        else:
-            self._hv = h if vectorized else (lambda X, u: np.array([np.asarray(h(x, u), dtype=float).reshape(-1) for x in X]))
-        self._G, self._Q, self._R, self._N = sys.G, sys.Q, sys.R, sys.N
+        n, A, B, C, D, G = self.n, sys.A, sys.B, sys.C, sys.D, sys.G
+        # _f / _h: points (k, n) -> (k, n) / (k, p); _fz: points of z = [x; w] (k, n + g) -> f(x, u) + G w.
+        # The default linear ones need no reshaping, and _fz is then one product with [A G]'. (ndarray.dot
+        # throughout the step: half the call cost of @ on these small arrays.)
+        At, Ct, AGt = A.T, C.T, np.hstack([A, G]).T
+        self._f: Function = (lambda X, u: X.dot(At) + B.dot(u)) if f is None else _points_function(f, vectorized, n)
+        self._h: Function = (lambda X, u: X.dot(Ct) + D.dot(u)) if h is None else \
+            _points_function(h, vectorized, self.p)
+        self._fz: Function = (lambda Z, u: Z.dot(AGt) + B.dot(u)) if f is None else \
+            (lambda Z, u: self._f(Z[:, :n], u) + Z[:, n:].dot(G.T))
+        self._G, self._Q, self._R, self._N = G, sys.Q, sys.R, sys.N
         self._corr = sys.correlated
-        GQG = sys.G @ sys.Q @ sys.G.T
+        GQG = G @ sys.Q @ G.T
         self._GQG = 0.5 * (GQG + GQG.T)
-        self._w_n = sigma_weights(self.n, self.alpha, self.beta, self.kappa)
-        self._w_aug = sigma_weights(self.n + sys.g, self.alpha, self.beta, self.kappa) if self._corr else None
+        self._w_n = sigma_weights(n, self.alpha, self.beta, self.kappa)
+        self._Wc_col = self._w_n[1][:, None]                 # (2n+1, 1)
+        self._X = np.empty((2 * n + 1, n))                   # sigma points of x, reused every call
+        if self._corr:
+            L = n + sys.g
+            self._w_aug = sigma_weights(L, self.alpha, self.beta, self.kappa)
+            self._Z = np.empty((2 * L + 1, L))               # sigma points of z
+            self._z_prior, self._Pz_prior = np.zeros(L), np.zeros((L, L))   # [x; 0], [[P, 0], [0, Q]]
+            self._Pz_prior[n:, n:] = 0.5 * (sys.Q + sys.Q.T)
         self.reset()
 
     def reset(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
         self._x = (self.system.x0 if x0 is None else np.asarray(x0, dtype=float).reshape(self.n)).copy()
-        self._P = (self.system.P0 if P0 is None else np.asarray(P0, dtype=float).reshape(self.n, self.n)).copy()
+        P = self.system.P0 if P0 is None else np.asarray(P0, dtype=float).reshape(self.n, self.n)
+        self._P = 0.5 * (P + P.T)    # exactly symmetric from here on (every update keeps it so)
+        # set by correct() until the next predict(): (z(k|k) (n + g,), its covariance) with correlated
+        # noise, else (None, None)
         self._pending: tuple | None = None
-
-    def _h(self, X: np.ndarray, u: np.ndarray) -> np.ndarray:
-        return np.asarray(self._hv(X, u), dtype=float).reshape(X.shape[0], self.p)
-
-    def _f(self, X: np.ndarray, u: np.ndarray) -> np.ndarray:
-        return np.asarray(self._fv(X, u), dtype=float).reshape(X.shape[0], self.n)
 
     def _output_stats(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(y_pred (p,), S (p, p), Pxy (n, p), sigma points) of the held prior."""
-        Wm, Wc, c = self._w_n
-        X = sigma_points(self._x, self._P, c)
+        Wm, _, c = self._w_n
+        X = sigma_points(self._x, self._P, c, self._X)
         Y = self._h(X, u)
-        y = Wm @ Y
+        y = Wm.dot(Y)
         dY = Y - y
-        dX = X - self._x
-        S = (dY.T * Wc) @ dY + self._R
-        Pxy = (dX.T * Wc) @ dY
-        return y, 0.5 * (S + S.T), Pxy, X
+        WdY = self._Wc_col * dY
+        S = dY.T.dot(WdY)
+        S += self._R
+        if self.p > 1:
+            S += S.T
+            S *= 0.5
+        return y, S, (X - self._x).T.dot(WdY), X
 
     def output(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         y, S, _, _ = self._output_stats(np.asarray(u, dtype=float).reshape(self.m))
@@ -120,55 +144,65 @@ class UnscentedKalmanFilter(Estimator):
     def correct(self, y: np.ndarray, u: np.ndarray) -> StepResult:
         y = np.asarray(y, dtype=float).reshape(self.p)
         u = np.asarray(u, dtype=float).reshape(self.m)
-        mask = np.isfinite(y)
-        q = int(mask.sum())
-        self.health.nonfinite_measurements += self.p - q
         y_pred, S_full, Pxy, _ = self._output_stats(u)
         self._pending = None
-        if q == 0:
-            return StepResult(y_pred=y_pred, innovation=np.full(self.p, np.nan), S=S_full, nis=float("nan"),
-                              n_measured=0, y_corr=y_pred, x=self._x, P=self._P, corrected=False)
-        e = (y - y_pred)[mask]
-        S = S_full[np.ix_(mask, mask)]
-        Si = inverse_spd(S)
-        M = Pxy[:, mask] @ Si
-        x_c = self._x + M @ e
-        P_c = self._P - M @ S @ M.T
-        P_c = 0.5 * (P_c + P_c.T)
-        if self._corr:
-            Ns = self._N[:, mask]
-            Mw = Ns @ Si
-            Qw = self._Q - Mw @ Ns.T
-            self._pending = (Mw @ e, -M @ Ns.T, 0.5 * (Qw + Qw.T))
+        if math.isfinite(sum(y.tolist())):   # every entry measured (a finite sum overflows only past 1e308)
+            q, e, S, Ns = self.p, y - y_pred, S_full, self._N
+            innovation = e
         else:
-            self._pending = (None, None, None)
+            mask = np.isfinite(y)
+            q = int(mask.sum())
+            self.health.nonfinite_measurements += self.p - q
+            if q == 0:
+                return StepResult(y_pred=y_pred, innovation=np.full(self.p, np.nan), S=S_full, nis=float("nan"),
+                                  n_measured=0, y_corr=y_pred, x=self._x, P=self._P, corrected=False)
+            e = (y - y_pred)[mask]
+            S, Pxy, Ns = S_full[np.ix_(mask, mask)], Pxy[:, mask], self._N[:, mask]
+            innovation = np.full(self.p, np.nan)
+            innovation[mask] = e
+        Si = inverse_spd(S)
+        n = self.n
+        if self._corr:      # z = [x; w] (module docstring)
+            z, Pz = self._z_prior, self._Pz_prior
+            z[:n] = self._x
+            Pz[:n, :n] = self._P
+            Pzy = np.concatenate([Pxy, Ns])
+            Kz = Pzy.dot(Si)
+            z_c = z + Kz.dot(e)
+            Pz_c = Pz - Kz.dot(Pzy.T)
+            Pz_c += Pz_c.T
+            Pz_c *= 0.5
+            self._pending = (z_c, Pz_c)
+            x_c, P_c = z_c[:n], Pz_c[:n, :n]
+        else:
+            M = Pxy.dot(Si)
+            x_c = self._x + M.dot(e)
+            P_c = self._P - M.dot(Pxy.T)
+            P_c += P_c.T
+            P_c *= 0.5
+            self._pending = (None, None)
         self._x, self._P = x_c, P_c
-        innovation = np.full(self.p, np.nan)
-        innovation[mask] = e
-        return StepResult(y_pred=y_pred, innovation=innovation, S=S_full, nis=float(e @ Si @ e), n_measured=q,
+        return StepResult(y_pred=y_pred, innovation=innovation, S=S_full, nis=float(e.dot(Si).dot(e)), n_measured=q,
                           y_corr=self._h(x_c[None, :], u)[0], x=x_c, P=P_c, corrected=True)
 
     def predict(self, u: np.ndarray) -> None:
         u = np.asarray(u, dtype=float).reshape(self.m)
         pend, self._pending = self._pending, None
-        n = self.n
         if pend is None or pend[0] is None:
             Wm, Wc, c = self._w_n
-            X = self._f(sigma_points(self._x, self._P, c), u)
-            x_next = Wm @ X
+            X = self._f(sigma_points(self._x, self._P, c, self._X), u)
+            x_next = Wm.dot(X)
             dX = X - x_next
-            P_next = (dX.T * Wc) @ dX + self._GQG
+            P_next = (dX.T * Wc).dot(dX)
+            P_next += self._GQG
         else:
-            w_hat, Xc, Qw = pend
             Wm, Wc, c = self._w_aug
-            mean = np.concatenate([self._x, w_hat])
-            cov = np.block([[self._P, Xc], [Xc.T, Qw]])
-            Z = sigma_points(mean, 0.5 * (cov + cov.T), c)
-            X = self._f(Z[:, :n], u) + Z[:, n:] @ self._G.T
-            x_next = Wm @ X
+            X = self._fz(sigma_points(pend[0], pend[1], c, self._Z), u)
+            x_next = Wm.dot(X)
             dX = X - x_next
-            P_next = (dX.T * Wc) @ dX
-        P_next = 0.5 * (P_next + P_next.T)
+            P_next = (dX.T * Wc).dot(dX)
+        P_next += P_next.T
+        P_next *= 0.5
         self._accept_prediction(x_next, P_next)
 
     def forecast(self, u: np.ndarray, horizon: int) -> np.ndarray:
@@ -178,7 +212,7 @@ class UnscentedKalmanFilter(Estimator):
         if self._pending is not None:
             x = self._f(x, U[0])
             if self._pending[0] is not None:
-                x = x + self._G @ self._pending[0]
+                x = x + self._G @ self._pending[0][self.n:]
         out = np.empty((horizon, self.p))
         for i in range(horizon):
             out[i] = self._h(x, U[i])[0]
