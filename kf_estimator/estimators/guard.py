@@ -72,25 +72,32 @@ class NISGuard:
         """
         if dof <= 0:
             return False
-        self._seen += 1
-        if self._seen <= self.warmup:
+        seen = self._seen = self._seen + 1
+        if seen <= self.warmup:
             return False
         finite = math.isfinite(nis)
         value = nis if finite else 0.0
-        self._values.append((value, dof, finite))
-        self._sum += value
+        values = self._values
+        values.append((value, dof, finite))
+        total = self._sum + value
         self._infinite += not finite
-        self._dof += dof
-        if len(self._values) > self.window:
-            old, old_dof, old_finite = self._values.popleft()
-            self._sum -= old
-            self._dof -= old_dof
+        dofs = self._dof + dof
+        n, window = len(values), self.window
+        if n > window:
+            old, old_dof, old_finite = values.popleft()
+            total -= old
+            dofs -= old_dof
             self._infinite -= not old_finite
-            if self._seen % self.window == 0:  # re-sum now and then: a huge value leaving cancels digits
-                self._sum = math.fsum(v for v, _, _ in self._values)
-        if len(self._values) < self.window:
+            n -= 1
+            if seen % window == 0:  # re-sum now and then: a huge value leaving cancels digits
+                total = math.fsum(v for v, _, _ in values)
+        self._sum, self._dof = total, dofs
+        if n < window:
             return False
-        return self._infinite > 0 or self._sum > self.threshold(self._dof)
+        if self._infinite > 0:
+            return True
+        t = self._thresholds.get(dofs)
+        return total > (t if t is not None else self.threshold(dofs))
 
 
 class MahalanobisGate:
@@ -169,7 +176,8 @@ def guarded_step(estimator: Estimator, guard: NISGuard, u: np.ndarray | None, y:
             y = y_gated
             estimator.health.gated += n_gated
     result = estimator.step(u, y)
-    estimator.health.nonfinite_measurements -= n_gated  # gated entries reach the filter as NaN: not bad data
+    if n_gated:
+        estimator.health.nonfinite_measurements -= n_gated  # gated entries reach the filter as NaN: not bad data
     if result.corrected and guard.update(result.nis, result.n_measured):
         estimator.reset_diverged()
         guard.clear()

@@ -34,9 +34,9 @@ from __future__ import annotations
 
 import heapq
 import itertools
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import Enum
-from typing import Any, Iterable, Sequence
+from typing import Any, Iterable, NamedTuple, Sequence
 
 INPUT = 0
 MEASUREMENT = 1
@@ -57,16 +57,21 @@ class Verdict(Enum):
     JUMP_FORWARD = "jump_forward"
 
 
-@dataclass(frozen=True)
-class Item:
-    """One buffered message: ``stamp`` ns, ``rank`` (INPUT / MEASUREMENT), ``payload`` (opaque)."""
+class Item(NamedTuple):
+    """One buffered message: ``stamp`` ns, ``rank`` (INPUT / MEASUREMENT), ``seq`` (arrival
+    number), ``payload`` (opaque). The buffer's heap entry itself: as a tuple it orders by
+    (stamp, rank, seq), which is unique, so payloads are never compared."""
 
     stamp: int
     rank: int
-    payload: Any = field(compare=False)
+    seq: int
+    payload: Any
 
 
-@dataclass
+_new_item = tuple.__new__   # Item(...) without NamedTuple's Python-level __new__ (once per message)
+
+
+@dataclass(slots=True)
 class Step:
     """One released grid step: index ``k``, grid time ``t`` ns, its items in processing order."""
 
@@ -130,11 +135,12 @@ class ReorderBuffer:
             self.stragglers = dict(getattr(self, "newest_of", {}))
         else:
             self.stragglers = {}
-        self._heap: list[tuple[int, int, int, Item]] = []
+        self._heap: list[Item] = []
         self.grid: Grid | None = None
         self.newest: int | None = None
         self.newest_of: dict[str, int] = {}
         self.last_k: int | None = None
+        self._open_from: int | None = None   # smallest stamp not on a released step (None: none released)
 
     def __len__(self) -> int:
         return len(self._heap)
@@ -162,10 +168,10 @@ class ReorderBuffer:
                 return Verdict.JUMP_FORWARD
         if self.stragglers:
             self.stragglers.pop(topic, None)    # the topic follows the current timeline
-        grid, last_k = self.grid, self.last_k
-        if grid is not None and last_k is not None and grid.step_of(stamp) <= last_k:
+        open_from = self._open_from
+        if open_from is not None and stamp < open_from:   # step_of(stamp) <= last_k
             return Verdict.LATE
-        heapq.heappush(self._heap, (stamp, rank, next(self._seq), Item(stamp, rank, payload)))
+        heapq.heappush(self._heap, _new_item(Item, (stamp, rank, next(self._seq), payload)))
         if newest is None or stamp > newest:
             self.newest = stamp
         newest_of = self.newest_of
@@ -196,30 +202,35 @@ class ReorderBuffer:
     def release(self, flush: bool = False, silent: Iterable[str] = ()) -> list[Step]:
         """Steps that are complete (all buffered ones when ``flush``), oldest first; topics in
         ``silent`` do not hold steps back."""
-        if not self._heap:
+        heap = self._heap
+        if not heap:
             return []
-        grid = self.grid or Grid(self._heap[0][0], self.period)  # anchored at the first real release
+        grid = self.grid or Grid(heap[0][0], self.period)  # anchored at the first real release
         assert self.newest is not None
+        t0, period = grid.t0, grid.period
+        half = period // 2
         if flush:
-            last = grid.step_of(self.newest)
+            last = (self.newest - t0 + half) // period                 # grid.step_of(newest)
         else:
             mark = self.watermark(silent)
-            last = -1 if mark is None else grid.last_closed(mark)
-        excess = len(self._heap) - self.capacity
-        if excess > 0:
-            last = max(last, grid.step_of(heapq.nsmallest(excess, self._heap)[-1][0]))
+            last = -1 if mark is None else (mark - t0 + half) // period - 1   # grid.last_closed(mark)
+        if len(heap) > self.capacity:
+            last = max(last, grid.step_of(heapq.nsmallest(len(heap) - self.capacity, heap)[-1][0]))
         first = 0 if self.last_k is None else self.last_k + 1
         if last < first:
             return []
         self.grid = grid
-        heap, pop, step_of = self._heap, heapq.heappop, grid.step_of
+        pop = heapq.heappop
+        end = t0 + first * period - half   # stamps below end fall on steps < first
         steps: list[Step] = []
         for k in range(first, last + 1):
+            end += period                          # step_of(stamp) <= k  <=>  stamp < end
             items: list[Item] = []
-            while heap and step_of(heap[0][0]) <= k:
-                items.append(pop(heap)[3])
-            steps.append(Step(k, grid.time_of(k), items))
+            while heap and heap[0][0] < end:
+                items.append(pop(heap))
+            steps.append(Step(k, t0 + k * period, items))
         self.last_k = last
+        self._open_from = end
         return steps
 
 
