@@ -59,13 +59,13 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, ClassVar, Sequence
+from typing import Any, ClassVar, NamedTuple, Sequence
 
 import numpy as np
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks, UnsupportedEventTypeError
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy_impl
 from rclpy.node import Node
 from rclpy.publisher import Publisher
@@ -89,6 +89,10 @@ from .params import ParameterError, ParamSpec, declare, describe, matrix_param, 
 from .scheduler import INPUT, MEASUREMENT, InputHold, ReorderBuffer, SensorWatch, Step, Verdict, seconds_to_ns
 
 RCLError = _rclpy_impl.RCLError   # what a refused publish raises
+_monotonic, _perf_counter_ns = time.monotonic, time.perf_counter_ns   # looked up once (per message / step)
+#: steps between two re-reads of the output publishers' subscriber counts while the matched
+#: event keeps them current (1 s at 200 Hz; see EstimatorNode._output_publisher)
+RECOUNT_STEPS = 200
 DEFAULT_MODEL = "config/models/robot_arm_demo.yaml"
 DEFAULT_INPUTS = ["/robot_arm/motor_torque:wrench.torque.z"]
 DEFAULT_OUTPUTS = ["/robot_arm/joint_states:velocity[0]"]
@@ -158,7 +162,9 @@ class TopicGroup:
         plan = self._plan
         if plan is None:
             plan = self._plan = (self._readers_of(self.inputs), self._readers_of(self.outputs))
-        return [(i, r.read(msg)) for i, r in plan[0]], [(i, r.read(msg)) for i, r in plan[1]]
+        ins, outs = plan
+        return ([(i, r.read(msg)) for i, r in ins] if ins else [],
+                [(i, r.read(msg)) for i, r in outs] if outs else [])
 
     def _readers_of(self, channels: list[tuple[int, Channel]]) -> list[tuple[int, messages.ChannelReader]]:
         readers = self.readers
@@ -168,13 +174,15 @@ class TopicGroup:
         return [(i, readers[ch]) for i, ch in channels]
 
 
-@dataclass(slots=True)
-class Payload:
+class Payload(NamedTuple):
     """What one accepted message contributes: (model index, value) for inputs and outputs."""
 
     group: TopicGroup
     inputs: list[tuple[int, float]]
     outputs: list[tuple[int, float]]
+
+
+_new_payload = tuple.__new__   # Payload(...) without NamedTuple's Python-level __new__ (once per message)
 
 
 class EstimatorNode(Node):
@@ -251,9 +259,12 @@ class EstimatorNode(Node):
         self.last_arrival = time.monotonic()
         self.arrival_of: dict[str, float] = {}        # topic -> steady-clock time of its last message
         self._timeline_start: float | None = None     # steady-clock time of the timeline's first message
+        self._flush_timeout = float(v["flush_timeout"])
+        self._oldest_ref = -math.inf                  # silent_topics' bound: oldest reference time it saw
         self._tick_k = 0
         self._tick_last: int | None = None
         self._pending_y = np.full(self.model.p, np.nan)
+        self._p = self.model.p
         self._lock = threading.RLock()
 
         self._make_publishers()
@@ -346,19 +357,55 @@ class EstimatorNode(Node):
         qos = self._qos_out()
         self.pub_predicted, self.pub_innovation, self.pub_std, self.pub_forecast = [], [], [], []
         self._messages: dict[int, messages.ChannelMessage] = {}   # id(publisher) -> its reusable message
+        self._outputs: list[Publisher] = []       # the step's publishers, whose subscribers are counted
+        self.subscribers: dict[int, int] = {}     # id(publisher) -> matched subscriptions (cached)
+        self._listened = 0                        # publishers with a matched subscription
+        self._recount_every = RECOUNT_STEPS       # 1: the rmw has no matched event, counts read every step
+        self._recount_in = RECOUNT_STEPS
         kinds = [(self.pub_predicted, "predicted"), (self.pub_innovation, "innovation"),
                  (self.pub_std, "innovation_std")] + ([(self.pub_forecast, "forecast")] if self.horizon > 0 else [])
         for ch in self.output_channels:
             cls = self.groups[ch.topic].cls
             for pubs, prefix in kinds:
-                pubs.append(self.create_publisher(cls, f"~/{prefix}/{ch.name}", qos))
+                pubs.append(self._output_publisher(cls, f"~/{prefix}/{ch.name}", qos))
                 self._messages[id(pubs[-1])] = messages.ChannelMessage(cls, ch)
-        self.pub_state = self.create_publisher(Float64MultiArray, "~/state", qos)
-        self.pub_nis = self.create_publisher(Float64, "~/nis", qos)
+        self.pub_state = self._output_publisher(Float64MultiArray, "~/state", qos)
+        self.pub_nis = self._output_publisher(Float64, "~/nis", qos)
         self.pub_diag = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self._state_msg = Float64MultiArray()
         self._state_msg.layout.dim = [MultiArrayDimension(label="x", size=self.model.n, stride=self.model.n)]
         self._nis_msg = Float64()
+
+    def _output_publisher(self, cls: type, topic: str, qos: QoSProfile) -> Publisher:
+        """A step publisher whose matched-subscription count is cached in :attr:`subscribers`:
+        rclpy's publisher ``matched`` event updates it when a subscription comes or goes (while
+        the node is spun), and :meth:`recount` re-reads every count each RECOUNT_STEPS steps (a
+        node driven by direct on_message calls, a missed event); with an rmw without the event,
+        every step. A step with no subscriber at all makes no rcl call."""
+        key = len(self._outputs)
+        events = PublisherEventCallbacks(matched=lambda info, i=key: self._on_matched(i, info))
+        try:
+            pub = self.create_publisher(cls, topic, qos, event_callbacks=events)
+        except UnsupportedEventTypeError:
+            pub = self.create_publisher(cls, topic, qos)
+            self._recount_every = self._recount_in = 1
+        self._outputs.append(pub)
+        self.subscribers[id(pub)] = pub.get_subscription_count()
+        self._listened = sum(1 for n in self.subscribers.values() if n > 0)
+        return pub
+
+    def _on_matched(self, index: int, info: Any) -> None:
+        """rclpy's publisher matched event of output publisher ``index``: its current subscriber count."""
+        self.subscribers[id(self._outputs[index])] = int(info.current_count)
+        self._listened = sum(1 for n in self.subscribers.values() if n > 0)
+
+    def recount(self) -> None:
+        """Re-read the subscriber count of every output publisher (rcl calls)."""
+        counts = self.subscribers
+        for pub in self._outputs:
+            counts[id(pub)] = pub.get_subscription_count()
+        self._listened = sum(1 for n in counts.values() if n > 0)
+        self._recount_in = self._recount_every
 
     def _subscribe(self, group: TopicGroup) -> Any:
         events = SubscriptionEventCallbacks(
@@ -395,15 +442,16 @@ class EstimatorNode(Node):
         with self._lock:
             counters = self.counters
             counters.received += 1
-            now = self.last_arrival = time.monotonic()
+            now = self.last_arrival = _monotonic()
             self.arrival_of[group.topic] = now
             if self._timeline_start is None:
                 self._timeline_start = now
-            bad = messages.length_mismatch(msg) if group.joint_state else None
-            if bad:
-                counters.reject("bad_length")
-                self._warn(f"{group.topic}: message rejected: {bad}")
-                return
+            if group.joint_state:
+                bad = messages.length_mismatch(msg)
+                if bad:
+                    counters.reject("bad_length")
+                    self._warn(f"{group.topic}: message rejected: {bad}")
+                    return
             try:
                 ins, outs = group.read_all(msg)
             except ChannelError as exc:
@@ -427,8 +475,8 @@ class EstimatorNode(Node):
                 ins = [(i, x) for i, x in ins if isfinite(x)]
                 outs = [(i, x) for i, x in outs if isfinite(x)]
             if group.stamped:   # the type has a header (has_header at start-up)
-                header = msg.header
-                stamp = header.stamp.sec * 1_000_000_000 + header.stamp.nanosec
+                t = msg.header.stamp
+                stamp = t.sec * 1_000_000_000 + t.nanosec
             else:
                 stamp = self.get_clock().now().nanoseconds
             if stamp is None or stamp <= 0:
@@ -437,7 +485,7 @@ class EstimatorNode(Node):
                 return
             if group.stamped and not group.frame_id:
                 group.frame_id = msg.header.frame_id
-            payload = Payload(group, ins, outs)
+            payload = _new_payload(Payload, (group, ins, outs))
             if self._timer_mode:
                 self._hold_now(payload)
             else:
@@ -448,7 +496,9 @@ class EstimatorNode(Node):
         topic = payload.group.topic
         verdict = self.buffer.push(stamp, rank, payload, topic)
         if verdict is Verdict.BUFFERED:   # the common path
-            self._run(self.buffer.release(silent=self.silent_topics(self.last_arrival)))
+            steps = self.buffer.release(silent=self.silent_topics(self.last_arrival))
+            if steps:
+                self._run(steps)
             return
         if verdict is Verdict.JUMP_BACK or verdict is Verdict.JUMP_FORWARD:
             newest = self.buffer.newest
@@ -471,17 +521,25 @@ class EstimatorNode(Node):
 
     def silent_topics(self, now: float) -> list[str]:
         """Topics without a message for flush_timeout s of steady-clock time (since the timeline
-        started, for a topic that has not delivered): they do not hold the release back."""
-        timeout = self.values["flush_timeout"]
+        started, for a topic that has not delivered): they do not hold the release back.
+
+        The oldest reference time of the last look bounds them all (arrivals and timeline starts
+        only grow), so while ``now`` is within flush_timeout of it no topic is looked at."""
+        timeout = self._flush_timeout
         start = self._timeline_start
-        if timeout <= 0 or start is None:
+        if timeout <= 0 or start is None or now - self._oldest_ref < timeout:
             return []
         arrival = self.arrival_of
         out = []
+        oldest = math.inf
         for t in self.groups:
             last = arrival.get(t, 0.0)
-            if now - (last if last > start else start) >= timeout:
+            ref = last if last > start else start
+            if now - ref >= timeout:
                 out.append(t)
+            if ref < oldest:
+                oldest = ref
+        self._oldest_ref = oldest
         return out
 
     def _on_idle_check(self) -> None:
@@ -532,12 +590,13 @@ class EstimatorNode(Node):
 
     # -- stepping --------------------------------------------------------------------------
     def _run(self, steps: list[Step]) -> None:
-        counters, update, seen, every, p = self.counters, self.hold.update, self.watch.seen, self.every, self.model.p
-        isnan = math.isnan
+        counters, update, seen, every, p = self.counters, self.hold.update, self.watch.seen, self.every, self._p
+        isnan, nan = math.isnan, math.nan
         for step in steps:
-            y = [math.nan] * p   # floats, not numpy scalars; an array only for a correction
+            y = [nan] * p   # floats, not numpy scalars; an array only for a correction
             measured = False
-            for item in step.items:
+            items = step.items
+            for item in items:
                 payload: Payload = item.payload
                 for i, x in payload.inputs:
                     update(i, x)
@@ -549,7 +608,7 @@ class EstimatorNode(Node):
                         y[i] = x
                     measured = True
                     seen(payload.group.topic, step.t)
-                counters.processed += 1
+            counters.processed += len(items)
             due = is_correction_step(step.k, every)
             if measured and not due:
                 counters.unused_measurements += 1
@@ -585,26 +644,33 @@ class EstimatorNode(Node):
 
     def advance(self, k: int, t: int, y: np.ndarray | None) -> StepResult:
         """One estimator step k at grid time ``t`` ns with the held inputs and ``y`` (p,) or None; publishes."""
-        u = np.asarray(self.hold.values, dtype=float)
-        t0 = time.perf_counter_ns()
+        u = np.array(self.hold.values, dtype=float)
+        t0 = _perf_counter_ns()
         result = guarded_step(self.estimator, self.guard, u, y, self.gate)
         forecast = self.estimator.forecast(u, self.horizon)[-1] if self.horizon > 0 else None
-        self.timer.add(time.perf_counter_ns() - t0)
+        self.timer.add(_perf_counter_ns() - t0)
         self.rate.tick()
-        self.counters.steps += 1
+        counters = self.counters
+        counters.steps += 1
         self.last_step = k
         self.timed_out = self.watch.timed_out(t)
         if result.corrected:
-            self.counters.corrections += 1
+            counters.corrections += 1
             self.nis.add(result.nis, result.n_measured)
         self.publish_step(t, result, forecast)
         return result
 
     def publish_step(self, t: int, result: StepResult, forecast: np.ndarray | None) -> None:
         """Publish the messages of one step (module docstring). A publisher without a matched
-        subscriber is skipped (its output QoS is volatile: a later subscriber gets only the
-        messages published after it matched either way); the counters are updated by the caller."""
-        S = result.S
+        subscriber (:attr:`subscribers`) is skipped (its output QoS is volatile: a later
+        subscriber gets only the messages published after it matched either way); the counters
+        are updated by the caller."""
+        self._recount_in -= 1
+        if self._recount_in <= 0:
+            self.recount()
+        if not self._listened:
+            return
+        counts, S = self.subscribers, result.S
         for j, ch in enumerate(self.output_channels):
             frame = self.values["frame_id"] or self.groups[ch.topic].frame_id
             self._send(self.pub_predicted[j], result.y_pred[j], t, frame)
@@ -613,16 +679,16 @@ class EstimatorNode(Node):
                 self._send(self.pub_innovation[j], result.innovation[j], t, frame)
             if forecast is not None:
                 self._send(self.pub_forecast[j], forecast[j], t + self.horizon * self.period_ns, frame)
-        if self.pub_state.get_subscription_count():
+        if counts[id(self.pub_state)]:
             self._state_msg.data = array.array("d", result.x)
             self._publish(self.pub_state, self._state_msg)
-        if result.corrected and self.pub_nis.get_subscription_count():
+        if result.corrected and counts[id(self.pub_nis)]:
             self._nis_msg.data = float(result.nis)
             self._publish(self.pub_nis, self._nis_msg)
 
     def _send(self, pub: Publisher, value: float, t_ns: int, frame_id: str) -> None:
         """Publish ``value`` at ``t_ns`` in ``pub``'s reusable channel message, if anyone subscribes."""
-        if pub.get_subscription_count():
+        if self.subscribers[id(pub)]:
             self._publish(pub, self._messages[id(pub)].fill(value, t_ns, frame_id))
 
     def _publish(self, pub: Publisher, msg: Any) -> None:
