@@ -93,12 +93,16 @@ class UnscentedKalmanFilter(Estimator):
         # _f / _h: points (k, n) -> (k, n) / (k, p); _fz: points of z = [x; w] (k, n + g) -> f(x, u) + G w.
         # The default linear ones need no reshaping, and _fz is then one product with [A G]'. (ndarray.dot
         # throughout the step: half the call cost of @ on these small arrays.)
-        At, Ct, AGt = A.T, C.T, np.hstack([A, G]).T
-        self._f: Function = (lambda X, u: X.dot(At) + B.dot(u)) if f is None else _points_function(f, vectorized, n)
+        At, Ct, Gt = A.T, C.T, G.T
+        if f is None:
+            AGt = np.hstack([A, G]).T
+            self._f: Function = lambda X, u: X.dot(At) + B.dot(u)
+            self._fz: Function = lambda Z, u: Z.dot(AGt) + B.dot(u)
+        else:
+            fx = self._f = _points_function(f, vectorized, n)
+            self._fz = lambda Z, u: fx(Z[:, :n], u) + Z[:, n:].dot(Gt)
         self._h: Function = (lambda X, u: X.dot(Ct) + D.dot(u)) if h is None else \
             _points_function(h, vectorized, self.p)
-        self._fz: Function = (lambda Z, u: Z.dot(AGt) + B.dot(u)) if f is None else \
-            (lambda Z, u: self._f(Z[:, :n], u) + Z[:, n:].dot(G.T))
         self._G, self._Q, self._R, self._N = G, sys.Q, sys.R, sys.N
         self._corr = sys.correlated
         GQG = G @ sys.Q @ G.T
