@@ -89,6 +89,56 @@ def test_correlated_noise_against_filterpy_on_the_decorrelated_model() -> None:
         np.testing.assert_allclose(kf.P, fp.P, rtol=1e-9, atol=1e-12)
 
 
+def _fused_cases() -> list:
+    """(model, options, input std, tolerance): p = 1 with and without correlated noise, p = 2 with and without."""
+    lin = seed_model("seed000_linsys2")
+    s2 = float(lin.noise_variance[0, 0])
+    uav = seed_model("seed001_uav_lateral")
+    return [
+        pytest.param(lin, {"P0": 1e-4 * np.eye(7)}, 20.0, 1e-12, id="linsys2-correlated"),
+        pytest.param(lin, {"Q": s2 * lin.K @ lin.K.T, "R": [[s2]], "P0": np.eye(7)}, 20.0, 1e-12, id="linsys2-N0"),
+        pytest.param(correlated_model(), {}, 1.0, 1e-12, id="correlated"),
+        pytest.param(uav, {"P0": uav.Q + 1e-6 * np.eye(4)}, 0.5, 2e-9, id="uav"),
+    ]
+
+
+@pytest.mark.parametrize("model,options,std,rel", _fused_cases())
+def test_fused_riccati_step_equals_correct_then_predict(model: StateSpaceModel, options: dict, std: float,
+                                                        rel: float) -> None:
+    """freeze_tol=0: the fused step (JosephStep, which carries C P(k+1|k), S(k+1) and C x(k+1|k) from
+    one step to the next) gives the numbers of separate correct() + predict() calls (joseph_correct,
+    predict_covariance), also on the steps right after partial and skipped corrections and after a
+    reset, where nothing carried may be reused; its P(k|k) and P(k+1|k) are exactly symmetric.
+    Tolerance: the problem's rounding sensitivity (~4e-10 on the ill-conditioned UAV model)."""
+    u, y, _ = simulate_model(model, 300, seed=21, u_std=std)
+    y = y.copy()
+    y[40::37, 0] = np.nan          # partial (p = 2) or skipped (p = 1) corrections
+    y[55::61, :] = np.nan          # skipped corrections
+    fused, split = KalmanFilter(model, freeze_tol=0.0, **options), KalmanFilter(model, freeze_tol=0.0, **options)
+    keys = ("x", "y_pred", "y_corr", "innovation", "S", "nis", "P")
+    got: dict = {(i, key): [] for i in range(2) for key in keys + ("x+", "P+")}
+    for k in range(300):
+        if k == 150:
+            fused.reset()
+            split.reset()
+        r = fused.step(u[k], y[k])
+        s = split.correct(y[k], u[k])
+        split.predict(u[k])
+        for i, (est, res) in enumerate(((fused, r), (split, s))):
+            for key in keys:
+                got[i, key].append(np.copy(getattr(res, key)))
+            got[i, "x+"].append(est.x.copy())
+            got[i, "P+"].append(est.P.copy())
+        np.testing.assert_array_equal(r.P, r.P.T)
+        np.testing.assert_array_equal(fused.P, fused.P.T)
+    assert 0 < fused.health.nonfinite_measurements == split.health.nonfinite_measurements
+    for key in keys + ("x+", "P+"):
+        a, b = np.array(got[0, key], dtype=float), np.array(got[1, key], dtype=float)
+        np.testing.assert_array_equal(np.isnan(a), np.isnan(b))
+        ok = np.isfinite(b)
+        np.testing.assert_allclose(a[ok], b[ok], rtol=0, atol=rel * np.abs(b[ok]).max(), err_msg=key)
+
+
 def test_seed001_time_varying_covariance_converges_to_the_dare() -> None:
     """Seed 001: P(N) of the time-varying filter (started at P(1) = W) converges to the DARE solution."""
     m = seed_model("seed001_uav_lateral")

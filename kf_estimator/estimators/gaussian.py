@@ -165,21 +165,22 @@ class JosephStep:
     filter on a constant model ``x+ = A x + B u + G w``, ``y = C x + D u + v`` (E[wv'] = N).
 
     The numbers of :func:`joseph_correct` followed by :func:`predict_covariance` (Joseph form, the
-    joint ``J Pa J'`` of :class:`JosephCovariance`) in 12 numpy calls on preallocated buffers.
-    Every product runs over the L = 2p + 2n quantities ``r = [y(k|k); x(k|k); x(k+1|k);
-    C x(k+1|k)]`` of the step, each affine, ``r = Wx x + Wu u + (E P C' + GNe) S^-1 e`` with
-    ``E = [C; I; A; CA]`` and ``GNe = [0; 0; G N; C G N]`` (correlated noise only):
+    joint ``J Pa J'`` of :class:`JosephCovariance`) in 11 numpy calls on preallocated buffers (plus
+    :func:`step_is_finite`). Every product runs over the L = 2p + 2n quantities
+    ``r = [y(k|k); x(k|k); x(k+1|k); C x(k+1|k)]`` of the step, each affine,
+    ``r = Wx x + Wu u + (E P C' + GNe) S^-1 e`` with ``E = [C; I; A; CA]`` and
+    ``GNe = [0; 0; G N; C G N]`` (correlated noise only):
 
     * buffer ``_F`` stacks, as rows of length L: ``E0' / sqrt(2)`` (na = n + 2p + g rows: the errors
       of r in ``a = [x~; v; w; v(k+1)]`` before the correction), the gain rows ``(E P C')'`` (p,
       written per step), ``GNe'`` (p rows, when correlated), ``Wx'`` (n), ``Wu'`` (m);
     * states: ``r = z F[na:]`` with ``z = [S^-1 e; (S^-1 e); x; u]`` (one product);
-    * ``J / sqrt(2) = F[:na + 2p]' [I; V'; V']  = (E0 - (E P C' + GNe) S^-1 Ca) / sqrt(2)``
+    * ``J / sqrt(2) = F[:na + p (+ p)]' [I; V'; (V')] = (E0 - (E P C' + GNe) S^-1 Ca) / sqrt(2)``
       (``V' = -S^-1 Ca / sqrt(2)``, ``Ca = [C, I, 0, 0]``), ``B = J Pa J' / 2`` with
       ``Pa = blkdiag(P, [[R, N'], [N, Q]], R)`` and ``J Pa J' = B + B'`` (exactly symmetric; the
       v(k+1) block makes its C x(k+1|k) rows the next step's ``C P(k+1|k)`` and
-      ``S(k+1) = C P(k+1|k) C' + R``, kept for the next call when it gets the same P object back,
-      else computed from P).
+      ``S(k+1) = C P(k+1|k) C' + R``, kept with ``C x(k+1|k)`` for the next call when it gets the
+      same x, P objects back, else computed from them).
     """
 
     def __init__(self, A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, G: np.ndarray,
