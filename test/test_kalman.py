@@ -139,6 +139,27 @@ def test_fused_riccati_step_equals_correct_then_predict(model: StateSpaceModel, 
         np.testing.assert_allclose(a[ok], b[ok], rtol=0, atol=rel * np.abs(b[ok]).max(), err_msg=key)
 
 
+@pytest.mark.parametrize("bad", ["P off-diagonal NaN", "x Inf"])
+def test_fused_riccati_step_resets_on_a_non_finite_prior(bad: str) -> None:
+    """The fused step's finiteness check (sums of its states and of every entry of J Pa J') catches a
+    non-finite prior that its own outputs carry, here an off-diagonal NaN of P or an Inf state entry."""
+    m = seed_model("seed000_linsys2")
+    u, y, _ = simulate_model(m, 60, seed=5, u_std=20.0)
+    kf = KalmanFilter(m, freeze_tol=0.0)
+    for k in range(50):
+        kf.step(u[k], y[k])
+    x, P = kf.x.copy(), kf.P.copy()
+    if bad.startswith("P"):
+        P[2, 3] = P[3, 2] = np.nan
+    else:
+        x[1] = np.inf
+    kf.reset(x, P)
+    with np.errstate(all="ignore"):
+        kf.step(u[50], y[50])
+    assert kf.health.resets == 1
+    np.testing.assert_array_equal(kf.x, kf.system.x0)     # back to the model's start
+
+
 def test_seed001_time_varying_covariance_converges_to_the_dare() -> None:
     """Seed 001: P(N) of the time-varying filter (started at P(1) = W) converges to the DARE solution."""
     m = seed_model("seed001_uav_lateral")

@@ -165,8 +165,8 @@ class JosephStep:
     filter on a constant model ``x+ = A x + B u + G w``, ``y = C x + D u + v`` (E[wv'] = N).
 
     The numbers of :func:`joseph_correct` followed by :func:`predict_covariance` (Joseph form, the
-    joint ``J Pa J'`` of :class:`JosephCovariance`) in 11 numpy calls on preallocated buffers (plus
-    :func:`step_is_finite`). Every product runs over the L = 2p + 2n quantities
+    joint ``J Pa J'`` of :class:`JosephCovariance`) in 11 numpy calls on preallocated buffers.
+    Every product runs over the L = 2p + 2n quantities
     ``r = [y(k|k); x(k|k); x(k+1|k); C x(k+1|k)]`` of the step, each affine,
     ``r = Wx x + Wu u + (E P C' + GNe) S^-1 e`` with ``E = [C; I; A; CA]`` and
     ``GNe = [0; 0; G N; C G N]`` (correlated noise only):
@@ -180,7 +180,10 @@ class JosephStep:
       ``Pa = blkdiag(P, [[R, N'], [N, Q]], R)`` and ``J Pa J' = B + B'`` (exactly symmetric; the
       v(k+1) block makes its C x(k+1|k) rows the next step's ``C P(k+1|k)`` and
       ``S(k+1) = C P(k+1|k) C' + R``, kept with ``C x(k+1|k)`` for the next call when it gets the
-      same x, P objects back, else computed from them).
+      same x, P objects back, else computed from them);
+    * a last column, the sum of the L: its entry of r is the sum of r, its diagonal entry of
+      ``J Pa J'`` the sum of all L x L entries; a NaN / Inf anywhere in the step's states or
+      covariances shows in these two (the finiteness check).
     """
 
     def __init__(self, A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, G: np.ndarray,
@@ -202,11 +205,13 @@ class JosephStep:
             GN = G @ N
             rows.append(np.hstack([np.zeros((p, p + n)), GN.T, (C @ GN).T]))
         rows += [Ex, np.hstack([D.T, np.zeros((m, n)), B.T, (C @ B).T])]
-        self._F = np.vstack(rows)
+        F = np.vstack(rows)
+        self._F = np.hstack([F, F.sum(axis=1, keepdims=True)])       # column L: the sum of r (finiteness)
         self._F_gain = self._F[na:na + p]
         self._F_J = self._F[:na + p + nc].T                           # (L, na + p + nc)
         self._F_out = self._F[na:]
-        self._ExT = np.ascontiguousarray(Ex)
+        self._ExT = np.hstack([Ex, Ex.sum(axis=1, keepdims=True)])
+        self._L = L
         self._z = np.zeros(p + nc + n + m)                            # [S^-1 e; (S^-1 e); x; u]
         self._zx = slice(p + nc, p + nc + n)
         self._zu = slice(p + nc + n, p + nc + n + m)
@@ -230,9 +235,8 @@ class JosephStep:
 
     def step(self, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray
              ) -> tuple[StepResult, np.ndarray, np.ndarray, bool]:
-        """(StepResult of the correction, x(k+1|k) (n,), P(k+1|k) (n, n), finite
-        (:func:`step_is_finite`)) from the prior x (n,), P (n, n), input u (m,) and a finite
-        measurement y (p,)."""
+        """(StepResult of the correction, x(k+1|k) (n,), P(k+1|k) (n, n), all of them finite)
+        from the prior x (n,), P (n, n), input u (m,) and a finite measurement y (p,)."""
         n, p = self.n, self.p
         if P is self._P_last:
             CP, S = self._CP, self._S
@@ -272,9 +276,9 @@ class JosephStep:
         self._Pa_P[...] = P
         Bh = J.dot(self._Pa).dot(J.T)
         Bs = Bh + Bh.T                                                # J Pa J'  (L, L), exactly symmetric
-        i1, i2 = p + n, p + 2 * n
+        i1, i2, L = p + n, p + 2 * n, self._L
         x_next, P_next = out[i1:i2], Bs[i1:i2, i1:i2]
-        self._x_last, self._cx, self._P_last = x_next, out[i2:], P_next
-        self._CP, self._S = Bs[i2:, i1:i2], Bs[i2:, i2:]
+        self._x_last, self._cx, self._P_last = x_next, out[i2:L], P_next
+        self._CP, self._S = Bs[i2:L, i1:i2], Bs[i2:L, i2:L]
         result = StepResult(y_pred, e, S, nis, p, out[:p], out[p:i1], Bs[p:i1, p:i1], True)
-        return result, x_next, P_next, step_is_finite(out, Bs)
+        return result, x_next, P_next, math.isfinite(out.item(L) + Bs.item(L, L))
