@@ -223,6 +223,7 @@ class JosephStep:
         Ca[:, :n], Ca[:, n:n + p] = C, np.eye(p)
         self._Ca_h = -h * Ca                                          # V' = S^-1 Ca_h
         self._Ca_h2 = np.vstack([self._Ca_h] * (2 if correlated else 1))
+        self._si = np.zeros(())                                       # S^-1 (p = 1)
         self._Pa = np.zeros((na, na))
         self._Pa[n:n + p, n:n + p], self._Pa[n:n + p, n + p:n + p + g] = R, N.T
         self._Pa[n + p:n + p + g, n:n + p], self._Pa[n + p:n + p + g, n + p:n + p + g] = N, Q
@@ -260,7 +261,8 @@ class JosephStep:
             z[0] = g = e0 * si
             if self.nc:
                 z[1] = g
-            np.multiply(self._Ca_h2, si, out=self._LV)
+            self._si[()] = si                                         # a 0-d array: numpy's fast scalar path
+            np.multiply(self._Ca_h2, self._si, out=self._LV)
         else:
             Si = inverse_spd(S)
             sie = Si.dot(e)
