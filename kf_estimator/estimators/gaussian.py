@@ -171,13 +171,15 @@ class JosephStep:
     ``r = Wx x + Wu u + (E P C' + GNe) S^-1 e`` with ``E = [C; I; A; CA]`` and
     ``GNe = [0; 0; G N; C G N]`` (correlated noise only):
 
-    * buffer ``_F`` stacks, as rows of length L: ``E0' / sqrt(2)`` (na = n + 2p + g rows: the errors
-      of r in ``a = [x~; v; w; v(k+1)]`` before the correction), the gain rows ``(E P C')'`` (p,
-      written per step), ``GNe'`` (p rows, when correlated), ``Wx'`` (n), ``Wu'`` (m);
+    * buffer ``_F`` stacks, as rows of length L: ``E0' / sqrt(2)`` (the errors of r in
+      ``a = [x~; v; w; v(k+1)]`` before the correction, the noise ``[v; w; v(k+1)]`` (covariance
+      ``Rn = blkdiag([[R, N'], [N, Q]], R)``) written as ``Wn`` times rank(Rn) uncorrelated unit
+      components: na = n + rank(Rn) rows), the gain rows ``(E P C')'`` (p, written per step),
+      ``GNe'`` (p rows, when correlated), ``Wx'`` (n), ``Wu'`` (m);
     * states: ``r = z F[na:]`` with ``z = [S^-1 e; (S^-1 e); x; u]`` (one product);
     * ``J / sqrt(2) = F[:na + p (+ p)]' [I; V'; (V')] = (E0 - (E P C' + GNe) S^-1 Ca) / sqrt(2)``
-      (``V' = -S^-1 Ca / sqrt(2)``, ``Ca = [C, I, 0, 0]``), ``B = J Pa J' / 2`` with
-      ``Pa = blkdiag(P, [[R, N'], [N, Q]], R)`` and ``J Pa J' = B + B'`` (exactly symmetric; the
+      (``V' = -S^-1 Ca / sqrt(2)``, ``Ca = [C, I, 0, 0] blkdiag(I, Wn)``), ``B = J Pa J' / 2`` with
+      ``Pa = blkdiag(P, I)`` and ``J Pa J' = B + B'`` (exactly symmetric; the
       v(k+1) block makes its C x(k+1|k) rows the next step's ``C P(k+1|k)`` and
       ``S(k+1) = C P(k+1|k) C' + R``, kept with ``C x(k+1|k)`` for the next call when it gets the
       same x, P objects back, else computed from them);
@@ -190,16 +192,24 @@ class JosephStep:
                  Q: np.ndarray, R: np.ndarray, N: np.ndarray, correlated: bool) -> None:
         n, m = B.shape
         p, g = C.shape[0], G.shape[1]
-        na, L = n + 2 * p + g, 2 * p + 2 * n
+        L = 2 * p + 2 * n
         nc = p if correlated else 0                                   # noise-gain rows
         h = math.sqrt(0.5)
         self.n, self.p, self.nc = n, p, nc
         eye = np.eye(n)
         Ex = np.hstack([C.T, eye, A.T, (C @ A).T])                    # E' (n, L)
-        E0t = np.zeros((na, L))
-        E0t[:n] = h * Ex
-        E0t[n + p:n + p + g, p + n:] = h * np.hstack([G.T, (C @ G).T])
-        E0t[n + p + g:, p + 2 * n:] = h * np.eye(p)
+        # the noise [v; w; v(k+1)] (covariance Rn) as Wn times r = rank(Rn) uncorrelated unit components:
+        # Rn = Wn diag(sign) Wn' (sign -1 only for a joint [Q, N; N', R] that is not positive semi-definite)
+        Rn = np.zeros((2 * p + g, 2 * p + g))
+        Rn[:p, :p], Rn[:p, p:p + g], Rn[p:p + g, :p], Rn[p:p + g, p:p + g], Rn[p + g:, p + g:] = R, N.T, N, Q, R
+        lam, V = np.linalg.eigh(0.5 * (Rn + Rn.T))
+        keep = np.abs(lam) > Rn.shape[0] * np.finfo(float).eps * float(np.max(np.abs(lam), initial=0.0))
+        Wn = V[:, keep] * np.sqrt(np.abs(lam[keep]))
+        na = n + Wn.shape[1]
+        E0n = np.zeros((2 * p + g, L))                               # errors of r in the noise, / sqrt(2)
+        E0n[p:p + g, p + n:] = h * np.hstack([G.T, (C @ G).T])
+        E0n[p + g:, p + 2 * n:] = h * np.eye(p)
+        E0t = np.vstack([h * Ex, Wn.T @ E0n])
         rows = [E0t, np.zeros((p, L))]
         if correlated:
             GN = G @ N
@@ -219,15 +229,12 @@ class JosephStep:
         self._LT[:na] = np.eye(na)
         self._LV = self._LT[na:]
         self._LV1 = self._LT[na:na + p]
-        Ca = np.zeros((p, na))
-        Ca[:, :n], Ca[:, n:n + p] = C, np.eye(p)
+        Ca = np.hstack([C, Wn[:p]])                                   # [C, I, 0, 0] on [x~; Wn units]
         self._Ca_h = -h * Ca                                          # V' = S^-1 Ca_h
         self._Ca_h2 = np.vstack([self._Ca_h] * (2 if correlated else 1))
         self._si = np.zeros(())                                       # S^-1 (p = 1)
-        self._Pa = np.zeros((na, na))
-        self._Pa[n:n + p, n:n + p], self._Pa[n:n + p, n + p:n + p + g] = R, N.T
-        self._Pa[n + p:n + p + g, n:n + p], self._Pa[n + p:n + p + g, n + p:n + p + g] = N, Q
-        self._Pa[n + p + g:, n + p + g:] = R
+        self._Pa = np.zeros((na, na))                                 # blkdiag(P, diag(sign))
+        self._Pa[n:, n:] = np.diag(np.sign(lam[keep]))
         self._Pa_P = self._Pa[:n, :n]
         self._C, self._Ct, self._D, self._R = C, np.ascontiguousarray(C.T), D, R
         self._has_D = bool(np.any(D != 0.0))
@@ -277,7 +284,8 @@ class JosephStep:
         J = self._F_J.dot(self._LT)                                   # J / sqrt(2)  (L, na)
         self._Pa_P[...] = P
         Bh = J.dot(self._Pa).dot(J.T)
-        Bs = Bh + Bh.T                                                # J Pa J'  (L, L), exactly symmetric
+        Bs = Bh.T.copy()                                              # J Pa J' = B' + B, exactly symmetric
+        Bs += Bh                                                      # (faster than Bh + Bh.T, the same numbers)
         i1, i2, L = p + n, p + 2 * n, self._L
         x_next, P_next = out[i1:i2], Bs[i1:i2, i1:i2]
         self._x_last, self._cx, self._P_last = x_next, out[i2:L], P_next
