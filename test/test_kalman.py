@@ -160,6 +160,22 @@ def test_fused_riccati_step_resets_on_a_non_finite_prior(bad: str) -> None:
     np.testing.assert_array_equal(kf.x, kf.system.x0)     # back to the model's start
 
 
+def test_fused_riccati_step_keeps_a_tiny_process_noise() -> None:
+    """Q = 1e-20 x the model's (R ~ 0.05): the steady P(k+1|k) it alone sustains is the split filter's
+    (JosephStep writes the noise as its rank's unit components from the scale-free correlation matrix,
+    so a tiny but real noise is not taken for rounding)."""
+    m = correlated_model()
+    options = {"Q": 1e-20 * m.Q, "N": np.zeros((2, 2))}
+    u, y, _ = simulate_model(m, 3000, seed=2)
+    fused, split = KalmanFilter(m, freeze_tol=0.0, **options), KalmanFilter(m, freeze_tol=0.0, **options)
+    for k in range(3000):
+        fused.step(u[k], y[k])
+        split.correct(y[k], u[k])
+        split.predict(u[k])
+    assert 0.0 < np.abs(split.P).max() < 1e-9
+    np.testing.assert_allclose(fused.P, split.P, rtol=0, atol=1e-9 * np.abs(split.P).max())
+
+
 def test_seed001_time_varying_covariance_converges_to_the_dare() -> None:
     """Seed 001: P(N) of the time-varying filter (started at P(1) = W) converges to the DARE solution."""
     m = seed_model("seed001_uav_lateral")

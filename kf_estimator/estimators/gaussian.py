@@ -160,6 +160,20 @@ def step_is_finite(out: np.ndarray, joint: np.ndarray) -> bool:
     return math.isfinite(sum(out.tolist()) + sum(joint.diagonal().tolist()))
 
 
+def _unit_components(Rn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(W (k, r), sign (r,)) with ``Rn = W diag(sign) W'`` for a symmetric (k, k) covariance and
+    r = its rank: eigen-decomposition of its correlation matrix (scale-free), eigenvalues within
+    k eps of 0 dropped (rounding; the correlation matrix's largest is >= 1), sign -1 only for an
+    Rn that is not positive semi-definite."""
+    d = np.sqrt(np.maximum(np.diag(Rn), 0.0))
+    on = d > 0.0
+    lam, V = np.linalg.eigh(Rn[np.ix_(on, on)] / np.outer(d[on], d[on]))
+    keep = np.abs(lam) > Rn.shape[0] * np.finfo(float).eps * float(np.max(np.abs(lam), initial=1.0))
+    W = np.zeros((Rn.shape[0], int(keep.sum())))
+    W[on] = d[on, None] * (V[:, keep] * np.sqrt(np.abs(lam[keep])))
+    return W, np.sign(lam[keep])
+
+
 class JosephStep:
     """One fused step (correction with every output measured, then time update) of the Gaussian
     filter on a constant model ``x+ = A x + B u + G w``, ``y = C x + D u + v`` (E[wv'] = N).
@@ -198,13 +212,9 @@ class JosephStep:
         self.n, self.p, self.nc = n, p, nc
         eye = np.eye(n)
         Ex = np.hstack([C.T, eye, A.T, (C @ A).T])                    # E' (n, L)
-        # the noise [v; w; v(k+1)] (covariance Rn) as Wn times r = rank(Rn) uncorrelated unit components:
-        # Rn = Wn diag(sign) Wn' (sign -1 only for a joint [Q, N; N', R] that is not positive semi-definite)
-        Rn = np.zeros((2 * p + g, 2 * p + g))
+        Rn = np.zeros((2 * p + g, 2 * p + g))                        # covariance of the noise [v; w; v(k+1)]
         Rn[:p, :p], Rn[:p, p:p + g], Rn[p:p + g, :p], Rn[p:p + g, p:p + g], Rn[p + g:, p + g:] = R, N.T, N, Q, R
-        lam, V = np.linalg.eigh(0.5 * (Rn + Rn.T))
-        keep = np.abs(lam) > Rn.shape[0] * np.finfo(float).eps * float(np.max(np.abs(lam), initial=0.0))
-        Wn = V[:, keep] * np.sqrt(np.abs(lam[keep]))
+        Wn, sign = _unit_components(Rn)
         na = n + Wn.shape[1]
         E0n = np.zeros((2 * p + g, L))                               # errors of r in the noise, / sqrt(2)
         E0n[p:p + g, p + n:] = h * np.hstack([G.T, (C @ G).T])
@@ -234,7 +244,7 @@ class JosephStep:
         self._Ca_h2 = np.vstack([self._Ca_h] * (2 if correlated else 1))
         self._si = np.zeros(())                                       # S^-1 (p = 1)
         self._Pa = np.zeros((na, na))                                 # blkdiag(P, diag(sign))
-        self._Pa[n:, n:] = np.diag(np.sign(lam[keep]))
+        self._Pa[n:, n:] = np.diag(sign)
         self._Pa_P = self._Pa[:n, :n]
         self._C, self._Ct, self._D, self._R = C, np.ascontiguousarray(C.T), D, R
         self._has_D = bool(np.any(D != 0.0))
