@@ -55,6 +55,8 @@ def test_in_process_replay_publishes_the_core_numbers(ros_context, executor, arm
     predictions and innovations of its offline core estimator, every message accounted for."""
     bag, u, y = arm_bag
     h = Harness(ros_context, executor, cls, flush_timeout=1.0, **opts)
+    tapped: list[tuple[str, int]] = []
+    h.node.tap_outputs(lambda pub, msg, t: tapped.append((pub.topic_name, t)))   # besides the subscribers
     try:
         stats = feed_bag(h.node, bag, spin=lambda: executor.spin_once(timeout_sec=0.0), spin_period=0.01)
         assert stats.fed == {TORQUE: 200, JOINTS: 200} and stats.ignored == [] and not stats.stopped
@@ -66,6 +68,10 @@ def test_in_process_replay_publishes_the_core_numbers(ros_context, executor, arm
         np.testing.assert_allclose(h.values("innovation"), tr.innovation[:, 0], rtol=0, atol=1e-12)
         c = h.node.counters
         assert (c.received, c.processed, c.late, c.rejected_total, c.steps, c.time_jumps) == (400, 400, 0, 0, 200, 0)
+        base = f"/{h.node.get_name()}/"
+        predicted = [t for topic, t in tapped if topic == base + "predicted/joint_states_velocity_0"]
+        assert predicted == [t for t, _ in h.out["predicted"]]
+        assert sum(topic == base + "state" for topic, _ in tapped) == 200   # unsubscribed, still tapped
     finally:
         h.close()
 
@@ -120,3 +126,42 @@ def test_replay_command_errors_name_the_problem(arm_bag, args, message):
 def test_replay_command_refuses_an_unknown_node(arm_bag):
     proc = replay_cli("kalman", str(arm_bag[0]))
     assert proc.returncode == 2 and "invalid choice: 'kalman'" in proc.stderr
+
+
+def test_replay_command_writes_every_step_message_to_a_bag(arm_bag, tmp_path):
+    """--out: every step message (nobody subscribes) in a new bag at the step's grid time; the
+    predictions and innovations are the core's, the state and NIS one per step / correction."""
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_typestore
+
+    bag, u, y = arm_bag
+    out = tmp_path / "outputs"
+    proc = replay_cli("kalman_node", str(bag), "--out", str(out), "--ros-args", "-p", f"model_file:={LINSYS2}")
+    assert proc.returncode == 0, proc.stderr
+    assert f"wrote 1000 messages to {out}" in proc.stdout, proc.stdout
+    ts = get_typestore(Stores.LATEST)
+    got: dict[str, list] = {}
+    with Reader(out) as r:
+        for c, t, raw in r.messages():
+            msg = ts.deserialize_cdr(raw, c.msgtype)
+            got.setdefault(c.topic, []).append((t, msg))
+    base = "/kalman_node/"
+    assert sorted(got) == sorted(base + k for k in ("innovation/joint_states_velocity_0", "innovation_std/"
+                                 "joint_states_velocity_0", "nis", "predicted/joint_states_velocity_0", "state"))
+    assert {k: len(v) for k, v in got.items()} == {k: 200 for k in got}
+    tr = run(build_estimator("kalman", load_model(LINSYS2)), u, y)
+    pred = got[base + "predicted/joint_states_velocity_0"]
+    np.testing.assert_allclose([m.velocity[0] for _, m in pred], tr.y_pred[:, 0], rtol=0, atol=1e-12)
+    np.testing.assert_allclose([m.velocity[0] for _, m in got[base + "innovation/joint_states_velocity_0"]],
+                               tr.innovation[:, 0], rtol=0, atol=1e-12)
+    stamps = [m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec for _, m in pred]
+    assert [t for t, _ in pred] == stamps and stamps == [100_000_000_000 + k * 5_000_000 for k in range(200)]
+    assert all(len(m.data) == load_model(LINSYS2).n for _, m in got[base + "state"])
+    again = replay_cli("kalman_node", str(bag), "--out", str(out))
+    assert again.returncode == 2 and f"--out {out} exists" in again.stderr
+    second = tmp_path / "again"   # the same replay writes the same bytes (no uninitialised padding)
+    assert replay_cli("kalman_node", str(bag), "--out", str(second), "--storage", "mcap", "--ros-args", "-p",
+                      f"model_file:={LINSYS2}").returncode == 0
+    with Reader(out) as a, Reader(second) as b:
+        assert [(c.topic, t, bytes(raw)) for c, t, raw in a.messages()] == \
+               [(c.topic, t, bytes(raw)) for c, t, raw in b.messages()]

@@ -59,7 +59,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any, ClassVar, NamedTuple, Sequence
+from typing import Any, Callable, ClassVar, NamedTuple, Sequence
 
 import numpy as np
 
@@ -362,6 +362,8 @@ class EstimatorNode(Node):
         self._listened = 0                        # publishers with a matched subscription
         self._recount_every = RECOUNT_STEPS       # 1: the rmw has no matched event, counts read every step
         self._recount_in = RECOUNT_STEPS
+        self._tap: Callable[[Publisher, Any, int], None] | None = None   # see tap_outputs
+        self._step_t = 0                          # grid time (ns) of the step being published
         kinds = [(self.pub_predicted, "predicted"), (self.pub_innovation, "innovation"),
                  (self.pub_std, "innovation_std")] + ([(self.pub_forecast, "forecast")] if self.horizon > 0 else [])
         for ch in self.output_channels:
@@ -668,8 +670,10 @@ class EstimatorNode(Node):
         self._recount_in -= 1
         if self._recount_in <= 0:
             self.recount()
-        if not self._listened:
+        tap = self._tap
+        if not self._listened and tap is None:
             return
+        self._step_t = t
         counts, S = self.subscribers, result.S
         for j, ch in enumerate(self.output_channels):
             frame = self.values["frame_id"] or self.groups[ch.topic].frame_id
@@ -679,22 +683,34 @@ class EstimatorNode(Node):
                 self._send(self.pub_innovation[j], result.innovation[j], t, frame)
             if forecast is not None:
                 self._send(self.pub_forecast[j], forecast[j], t + self.horizon * self.period_ns, frame)
-        if counts[id(self.pub_state)]:
+        if counts[id(self.pub_state)] or tap is not None:
             self._state_msg.data = array.array("d", result.x)
             self._publish(self.pub_state, self._state_msg)
-        if result.corrected and counts[id(self.pub_nis)]:
+        if result.corrected and (counts[id(self.pub_nis)] or tap is not None):
             self._nis_msg.data = float(result.nis)
             self._publish(self.pub_nis, self._nis_msg)
 
     def _send(self, pub: Publisher, value: float, t_ns: int, frame_id: str) -> None:
         """Publish ``value`` at ``t_ns`` in ``pub``'s reusable channel message, if anyone subscribes."""
-        if self.subscribers[id(pub)]:
+        if self.subscribers[id(pub)] or self._tap is not None:
             self._publish(pub, self._messages[id(pub)].fill(value, t_ns, frame_id))
+
+    def tap_outputs(self, tap: Callable[[Publisher, Any, int], None] | None) -> None:
+        """Also hand every message of a step to ``tap(publisher, message, step time ns)`` (None:
+        stop), whether or not the publisher has subscribers (it publishes only to those it has).
+        The message object is reused by the next step: serialise or copy it in the tap. Used by
+        the ``replay`` command to write the outputs to a bag in the node's process."""
+        self._tap = tap
 
     def _publish(self, pub: Publisher, msg: Any) -> None:
         """``pub.publish(msg)``; a message the middleware refuses (a reliable keep-all history full
         behind a subscriber that does not keep up) is counted in ``publish_errors`` and logged at
-        most every 5 s: the step goes on."""
+        most every 5 s: the step goes on. A tap (:meth:`tap_outputs`) gets it first."""
+        tap = self._tap
+        if tap is not None:
+            tap(pub, msg, self._step_t)
+            if not self.subscribers[id(pub)]:
+                return
         try:
             pub.publish(msg)
         except RCLError as exc:

@@ -11,6 +11,10 @@ section). The node still publishes its outputs, /diagnostics and its ``~/reset``
 ROS (the executor is spun without waiting every ``--spin-period`` s of wall time), and at the
 end the reorder buffer is flushed and the node's summary printed.
 
+``--out OUT`` also writes every step message of the node (predictions, innovations, their std,
+forecasts, state, NIS: all of them, subscribed or not) to a new rosbag2 folder in this process,
+with the step's grid time as log time, so a replay's results need no recorder keeping up.
+
 The outputs equal those of the node fed by ``bag_player`` at ``--rate 1`` when the player
 delivers every message in log-time order (tested). Only ``mode: data`` nodes can be replayed
 this way: a ``mode: timer`` node steps on its clock, use ``bag_player --clock`` and
@@ -65,6 +69,63 @@ class ReplayStats:
         return self.data_s / self.wall_s if self.wall_s > 0 else float("inf")
 
 
+class OutputBag:
+    """A node's step messages into a rosbag2 folder: an :meth:`EstimatorNode.tap_outputs` tap
+    writing each message on its publisher's topic and type at the step's grid time (ns). Use as a
+    context manager, or :meth:`close`.
+
+    The bytes are rosbags' CDR of the message, as a DDS subscriber receives them: rclpy's
+    ``serialize_message`` (the rmw's) leaves its padding bytes uninitialised and may append
+    up to 4 more (a JointState of 48 bytes comes out as 52), which makes two runs differ byte by
+    byte and which rosbags (``identify``'s reader) refuses; so the message is serialised by rclpy,
+    read back by rosbags' own deserialiser and written in rosbags' canonical form."""
+
+    def __init__(self, path: Path | str, storage: str = "sqlite3") -> None:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.typesys import Stores, get_typestore
+        from rclpy.serialization import serialize_message
+
+        self.path = Path(path)
+        self._serialize = serialize_message
+        self._typestore = get_typestore(Stores.LATEST)
+        plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+        self._writer = Writer(self.path, version=8, storage_plugin=plugin)
+        self._writer.open()
+        self._conns: dict[int, tuple[Any, str, Any]] = {}   # id(publisher) -> (connection, type, msgdef)
+        self.written: dict[str, int] = {}  # topic -> messages
+
+    def __call__(self, pub: Any, msg: Any, t_ns: int) -> None:
+        entry = self._conns.get(id(pub))
+        ts = self._typestore
+        if entry is None:
+            from .ros_env import qos_to_rosbags
+
+            cls = type(msg)
+            type_name = f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
+            conn = self._writer.add_connection(pub.topic_name, type_name, typestore=ts,
+                                               offered_qos_profiles=[qos_to_rosbags(pub.qos_profile)])
+            entry = self._conns[id(pub)] = (conn, type_name, ts.get_msgdef(type_name))
+            self.written[pub.topic_name] = 0
+        conn, type_name, msgdef = entry
+        raw = self._serialize(msg)
+        read = msgdef.deserialize_cdr_le if raw[1] else msgdef.deserialize_cdr_be
+        value, _ = read(raw[4:], 0, msgdef.cls, ts)
+        self._writer.write(conn, t_ns, ts.serialize_cdr(value, type_name))
+        self.written[pub.topic_name] += 1
+
+    def close(self) -> None:
+        """Close the bag (once; later calls do nothing)."""
+        if self._writer is not None:
+            self._writer.close()
+            self._writer = None
+
+    def __enter__(self) -> "OutputBag":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
 def node_class(name: str) -> type:
     """The node class of executable ``name`` (a key of :data:`NODES`); raises KeyError naming them."""
     if name not in NODES:
@@ -112,6 +173,7 @@ def feed_bag(node: Any, bag: Path | str, *, remap: dict[str, str] | None = None,
             raise ReplayError(f"bag {bag}: none of the node's input topics {sorted(wanted)} "
                               f"(the bag has {sorted({c.topic for c in reader.connections})}; see --remap)")
         start = reader.start_time + int(round(start_offset * 1e9))
+        node.recount()   # the output subscribers as they are now (the matched events need spinning)
         first = last = None
         fed = stats.fed
         clock = time.perf_counter
@@ -142,6 +204,9 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("bag", help="rosbag2 folder (or .db3 / .mcap file)")
     p.add_argument("--remap", nargs="+", default=[], metavar="FROM:=TO", help="feed bag topic FROM as TO")
     p.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds")
+    p.add_argument("-o", "--out", default=None, metavar="OUT",
+                   help="also write the node's step messages to this new rosbag2 folder")
+    p.add_argument("-s", "--storage", choices=("sqlite3", "mcap"), default="sqlite3", help="storage plugin of --out")
     p.add_argument("--spin-period", type=float, default=0.05, metavar="S",
                    help="wall seconds between executor spins (timers, services, /diagnostics)")
     args = p.parse_args(list(argv))
@@ -160,6 +225,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not Path(args.bag).exists():
         print(f"{PROG}: error: bag {args.bag} does not exist", file=sys.stderr)
         return 2
+    if args.out is not None and Path(args.out).exists():
+        print(f"{PROG}: error: --out {args.out} exists (choose a new folder)", file=sys.stderr)
+        return 2
     cls = node_class(args.node)
     from ..nodes.base import STARTUP_ERRORS, check_params_files
 
@@ -174,7 +242,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from ..nodes.executor import ExecutorChoiceError, make_executor
 
     stop = stop_event()
-    node = executor = None
+    node = executor = out = None
     try:
         try:
             node = cls()
@@ -192,6 +260,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{PROG}: error: {exc}", file=sys.stderr)
             return 2
         executor.add_node(node)
+        if args.out is not None:
+            out = OutputBag(args.out, args.storage)
+            node.tap_outputs(out)
         try:
             stats = feed_bag(node, args.bag, remap=dict(r.split(":=", 1) for r in args.remap),
                              start_offset=args.start_offset, spin=lambda: executor.spin_once(timeout_sec=0.0),
@@ -211,9 +282,18 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{PROG}:   {topic}: {stats.fed[topic]}", flush=True)
         if stats.ignored:
             print(f"{PROG}: not read by {args.node}: {', '.join(sorted(stats.ignored))}", flush=True)
+        if out is not None:
+            node.tap_outputs(None)
+            out.close()
+            print(f"{PROG}: wrote {sum(out.written.values())} messages to {args.out}", flush=True)
+            for topic in sorted(out.written):
+                print(f"{PROG}:   {topic}: {out.written[topic]}", flush=True)
         print(f"{PROG}: {node.summary()}", flush=True)
         return 0
     finally:
+        if out is not None and node is not None:
+            node.tap_outputs(None)
+            out.close()
         if executor is not None:
             executor.shutdown(timeout_sec=1.0)
         if node is not None:
