@@ -229,7 +229,28 @@ def test_bags_regenerate_byte_identically(bags: Path, tmp_path: Path) -> None:
         assert not mismatch and not errors, (name, mismatch, errors)
 
 
+def _flatten(msg: object, floats: list, other: list) -> None:
+    """A deserialised message's numbers (floats, float arrays) and everything else, in field order."""
+    if isinstance(msg, np.ndarray):
+        floats.extend(msg.ravel().tolist())
+        other.append(msg.shape)
+    elif isinstance(msg, float):
+        floats.append(msg)
+    elif hasattr(msg, "__dataclass_fields__"):
+        for name in msg.__dataclass_fields__:
+            _flatten(getattr(msg, name), floats, other)
+    elif isinstance(msg, list):
+        other.append(len(msg))
+        for x in msg:
+            _flatten(x, floats, other)
+    else:
+        other.append(msg)
+
+
 def test_committed_bags_are_current(bags: Path) -> None:
+    """The committed demo bags are what make_demo_bags writes now: byte-identical, or (made with
+    other numpy / scipy releases, whose rotations and filters may differ in the last bits) the
+    same messages at the same times with floats equal to 1e-12."""
     committed = REPO / "bags"
     if not all((committed / n / "metadata.yaml").is_file() for n in make_bags.BAGS):
         pytest.skip(f"no committed demo bags in {committed}")
@@ -237,7 +258,19 @@ def test_committed_bags_are_current(bags: Path) -> None:
         files = _files(bags / name)
         assert files == _files(committed / name)
         _m, mismatch, errors = filecmp.cmpfiles(bags / name, committed / name, files, shallow=False)
-        assert not mismatch and not errors, f"bags/{name} is stale: run make_demo_bags ({mismatch})"
+        if not mismatch and not errors:
+            continue
+        with AnyReader([bags / name]) as new, AnyReader([committed / name]) as old:
+            assert [(c.topic, c.msgtype) for c in new.connections] == [(c.topic, c.msgtype) for c in old.connections]
+            got: dict[str, tuple[list, list]] = {"new": ([], []), "old": ([], [])}
+            for key, reader in (("new", new), ("old", old)):
+                floats, other = got[key]
+                for c, t, raw in reader.messages():
+                    other.append((c.topic, t))
+                    _flatten(reader.deserialize(raw, c.msgtype), floats, other)
+        stale = f"bags/{name} is stale: run make_demo_bags"
+        assert got["new"][1] == got["old"][1], stale   # topics, times, integers, strings, lengths
+        np.testing.assert_allclose(got["new"][0], got["old"][0], rtol=1e-12, atol=1e-12, err_msg=stale)
 
 
 EXPECTED_TOPICS = {
