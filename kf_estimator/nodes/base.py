@@ -65,7 +65,7 @@ import numpy as np
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks, UnsupportedEventTypeError
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy_impl
 from rclpy.node import Node
 from rclpy.publisher import Publisher
@@ -90,9 +90,7 @@ from .scheduler import INPUT, MEASUREMENT, InputHold, ReorderBuffer, SensorWatch
 
 RCLError = _rclpy_impl.RCLError   # what a refused publish raises
 _monotonic, _perf_counter_ns = time.monotonic, time.perf_counter_ns   # looked up once (per message / step)
-#: steps between two re-reads of the output publishers' subscriber counts while the matched
-#: event keeps them current (1 s at 200 Hz; see EstimatorNode._output_publisher)
-RECOUNT_STEPS = 200
+_BUFFERED = Verdict.BUFFERED   # an Enum member looked up on its class costs ~0.2 us (per message)
 DEFAULT_MODEL = "config/models/robot_arm_demo.yaml"
 DEFAULT_INPUTS = ["/robot_arm/motor_torque:wrench.torque.z"]
 DEFAULT_OUTPUTS = ["/robot_arm/joint_states:velocity[0]"]
@@ -358,10 +356,9 @@ class EstimatorNode(Node):
         self.pub_predicted, self.pub_innovation, self.pub_std, self.pub_forecast = [], [], [], []
         self._messages: dict[int, messages.ChannelMessage] = {}   # id(publisher) -> its reusable message
         self._outputs: list[Publisher] = []       # the step's publishers, whose subscribers are counted
-        self.subscribers: dict[int, int] = {}     # id(publisher) -> matched subscriptions (cached)
-        self._listened = 0                        # publishers with a matched subscription
-        self._recount_every = RECOUNT_STEPS       # 1: the rmw has no matched event, counts read every step
-        self._recount_in = RECOUNT_STEPS
+        self.subscribers: dict[int, int] = {}     # id(publisher) -> matched subscriptions at this step
+        self._listened = 0                        # publishers with a matched subscription at this step
+        self._counters: list[tuple[int, Callable[[], int]]] = []   # (id(publisher), its count call)
         self._tap: Callable[[Publisher, Any, int], None] | None = None   # see tap_outputs
         self._step_t = 0                          # grid time (ns) of the step being published
         kinds = [(self.pub_predicted, "predicted"), (self.pub_innovation, "innovation"),
@@ -379,35 +376,28 @@ class EstimatorNode(Node):
         self._nis_msg = Float64()
 
     def _output_publisher(self, cls: type, topic: str, qos: QoSProfile) -> Publisher:
-        """A step publisher whose matched-subscription count is cached in :attr:`subscribers`:
-        rclpy's publisher ``matched`` event updates it when a subscription comes or goes (while
-        the node is spun), and :meth:`recount` re-reads every count each RECOUNT_STEPS steps (a
-        node driven by direct on_message calls, a missed event); with an rmw without the event,
-        every step. A step with no subscriber at all makes no rcl call."""
-        key = len(self._outputs)
-        events = PublisherEventCallbacks(matched=lambda info, i=key: self._on_matched(i, info))
-        try:
-            pub = self.create_publisher(cls, topic, qos, event_callbacks=events)
-        except UnsupportedEventTypeError:
-            pub = self.create_publisher(cls, topic, qos)
-            self._recount_every = self._recount_in = 1
+        """A step publisher whose matched-subscription count :meth:`count_subscribers` reads each step."""
+        pub = self.create_publisher(cls, topic, qos)
         self._outputs.append(pub)
-        self.subscribers[id(pub)] = pub.get_subscription_count()
-        self._listened = sum(1 for n in self.subscribers.values() if n > 0)
+        self._counters.append((id(pub), pub.handle.get_subscription_count))
+        self.subscribers[id(pub)] = 0
         return pub
 
-    def _on_matched(self, index: int, info: Any) -> None:
-        """rclpy's publisher matched event of output publisher ``index``: its current subscriber count."""
-        self.subscribers[id(self._outputs[index])] = int(info.current_count)
-        self._listened = sum(1 for n in self.subscribers.values() if n > 0)
+    def count_subscribers(self) -> None:
+        """Read every output publisher's matched-subscription count into :attr:`subscribers`.
 
-    def recount(self) -> None:
-        """Re-read the subscriber count of every output publisher (rcl calls)."""
-        counts = self.subscribers
-        for pub in self._outputs:
-            counts[id(pub)] = pub.get_subscription_count()
-        self._listened = sum(1 for n in counts.values() if n > 0)
-        self._recount_in = self._recount_every
+        The count is read on the rcl publisher itself (``Publisher.handle``), without the handle
+        guard of ``Publisher.get_subscription_count`` (~1.1 us a call; 0.23 us without it): the
+        publishers are the node's own and only its destroy_node, in the spinning thread, ends
+        them. Read each step, the decision to publish stays the one of the subscriptions matched
+        at that step (a cache fed by rclpy's publisher matched event would lag behind it: that
+        event reaches the node only after the data the EventsExecutor has queued before it)."""
+        counts, listened = self.subscribers, 0
+        for key, count in self._counters:
+            n = counts[key] = count()
+            if n:
+                listened += 1
+        self._listened = listened
 
     def _subscribe(self, group: TopicGroup) -> Any:
         events = SubscriptionEventCallbacks(
@@ -497,7 +487,7 @@ class EstimatorNode(Node):
         rank = INPUT if payload.inputs else MEASUREMENT
         topic = payload.group.topic
         verdict = self.buffer.push(stamp, rank, payload, topic)
-        if verdict is Verdict.BUFFERED:   # the common path
+        if verdict is _BUFFERED:   # the common path
             steps = self.buffer.release(silent=self.silent_topics(self.last_arrival))
             if steps:
                 self._run(steps)
@@ -667,9 +657,7 @@ class EstimatorNode(Node):
         subscriber (:attr:`subscribers`) is skipped (its output QoS is volatile: a later
         subscriber gets only the messages published after it matched either way); the counters
         are updated by the caller."""
-        self._recount_in -= 1
-        if self._recount_in <= 0:
-            self.recount()
+        self.count_subscribers()
         tap = self._tap
         if not self._listened and tap is None:
             return

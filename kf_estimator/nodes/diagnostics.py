@@ -20,6 +20,7 @@ import numpy as np
 from scipy.stats import chi2
 
 REJECT_REASONS = ("non_finite", "missing_field", "bad_stamp", "bad_length")
+_monotonic = time.monotonic
 
 
 @dataclass
@@ -77,10 +78,11 @@ class RateMeter:
 
     def tick(self) -> None:
         """One step done now."""
-        now = time.monotonic()
-        self.times.append(now)
-        while self.times and now - self.times[0] > self.window:
-            self.times.popleft()
+        now = _monotonic()
+        times, window = self.times, self.window
+        times.append(now)
+        while now - times[0] > window:   # never empties: the newest is now
+            times.popleft()
 
     def rate(self) -> float:
         """Achieved steps per second (0 if fewer than two steps in the window)."""

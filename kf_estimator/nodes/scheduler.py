@@ -57,6 +57,11 @@ class Verdict(Enum):
     JUMP_FORWARD = "jump_forward"
 
 
+# the members as module constants: an Enum member looked up on its class costs ~0.2 us (per message)
+_BUFFERED, _LATE, _JUMP_BACK, _JUMP_FORWARD = Verdict.BUFFERED, Verdict.LATE, Verdict.JUMP_BACK, Verdict.JUMP_FORWARD
+_heappush = heapq.heappush
+
+
 class Item(NamedTuple):
     """One buffered message: ``stamp`` ns, ``rank`` (INPUT / MEASUREMENT), ``seq`` (arrival
     number), ``payload`` (opaque). The buffer's heap entry itself: as a tuple it orders by
@@ -158,26 +163,27 @@ class ReorderBuffer:
         topic = ALL if topic is None else topic
         newest = self.newest
         if newest is not None:
-            if stamp < newest - self.jump:
-                return Verdict.JUMP_BACK
-            if stamp > newest + self.jump:
+            jump = self.jump
+            if stamp < newest - jump:
+                return _JUMP_BACK
+            if stamp > newest + jump:
                 old = self.stragglers.get(topic)
-                if old is not None and abs(stamp - old) <= self.jump:
+                if old is not None and abs(stamp - old) <= jump:
                     self.stragglers[topic] = max(old, stamp)
-                    return Verdict.LATE
-                return Verdict.JUMP_FORWARD
+                    return _LATE
+                return _JUMP_FORWARD
         if self.stragglers:
             self.stragglers.pop(topic, None)    # the topic follows the current timeline
         open_from = self._open_from
         if open_from is not None and stamp < open_from:   # step_of(stamp) <= last_k
-            return Verdict.LATE
-        heapq.heappush(self._heap, _new_item(Item, (stamp, rank, next(self._seq), payload)))
+            return _LATE
+        _heappush(self._heap, _new_item(Item, (stamp, rank, next(self._seq), payload)))
         if newest is None or stamp > newest:
             self.newest = stamp
         newest_of = self.newest_of
         if stamp > newest_of.get(topic, stamp - 1):
             newest_of[topic] = stamp
-        return Verdict.BUFFERED
+        return _BUFFERED
 
     def watermark(self, silent: Iterable[str] = ()) -> int | None:
         """Smallest per-topic newest stamp - window over the topics not in ``silent`` (None: a
