@@ -327,3 +327,23 @@ def test_steady_state_partial_measurements_use_the_subset_gain() -> None:
         x = m.A @ x + m.B @ u[k] + Kp @ e
         np.testing.assert_allclose(kf.x, x, rtol=1e-10, atol=1e-12)
     assert kf.health.nonfinite_measurements == int((~np.isfinite(y)).sum())
+
+
+def test_state_and_covariance_are_read_only_views():
+    """x and P cannot be changed in place (the fused step carries values derived from them to the
+    next step); a copy can, and the views follow the filter."""
+    model = seed_model("seed000_linsys2")
+    kf = KalmanFilter(model, freeze_tol=0.0)
+    u, y, _ = simulate_model(model, 20, seed=1)
+    for k in range(10):
+        kf.step(u[k], y[k])
+    with pytest.raises(ValueError, match="read-only"):
+        kf.x[0] = 1.0
+    with pytest.raises(ValueError, match="read-only"):
+        kf.P[0, 0] = 1.0
+    x = kf.x.copy()
+    x[0] += 1.0
+    assert kf.x[0] != x[0]
+    before = kf.x.copy()
+    kf.step(u[10], y[10])
+    assert not np.array_equal(kf.x, before)

@@ -62,6 +62,13 @@ class HealthCounters:
     extra: dict[str, int] = field(default_factory=dict)
 
 
+
+def _readonly_view(a: np.ndarray) -> np.ndarray:
+    """A view of ``a`` that cannot be written (``a`` itself stays writeable)."""
+    v = a.view()
+    v.flags.writeable = False
+    return v
+
 class Estimator(ABC):
     """Common interface of the online estimators (see module docstring)."""
 
@@ -104,13 +111,14 @@ class Estimator(ABC):
     # filter's moments) override these two properties.
     @property
     def x(self) -> np.ndarray:
-        """Current state estimate (n,)."""
-        return self._x
+        """Current state estimate (n,), a read-only view (the filters keep values derived from it
+        between steps: copy it to work on it; start from another state with ``reset``)."""
+        return _readonly_view(self._x)
 
     @property
     def P(self) -> np.ndarray:
-        """Current state covariance (n, n)."""
-        return self._P
+        """Current state covariance (n, n), a read-only view (as :attr:`x`)."""
+        return _readonly_view(self._P)
 
     # -- shared ------------------------------------------------------------------------
     def reset_diverged(self) -> None:
