@@ -173,7 +173,6 @@ def feed_bag(node: Any, bag: Path | str, *, remap: dict[str, str] | None = None,
             raise ReplayError(f"bag {bag}: none of the node's input topics {sorted(wanted)} "
                               f"(the bag has {sorted({c.topic for c in reader.connections})}; see --remap)")
         start = reader.start_time + int(round(start_offset * 1e9))
-        node.recount()   # the output subscribers as they are now (the matched events need spinning)
         first = last = None
         fed = stats.fed
         clock = time.perf_counter
