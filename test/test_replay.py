@@ -47,18 +47,21 @@ def test_every_node_executable_has_its_class():
         node_class("kalman")
 
 
+@pytest.mark.parametrize("decoder", ["rosbags", "rclpy"])
 @pytest.mark.parametrize("kind, cls, opts", [
     ("kalman", KalmanNode, {}), ("ekf", EKFNode, {}), ("ukf", UKFNode, {"alpha": 0.5, "kappa": 1.0}),
     ("pf", PFNode, {"particles": 300, "seed": 3})])
-def test_in_process_replay_publishes_the_core_numbers(ros_context, executor, arm_bag, kind, cls, opts):
-    """Each node fed in-process publishes (on ROS, to a subscriber in another node) the
-    predictions and innovations of its offline core estimator, every message accounted for."""
+def test_in_process_replay_publishes_the_core_numbers(ros_context, executor, arm_bag, kind, cls, opts, decoder):
+    """Each node fed in-process (rosbags' or rclpy's messages) publishes (on ROS, to a subscriber
+    in another node) the predictions and innovations of its offline core estimator, every
+    message accounted for."""
     bag, u, y = arm_bag
     h = Harness(ros_context, executor, cls, flush_timeout=1.0, **opts)
     tapped: list[tuple[str, int]] = []
     h.node.tap_outputs(lambda pub, msg, t: tapped.append((pub.topic_name, t)))   # besides the subscribers
     try:
-        stats = feed_bag(h.node, bag, spin=lambda: executor.spin_once(timeout_sec=0.0), spin_period=0.01)
+        stats = feed_bag(h.node, bag, spin=lambda: executor.spin_once(timeout_sec=0.0), spin_period=0.01,
+                         decoder=decoder)
         assert stats.fed == {TORQUE: 200, JOINTS: 200} and stats.ignored == [] and not stats.stopped
         assert stats.data_s == pytest.approx(399 * 0.0025) and stats.wall_s > 0
         assert spin_until(executor, lambda: len(h.out["predicted"]) == 200 and len(h.out["innovation"]) == 200,
