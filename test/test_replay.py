@@ -168,3 +168,35 @@ def test_replay_command_writes_every_step_message_to_a_bag(arm_bag, tmp_path):
     with Reader(out) as a, Reader(second) as b:
         assert [(c.topic, t, bytes(raw)) for c, t, raw in a.messages()] == \
                [(c.topic, t, bytes(raw)) for c, t, raw in b.messages()]
+
+
+@pytest.mark.parametrize("decoder", ["rosbags", "rclpy"])
+def test_bad_messages_in_a_replayed_bag_are_counted_like_delivered_ones(ros_context, executor, tmp_path, decoder):
+    """A JointState with disagreeing array lengths, one with a NaN velocity and one without a
+    stamp are rejected and counted as the running node counts them; the rest is processed."""
+    from rosbags.rosbag2 import Writer
+
+    from kf_estimator.demo.bag_writer import TYPESTORE, joint_state, wrench_stamped
+
+    path = tmp_path / "bad"
+    base, step = 100_000_000_000, 5_000_000
+    with Writer(path, version=8) as w:
+        cu = w.add_connection(TORQUE, "geometry_msgs/msg/WrenchStamped", typestore=TYPESTORE)
+        cy = w.add_connection(JOINTS, "sensor_msgs/msg/JointState", typestore=TYPESTORE)
+        for k in range(20):
+            t = base + k * step
+            w.write(cu, t, TYPESTORE.serialize_cdr(wrench_stamped(t, "arm", (0, 0, 0), (0, 0, 0.01)),
+                                                   "geometry_msgs/msg/WrenchStamped"))
+            names, vel = (["a", "b"], [0.1]) if k == 5 else (["motor"], [float("nan")] if k == 6 else [0.1])
+            msg = joint_state(0 if k == 7 else t, "arm", names, [0.0] * len(names), vel)
+            w.write(cy, t + 1, TYPESTORE.serialize_cdr(msg, "sensor_msgs/msg/JointState"))
+    h = Harness(ros_context, executor, KalmanNode, flush_timeout=1.0)
+    try:
+        feed_bag(h.node, path, decoder=decoder)
+        d = h.node.diagnostic_values()
+        c = h.node.counters
+        assert c.received == 40 and c.rejected_total == 3, h.node.summary()
+        assert (d["rejected_bad_length"], d["rejected_non_finite"], d["rejected_bad_stamp"]) == ("1", "1", "1"), d
+        assert c.processed == 37 and c.corrections == 17
+    finally:
+        h.close()

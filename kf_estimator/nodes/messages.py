@@ -155,13 +155,12 @@ JOINT_ARRAYS = ("name", "position", "velocity", "effort")
 
 
 def length_mismatch(msg: Any) -> str | None:
-    """For a sensor_msgs/JointState: a description of its disagreeing array lengths, else None.
+    """For a sensor_msgs/JointState (rclpy's or rosbags' message): a description of its
+    disagreeing array lengths, else None.
 
     The message's own convention: every non-empty one of name, position, velocity and effort
     has one entry per joint; an empty array means "not present".
     """
-    if type(msg).__name__ != "JointState":
-        return None
     try:
         lengths = (len(msg.name), len(msg.position), len(msg.velocity), len(msg.effort))
     except AttributeError:
