@@ -107,7 +107,21 @@ def predict_covariance(F: np.ndarray, Pc: np.ndarray, G: np.ndarray, GQG: np.nda
     return 0.5 * (Pn + Pn.T)
 
 
-class JosephCovariance:
+class ViewsOfBuffers:
+    """A class whose preallocated buffers are written through views (``a[...] = ...`` into a
+    slice of a larger array). ``copy.deepcopy`` and pickle turn each view into an array of its
+    own, so the views are made by :meth:`_views` at construction and again when a copy is
+    restored (``__setstate__``): a copied filter computes what the original does."""
+
+    def _views(self) -> None:
+        raise NotImplementedError
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._views()
+
+
+class JosephCovariance(ViewsOfBuffers):
     """P(k|k) and P(k+1|k) of one correction (every output measured) and time update from one
     Joseph-form product. With H the output and F the transition Jacobian, gains
     ``M = P H' S^-1`` and ``Kp = F M + G N S^-1``, the errors of x(k|k), x(k+1|k) written in
@@ -128,18 +142,23 @@ class JosephCovariance:
         p = R.shape[0]
         na = n + p + g
         self._h = h = math.sqrt(0.5)
+        self._n = n
         self._E0 = np.zeros((2 * n, na))
         self._E0[:n, :n], self._E0[n:, n + p:] = h * np.eye(n), h * G
-        self._E0_F = self._E0[n:, :n]
         self._Ca = np.zeros((p, na))
         self._Ca[:, n:n + p] = h * np.eye(p)
-        self._Ca_H = self._Ca[:, :n]
         self._Pa = np.zeros((na, na))
         self._Pa[n:n + p, n:n + p], self._Pa[n:n + p, n + p:], self._Pa[n + p:, n:n + p] = R, N.T, N
         self._Pa[n + p:, n + p:] = Q
-        self._Pa_P = self._Pa[:n, :n]
+        self._views()
         if F is not None and H is not None:
             self.set_jacobians(F, H)
+
+    def _views(self) -> None:
+        n = self._n
+        self._E0_F = self._E0[n:, :n]
+        self._Ca_H = self._Ca[:, :n]
+        self._Pa_P = self._Pa[:n, :n]
 
     def set_jacobians(self, F: np.ndarray, H: np.ndarray) -> None:
         """Transition Jacobian F (n, n) and output Jacobian H (p, n) of this step."""
@@ -174,7 +193,7 @@ def _unit_components(Rn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return W, np.sign(lam[keep])
 
 
-class JosephStep:
+class JosephStep(ViewsOfBuffers):
     """One fused step (correction with every output measured, then time update) of the Gaussian
     filter on a constant model ``x+ = A x + B u + G w``, ``y = C x + D u + v`` (E[wv'] = N).
 
@@ -226,10 +245,8 @@ class JosephStep:
             rows.append(np.hstack([np.zeros((p, p + n)), GN.T, (C @ GN).T]))
         rows += [Ex, np.hstack([D.T, np.zeros((m, n)), B.T, (C @ B).T])]
         F = np.vstack(rows)
+        self._na = na
         self._F = np.hstack([F, F.sum(axis=1, keepdims=True)])       # column L: the sum of r (finiteness)
-        self._F_gain = self._F[na:na + p]
-        self._F_J = self._F[:na + p + nc].T                           # (L, na + p + nc)
-        self._F_out = self._F[na:]
         self._ExT = np.hstack([Ex, Ex.sum(axis=1, keepdims=True)])
         self._L = L
         self._z = np.zeros(p + nc + n + m)                            # [S^-1 e; (S^-1 e); x; u]
@@ -237,19 +254,26 @@ class JosephStep:
         self._zu = slice(p + nc + n, p + nc + n + m)
         self._LT = np.zeros((na + p + nc, na))                        # [I; V'; V']
         self._LT[:na] = np.eye(na)
-        self._LV = self._LT[na:]
-        self._LV1 = self._LT[na:na + p]
         Ca = np.hstack([C, Wn[:p]])                                   # [C, I, 0, 0] on [x~; Wn units]
         self._Ca_h = -h * Ca                                          # V' = S^-1 Ca_h
         self._Ca_h2 = np.vstack([self._Ca_h] * (2 if correlated else 1))
         self._si = np.zeros(())                                       # S^-1 (p = 1)
         self._Pa = np.zeros((na, na))                                 # blkdiag(P, diag(sign))
         self._Pa[n:, n:] = np.diag(sign)
-        self._Pa_P = self._Pa[:n, :n]
+        self._views()
         self._C, self._Ct, self._D, self._R = C, np.ascontiguousarray(C.T), D, R
         self._has_D = bool(np.any(D != 0.0))
         # carried from the last step: x(k+1|k), C x(k+1|k), P(k+1|k), C P(k+1|k), S(k+1)
         self._x_last = self._cx = self._P_last = self._CP = self._S = None
+
+    def _views(self) -> None:
+        n, p, nc, na = self.n, self.p, self.nc, self._na
+        self._F_gain = self._F[na:na + p]
+        self._F_J = self._F[:na + p + nc].T                           # (L, na + p + nc)
+        self._F_out = self._F[na:]
+        self._LV = self._LT[na:]
+        self._LV1 = self._LT[na:na + p]
+        self._Pa_P = self._Pa[:n, :n]
 
     def step(self, x: np.ndarray, P: np.ndarray, u: np.ndarray, y: np.ndarray
              ) -> tuple[StepResult, np.ndarray, np.ndarray, bool]:
