@@ -21,6 +21,7 @@ from kf_estimator.nodes.ekf_node import EKFNode
 from kf_estimator.nodes.kalman_node import KalmanNode
 from kf_estimator.nodes.pf_node import PFNode
 from kf_estimator.nodes.ukf_node import UKFNode
+from kf_estimator.nodes.messages import Decoder
 from kf_estimator.tools.replay import NODES, ReplayError, feed_bag, node_class
 
 PY = sys.executable
@@ -47,21 +48,18 @@ def test_every_node_executable_has_its_class():
         node_class("kalman")
 
 
-@pytest.mark.parametrize("decoder", ["rosbags", "rclpy"])
 @pytest.mark.parametrize("kind, cls, opts", [
     ("kalman", KalmanNode, {}), ("ekf", EKFNode, {}), ("ukf", UKFNode, {"alpha": 0.5, "kappa": 1.0}),
     ("pf", PFNode, {"particles": 300, "seed": 3})])
-def test_in_process_replay_publishes_the_core_numbers(ros_context, executor, arm_bag, kind, cls, opts, decoder):
-    """Each node fed in-process (rosbags' or rclpy's messages) publishes (on ROS, to a subscriber
-    in another node) the predictions and innovations of its offline core estimator, every
-    message accounted for."""
+def test_in_process_replay_publishes_the_core_numbers(ros_context, executor, arm_bag, kind, cls, opts):
+    """Each node fed in-process publishes (on ROS, to a subscriber in another node) the
+    predictions and innovations of its offline core estimator, every message accounted for."""
     bag, u, y = arm_bag
     h = Harness(ros_context, executor, cls, flush_timeout=1.0, **opts)
     tapped: list[tuple[str, int]] = []
     h.node.tap_outputs(lambda pub, msg, t: tapped.append((pub.topic_name, t)))   # besides the subscribers
     try:
-        stats = feed_bag(h.node, bag, spin=lambda: executor.spin_once(timeout_sec=0.0), spin_period=0.01,
-                         decoder=decoder)
+        stats = feed_bag(h.node, bag, spin=lambda: executor.spin_once(timeout_sec=0.0), spin_period=0.01)
         assert stats.fed == {TORQUE: 200, JOINTS: 200} and stats.ignored == [] and not stats.stopped
         assert stats.data_s == pytest.approx(399 * 0.0025) and stats.wall_s > 0
         assert spin_until(executor, lambda: len(h.out["predicted"]) == 200 and len(h.out["innovation"]) == 200,
@@ -191,8 +189,11 @@ def test_bad_messages_in_a_replayed_bag_are_counted_like_delivered_ones(ros_cont
             msg = joint_state(0 if k == 7 else t, "arm", names, [0.0] * len(names), vel)
             w.write(cy, t + 1, TYPESTORE.serialize_cdr(msg, "sensor_msgs/msg/JointState"))
     h = Harness(ros_context, executor, KalmanNode, flush_timeout=1.0)
+    if decoder == "rclpy":   # as for a type whose layout rosbags does not share
+        h.node.groups[JOINTS].decoder = Decoder("sensor_msgs/msg/JointState", h.node.groups[JOINTS].cls, rosbags=False)
+    assert h.node.groups[JOINTS].decoder.kind == decoder
     try:
-        feed_bag(h.node, path, decoder=decoder)
+        feed_bag(h.node, path)
         d = h.node.diagnostic_values()
         c = h.node.counters
         assert c.received == 40 and c.rejected_total == 3, h.node.summary()

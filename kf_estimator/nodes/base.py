@@ -149,6 +149,7 @@ class TopicGroup:
     stamped: bool = True
     frame_id: str = ""
     readers: dict[Channel, messages.ChannelReader] = field(default_factory=dict)
+    decoder: messages.Decoder | None = None   # the subscription's CDR bytes -> message
 
     def __post_init__(self) -> None:
         self.joint_state = self.type_name == "sensor_msgs/msg/JointState"   # array lengths to check
@@ -279,7 +280,8 @@ class EstimatorNode(Node):
             f"{self.ESTIMATOR} on model '{self.model.name}' (n={self.model.n}, m={self.model.m}, "
             f"p={self.model.p}), period {self.estimator.Ts:g} s, correction every {self.every}, "
             f"mode {v['mode']}; inputs {[c.text for c in self.input_channels]}, "
-            f"outputs {[c.text for c in self.output_channels]}")
+            f"outputs {[c.text for c in self.output_channels]}; messages read by "
+            f"{ {g.topic: g.decoder.kind for g in self.groups.values()} }")
 
     def _model_path(self, name: str) -> str:
         """``model_file`` resolved: absolute as is, relative under the share folder, '' stays ''."""
@@ -331,7 +333,8 @@ class EstimatorNode(Node):
             for i, ch in enumerate(channels):
                 if ch.topic not in groups:
                     cls = messages.message_class(types[ch.topic])
-                    groups[ch.topic] = TopicGroup(ch.topic, types[ch.topic], cls, stamped=messages.has_header(cls))
+                    groups[ch.topic] = TopicGroup(ch.topic, types[ch.topic], cls, stamped=messages.has_header(cls),
+                                                  decoder=messages.Decoder(types[ch.topic], cls))
                 getattr(groups[ch.topic], role).append((i, ch))
         return groups
 
@@ -400,11 +403,16 @@ class EstimatorNode(Node):
         self._listened = listened
 
     def _subscribe(self, group: TopicGroup) -> Any:
+        """A raw subscription (CDR bytes) whose callback decodes with the group's
+        :class:`~kf_estimator.nodes.messages.Decoder` and hands the message to :meth:`on_message`."""
         events = SubscriptionEventCallbacks(
             incompatible_qos=lambda info, g=group: self._guarded(g.topic, self._on_incompatible_qos, g, info))
         return self.create_subscription(group.cls, group.topic,
-                                        lambda msg, g=group: self._guarded(g.topic, self.on_message, g, msg),
-                                        self._qos_in(), event_callbacks=events)
+                                        lambda raw, g=group: self._guarded(g.topic, self._on_raw, g, raw),
+                                        self._qos_in(), event_callbacks=events, raw=True)
+
+    def _on_raw(self, group: TopicGroup, raw: bytes) -> None:
+        self.on_message(group, group.decoder(raw))
 
     def _on_incompatible_qos(self, group: TopicGroup, info: Any) -> None:
         """rclpy's requested-incompatible-QoS event: counted, logged, and shown on /diagnostics."""

@@ -30,6 +30,8 @@ import importlib
 import operator
 from typing import Any, Sequence
 
+from rclpy.serialization import deserialize_message
+
 from ..data.channels import Channel, ChannelError, field_names, read_channel, write_channel
 
 SUPPORTED = (
@@ -92,6 +94,111 @@ def import_type(type_name: str) -> type:
 def message_class(type_name: str) -> type:
     """The rclpy message class of a supported ``pkg/msg/Type`` name."""
     return import_type(normalise_type(type_name))
+
+
+_BASES = {"double": "float64", "float": "float32", "boolean": "bool", "octet": "uint8", "byte": "uint8"}
+_TYPESTORE: list[Any] = []   # rosbags' type store, made on first use
+
+
+def typestore() -> Any:
+    """rosbags' type store of the latest ROS 2 distribution (one per process)."""
+    if not _TYPESTORE:
+        from rosbags.typesys import Stores, get_typestore
+
+        _TYPESTORE.append(get_typestore(Stores.LATEST))
+    return _TYPESTORE[0]
+
+
+def rosbags_reader(type_name: str) -> Any:
+    """``read(raw) -> message``: rosbags' CDR reader of ``type_name`` (little or big endian)
+    that, unlike ``Typestore.deserialize_cdr``, accepts the up to 8 bytes rclpy's
+    ``serialize_message`` may append (bags written with it carry them). Raises ValueError for
+    bytes that are not plain CDR (e.g. XCDR2), KeyError for a type rosbags does not know."""
+    store = typestore()
+    msgdef = store.get_msgdef(type_name)
+    le, be, cls = msgdef.deserialize_cdr_le, msgdef.deserialize_cdr_be, msgdef.cls
+
+    def read(raw: bytes) -> Any:
+        head = raw[:2]
+        if head == b"\x00\x01":
+            return le(raw[4:], 0, cls, store)[0]
+        if head == b"\x00\x00":
+            return be(raw[4:], 0, cls, store)[0]
+        raise ValueError(f"{type_name}: not plain CDR (encapsulation {bytes(raw[:4]).hex()})")
+
+    return read
+
+
+def _rclpy_layout(type_text: str) -> Any:
+    """A canonical form of an rclpy field type string (``sequence<double>``, ``double[9]``,
+    ``std_msgs/Header``, ...): nested message types expanded into their fields."""
+    if type_text.startswith("sequence<"):
+        return ("seq", _rclpy_layout(type_text[9:-1].split(",")[0].strip()))
+    if type_text.endswith("]"):
+        inner, size = type_text[:-1].rsplit("[", 1)
+        return ("array", _rclpy_layout(inner), int(size))
+    if "/" in type_text:
+        return _class_layout(import_type(type_text))
+    base = type_text.split("<=")[0]
+    return _BASES.get(base, base)
+
+
+def _class_layout(cls: type) -> tuple:
+    """The canonical layout of an rclpy message class: (field, layout) pairs."""
+    return tuple((name, _rclpy_layout(t)) for name, t in cls.get_fields_and_field_types().items())
+
+
+def _rosbags_layout(store: Any, node: tuple) -> Any:
+    """The same canonical form of a rosbags field type (``(Nodetype, details)``)."""
+    kind, detail = node
+    name = getattr(kind, "name", str(kind))
+    if name == "NAME":
+        return tuple((f, _rosbags_layout(store, t)) for f, t in store.fielddefs[detail][1])
+    if name == "BASE":
+        return detail[0]
+    if name == "ARRAY":
+        return ("array", _rosbags_layout(store, detail[0]), int(detail[1]))
+    if name == "SEQUENCE":
+        return ("seq", _rosbags_layout(store, detail[0]))
+    raise ValueError(f"field kind {name}")
+
+
+class Decoder:
+    """CDR bytes of one topic type -> the message the node reads (``__call__``).
+
+    rosbags' CDR reader when rosbags' type store has the type with the very field layout of the
+    installed rclpy class (names, base types, array sizes, nested types: checked once here),
+    else rclpy's ``deserialize_message``, which builds the message through a Python constructor
+    per nested message and costs about three times as much (~25-60 us for a JointState or an
+    Imu). The node reads both alike (same field names, :mod:`kf_estimator.data.channels`). Bytes
+    rosbags cannot read (another encapsulation, e.g. XCDR2 from some middleware) switch the
+    decoder to rclpy's for good (:attr:`kind` says which one runs)."""
+
+    __slots__ = ("type_name", "cls", "kind", "_rosbags")
+
+    def __init__(self, type_name: str, cls: type, rosbags: bool = True) -> None:
+        """``rosbags=False``: rclpy's deserialisation whatever the layouts."""
+        self.type_name, self.cls = type_name, cls
+        self._rosbags: Any = None
+        same = False
+        if rosbags:
+            try:
+                from rosbags.interfaces import Nodetype
+
+                same = _rosbags_layout(typestore(), (Nodetype.NAME, type_name)) == _class_layout(cls)
+                if same:
+                    self._rosbags = rosbags_reader(type_name)
+            except Exception:   # a type rosbags does not know, an rclpy type string not understood
+                same = False
+        self.kind = "rosbags" if same else "rclpy"
+
+    def __call__(self, raw: bytes) -> Any:
+        if self._rosbags is not None:
+            try:
+                return self._rosbags(raw)
+            except Exception:   # bytes rosbags does not read (ValueError, struct.error): rclpy from now on
+                self._rosbags, self.kind = None, "rclpy"
+        return deserialize_message(raw, self.cls)
 
 
 def parse_topic_types(entries: Sequence[str]) -> dict[str, str]:

@@ -2,13 +2,11 @@
 
 The node (``kalman_node``, ``ekf_node``, ``ukf_node``, ``pf_node`` or ``armax_rls_node``, with
 its usual ROS arguments: ``-p``, ``--params-file``, remapping) is built in this process and
-every bag message on one of its input topics is handed, deserialised, to the node's own
-subscription callback (the function an executor would call on delivery), in the bag's log-time
-order, as fast as the node goes. No DDS transport is involved on the way in, and by default
-the messages are rosbags' (``--decoder rosbags``: the node reads them as it reads rclpy's, by
-field name; rclpy's deserialisation runs a Python constructor per nested message and costs
-about three times as much, ``--decoder rclpy`` hands those), so the replay is limited by the
-node's own work per message (see the README's Performance section). The node still publishes its outputs, /diagnostics and its ``~/reset`` service on
+every bag message on one of its input topics is handed, as its recorded CDR bytes, to the
+node's own (raw) subscription callback, the function an executor calls on delivery, in the
+bag's log-time order, as fast as the node goes. No DDS transport is involved on the way in, so
+the replay is limited by the node's own work per message (see the README's Performance
+section). The node still publishes its outputs, /diagnostics and its ``~/reset`` service on
 ROS (the executor is spun without waiting every ``--spin-period`` s of wall time), and at the
 end the reorder buffer is flushed and the node's summary printed.
 
@@ -82,36 +80,35 @@ class OutputBag:
     read back by rosbags' own deserialiser and written in rosbags' canonical form."""
 
     def __init__(self, path: Path | str, storage: str = "sqlite3") -> None:
-        from rosbags.rosbag2 import StoragePlugin, Writer
-        from rosbags.typesys import Stores, get_typestore
         from rclpy.serialization import serialize_message
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        from ..nodes.messages import typestore
 
         self.path = Path(path)
         self._serialize = serialize_message
-        self._typestore = get_typestore(Stores.LATEST)
+        self._typestore = typestore()
         plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
         self._writer = Writer(self.path, version=8, storage_plugin=plugin)
         self._writer.open()
-        self._conns: dict[int, tuple[Any, str, Any]] = {}   # id(publisher) -> (connection, type, msgdef)
+        self._conns: dict[int, tuple[Any, str, Any]] = {}   # id(publisher) -> (connection, type, CDR reader)
         self.written: dict[str, int] = {}  # topic -> messages
 
     def __call__(self, pub: Any, msg: Any, t_ns: int) -> None:
         entry = self._conns.get(id(pub))
         ts = self._typestore
         if entry is None:
+            from ..nodes.messages import rosbags_reader
             from .ros_env import qos_to_rosbags
 
             cls = type(msg)
             type_name = f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
             conn = self._writer.add_connection(pub.topic_name, type_name, typestore=ts,
                                                offered_qos_profiles=[qos_to_rosbags(pub.qos_profile)])
-            entry = self._conns[id(pub)] = (conn, type_name, ts.get_msgdef(type_name))
+            entry = self._conns[id(pub)] = (conn, type_name, rosbags_reader(type_name))
             self.written[pub.topic_name] = 0
-        conn, type_name, msgdef = entry
-        raw = self._serialize(msg)
-        read = msgdef.deserialize_cdr_le if raw[1] else msgdef.deserialize_cdr_be
-        value, _ = read(raw[4:], 0, msgdef.cls, ts)
-        self._writer.write(conn, t_ns, ts.serialize_cdr(value, type_name))
+        conn, type_name, read = entry
+        self._writer.write(conn, t_ns, ts.serialize_cdr(read(self._serialize(msg)), type_name))
         self.written[pub.topic_name] += 1
 
     def close(self) -> None:
@@ -141,49 +138,33 @@ def _callbacks(node: Any) -> dict[str, tuple[Callable[[Any], None], type, str]]:
     return {sub.topic_name: (sub.callback, sub.msg_type, by_cls[sub.msg_type]) for sub in node.input_subscriptions}
 
 
-#: how the bag's CDR bytes become the messages handed to the callbacks (see feed_bag)
-DECODERS = ("rosbags", "rclpy")
-
-
 def feed_bag(node: Any, bag: Path | str, *, remap: dict[str, str] | None = None, start_offset: float = 0.0,
              spin: Callable[[], None] | None = None, spin_period: float = 0.05,
-             stop: Any = None, decoder: str = "rosbags") -> ReplayStats:
+             stop: Any = None) -> ReplayStats:
     """Feed every message of ``bag`` on one of ``node``'s input topics (after ``remap``: bag topic
-    -> node topic) to the node's subscription callback, in log-time order from ``start_offset`` s;
-    ``spin()`` (e.g. an executor's zero-timeout spin_once) runs every ``spin_period`` s of wall
-    time; ``stop`` (an Event) ends the loop early. Flushes the node's reorder buffer at the end.
+    -> node topic), as its CDR bytes, to the node's subscription callback, in log-time order from
+    ``start_offset`` s; ``spin()`` (e.g. an executor's zero-timeout spin_once) runs every
+    ``spin_period`` s of wall time; ``stop`` (an Event) ends the loop early. Flushes the node's
+    reorder buffer at the end. Raises :class:`ReplayError` when the bag has none of the node's
+    input topics, or one of them with another message type."""
+    from rosbags.rosbag2 import Reader
 
-    ``decoder``: ``rosbags`` (default) hands rosbags' deserialised messages (the node reads them
-    like rclpy's: same field names; rosbags' CDR reader costs a third of rclpy's, whose Python
-    constructor runs for every nested message), ``rclpy`` the rclpy message an executor would
-    deliver. Raises :class:`ReplayError` when the bag has none of the node's input topics, or
-    one of them with another message type."""
-    from rclpy.serialization import deserialize_message
-    from rosbags.highlevel import AnyReader
-
-    if decoder not in DECODERS:
-        raise ValueError(f"decoder: expected one of {', '.join(DECODERS)}, found {decoder!r}")
     remap = remap or {}
     wanted = _callbacks(node)
     stats = ReplayStats()
-    with AnyReader([Path(bag)]) as reader:
+    with Reader(Path(bag)) as reader:
         conns, plan = [], {}
-        typestore = reader.typestore   # with the bag's own message definitions
         for c in reader.connections:
             topic = remap.get(c.topic, c.topic)
             if topic not in wanted:
                 stats.ignored.append(c.topic)
                 continue
-            callback, cls, type_name = wanted[topic]
+            callback, _cls, type_name = wanted[topic]
             if c.msgtype != type_name:
                 raise ReplayError(f"bag {bag}: topic {c.topic} is {c.msgtype}, node {node.get_name()} reads "
                                   f"{topic} as {type_name}")
-            if decoder == "rosbags":
-                decode = (lambda raw, t=c.msgtype: typestore.deserialize_cdr(raw, t))
-            else:
-                decode = (lambda raw, k=cls: deserialize_message(bytes(raw), k))
             conns.append(c)
-            plan[c.id] = (topic, callback, decode)
+            plan[c.id] = (topic, callback)
             stats.fed.setdefault(topic, 0)
         if not conns:
             raise ReplayError(f"bag {bag}: none of the node's input topics {sorted(wanted)} "
@@ -194,8 +175,8 @@ def feed_bag(node: Any, bag: Path | str, *, remap: dict[str, str] | None = None,
         clock = time.perf_counter
         t0 = next_spin = clock()
         for conn, stamp, raw in reader.messages(connections=conns, start=start):
-            topic, callback, decode = plan[conn.id]
-            callback(decode(raw))
+            topic, callback = plan[conn.id]
+            callback(bytes(raw))
             fed[topic] += 1
             if first is None:
                 first = stamp
@@ -222,8 +203,6 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("-o", "--out", default=None, metavar="OUT",
                    help="also write the node's step messages to this new rosbag2 folder")
     p.add_argument("-s", "--storage", choices=("sqlite3", "mcap"), default="sqlite3", help="storage plugin of --out")
-    p.add_argument("--decoder", choices=DECODERS, default="rosbags",
-                   help="messages handed to the node: rosbags' (default, faster) or rclpy's")
     p.add_argument("--spin-period", type=float, default=0.05, metavar="S",
                    help="wall seconds between executor spins (timers, services, /diagnostics)")
     args = p.parse_args(list(argv))
@@ -283,7 +262,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         try:
             stats = feed_bag(node, args.bag, remap=dict(r.split(":=", 1) for r in args.remap),
                              start_offset=args.start_offset, spin=lambda: executor.spin_once(timeout_sec=0.0),
-                             spin_period=args.spin_period, stop=stop, decoder=args.decoder)
+                             spin_period=args.spin_period, stop=stop)
         except ReplayError as exc:
             print(f"{PROG}: error: {exc}", file=sys.stderr)
             return 2
