@@ -114,6 +114,15 @@ def write_arm_bag(path: Path, u: np.ndarray, y: np.ndarray, Ts: float, t0: float
     return len(order)
 
 
+def short_arm_bag(folder: Path, seed: int) -> tuple[Path, np.ndarray, np.ndarray]:
+    """(bag, u, y): 1 s of the default model at 5 ms (200 torque + 200 joint messages), sqlite3,
+    written to ``folder / "arm"``."""
+    u, y, _ = simulate_linsys2(200, seed=seed)
+    path = folder / "arm"
+    write_arm_bag(path, u, y, 0.005)
+    return path, u, y
+
+
 def stamp_of(t_ns: int) -> object:
     """builtin_interfaces/Time of ``t_ns``."""
     from builtin_interfaces.msg import Time

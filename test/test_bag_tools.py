@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import JOINTS, LINSYS2, REPO, TORQUE, Harness, simulate_linsys2, spin_for, spin_until, write_arm_bag
+from conftest import (JOINTS, LINSYS2, REPO, TORQUE, Harness, short_arm_bag, simulate_linsys2, spin_for, spin_until,
+                      write_arm_bag)
 
 from kf_estimator.estimators.factory import build_estimator
 from kf_estimator.estimators.multirate import run
@@ -98,11 +99,7 @@ def read_msgs(bag: Path) -> dict[str, list]:
 
 @pytest.fixture(scope="module")
 def short_bag(tmp_path_factory) -> tuple[Path, np.ndarray, np.ndarray]:
-    """1 s of the default model at 5 ms (200 torque + 200 joint messages), sqlite3."""
-    u, y, _ = simulate_linsys2(200, seed=11)
-    path = tmp_path_factory.mktemp("bags") / "short"
-    write_arm_bag(path, u, y, 0.005)
-    return path, u, y
+    return short_arm_bag(tmp_path_factory.mktemp("bags"), seed=11)
 
 
 def test_player_and_recorder_round_trip_raw_bytes(tmp_path, short_bag):

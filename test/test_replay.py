@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import JOINTS, LINSYS2, TORQUE, Harness, simulate_linsys2, spin_until, write_arm_bag
+from conftest import JOINTS, LINSYS2, TORQUE, Harness, short_arm_bag, spin_until, write_arm_bag
 
 from kf_estimator.estimators.factory import build_estimator
 from kf_estimator.estimators.multirate import run
@@ -29,11 +29,7 @@ PY = sys.executable
 
 @pytest.fixture(scope="module")
 def arm_bag(tmp_path_factory) -> tuple[Path, np.ndarray, np.ndarray]:
-    """1 s of the default model at 5 ms (200 torque + 200 joint messages), sqlite3."""
-    u, y, _ = simulate_linsys2(200, seed=5)
-    path = tmp_path_factory.mktemp("bags") / "arm"
-    write_arm_bag(path, u, y, 0.005)
-    return path, u, y
+    return short_arm_bag(tmp_path_factory.mktemp("bags"), seed=5)
 
 
 def replay_cli(*args: str, timeout: float = 90.0) -> subprocess.CompletedProcess:

@@ -877,6 +877,37 @@ def _flatten(params: dict, prefix: str = "") -> list[tuple[str, Any]]:
     return out
 
 
+class NodeStartError(RuntimeError):
+    """The node or its executor could not be built (the message is the one line to print)."""
+
+
+def start_node(cls: type[EstimatorNode], timers: bool | None = None) -> tuple[EstimatorNode, Any, str]:
+    """(node of ``cls`` on the default context, the executor spinning it, its kind) after
+    rclpy.init; ``timers``: :func:`make_executor`'s (None: the node's ``mode: timer``). Raises
+    NodeStartError for a start-up error (parameter, params file, model file, executor choice)."""
+    try:
+        node = cls()
+    except STARTUP_ERRORS as exc:
+        raise NodeStartError(str(exc)) from None
+    try:
+        executor, kind = make_executor(timers=node.values["mode"] == "timer" if timers is None else timers)
+    except ExecutorChoiceError as exc:
+        node.destroy_node()
+        raise NodeStartError(str(exc)) from None
+    executor.add_node(node)
+    return node, executor, kind
+
+
+def stop_node(node: EstimatorNode | None, executor: Any) -> None:
+    """Shut down ``executor`` and destroy ``node`` (either may be None), then rclpy."""
+    if executor is not None:
+        executor.shutdown(timeout_sec=1.0)
+    if node is not None:
+        node.destroy_node()
+    if rclpy.ok():
+        rclpy.shutdown()
+
+
 def run_node(cls: type[EstimatorNode], argv: Sequence[str] | None = None) -> int:
     """Console-script main: start ROS, build the node, spin until SIGINT/SIGTERM; exit code.
 
@@ -903,16 +934,10 @@ def run_node(cls: type[EstimatorNode], argv: Sequence[str] | None = None) -> int
     node = executor = None
     try:
         try:
-            node = cls()
-        except STARTUP_ERRORS as exc:
+            node, executor, kind = start_node(cls)
+        except NodeStartError as exc:
             print(f"{prog}: error: {exc}", file=sys.stderr)
             return 2
-        try:
-            executor, kind = make_executor(timers=node.values["mode"] == "timer")
-        except ExecutorChoiceError as exc:
-            print(f"{prog}: error: {exc}", file=sys.stderr)
-            return 2
-        executor.add_node(node)
         node.get_logger().info(f"spinning with the {kind} executor")
         while not stop.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=0.1)
@@ -923,11 +948,6 @@ def run_node(cls: type[EstimatorNode], argv: Sequence[str] | None = None) -> int
         print(f"{prog}: {node.summary()}", file=sys.stderr, flush=True)
         return 0
     finally:
-        if executor is not None:
-            executor.shutdown(timeout_sec=1.0)
-        if node is not None:
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+        stop_node(node, executor)
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -225,7 +225,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{PROG}: error: --out {args.out} exists (choose a new folder)", file=sys.stderr)
         return 2
     cls = node_class(args.node)
-    from ..nodes.base import STARTUP_ERRORS, check_params_files
+    from ..nodes.base import NodeStartError, check_params_files, start_node, stop_node
 
     problem = check_params_files([PROG, *ros_args], cls.common_specs() + tuple(cls.PARAMETERS))
     if problem:
@@ -233,16 +233,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     if not init_ros(PROG, ros_args):
         return 2
-    import rclpy
-
-    from ..nodes.executor import ExecutorChoiceError, make_executor
-
     stop = stop_event()
     node = executor = out = None
     try:
-        try:
-            node = cls()
-        except STARTUP_ERRORS as exc:
+        try:   # the node's timers and services run between messages: an executor that runs timers
+            node, executor, _ = start_node(cls, timers=True)
+        except NodeStartError as exc:
             print(f"{PROG}: error: {exc}", file=sys.stderr)
             return 2
         if node.values["mode"] != "data":
@@ -250,12 +246,6 @@ def main(argv: Sequence[str] | None = None) -> int:
                   f"found {node.values['mode']!r} (a timer-mode node steps on its clock: use bag_player --clock "
                   "with use_sim_time)", file=sys.stderr)
             return 2
-        try:
-            executor, _ = make_executor(timers=True)
-        except ExecutorChoiceError as exc:
-            print(f"{PROG}: error: {exc}", file=sys.stderr)
-            return 2
-        executor.add_node(node)
         if args.out is not None:
             out = OutputBag(args.out, args.storage)
             node.tap_outputs(out)
@@ -290,12 +280,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if out is not None and node is not None:
             node.tap_outputs(None)
             out.close()
-        if executor is not None:
-            executor.shutdown(timeout_sec=1.0)
-        if node is not None:
-            node.destroy_node()
-        if rclpy.ok():
-            rclpy.shutdown()
+        stop_node(node, executor)
 
 
 if __name__ == "__main__":
