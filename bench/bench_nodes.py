@@ -3,10 +3,8 @@
 Every run is two processes on an isolated ROS domain (localhost discovery): the node under
 test in ``node_host.py`` (its own process, spun like its console script, reliable keep-all
 subscriptions) and ``bag_player --rate R --wait-for-subscribers 1`` publishing the recorded
-CDR bytes. If the real bag_player fails at rate 0 ("cannot publish data": Fast DDS gives up
-on a full keep-all writer history), the failure is recorded and that run and all later ones
-use ``bench/out/bag_player_retry.py``, generated from the package's bag_player with one
-change (retry the publish after waiting for acknowledgements): the fix proposed upstream.
+CDR bytes. A bag_player that fails at rate 0 ("cannot publish data": Fast DDS gives up on a
+full keep-all writer history) is recorded as a failed run, not retried.
 
 2. Throughput: a 60 s robot-arm bag (24,000 messages) at ``--rate 0`` (as fast as the node
    acknowledges: saturation) through the bare echo node, kalman_node and pf_node, ``repeats``
@@ -55,58 +53,9 @@ REPLAY_NODES = {"robot_arm_validation": ESTIMATOR_NODES, "uav_prbs3": ("kalman",
 REPLAY_EXECUTOR = os.environ.get("BENCH_REPLAY_EXECUTOR", "auto")
 _domain = [0]
 
-#: bag_player failures seen in this run (case, error); after the first one the runs use the patched copy
+#: bag_player failures seen in this run (case, error)
 PLAYER_FAILURES: list[dict] = []
-_PUBLISH = """                topic, pub = by_id[conn.id]
-                pub.publish(bytes(raw))
-"""
-_PUBLISH_RETRY = """                topic, pub = by_id[conn.id]
-                data = bytes(raw)
-                while True:  # BENCH PATCH: at rate 0 a full keep-all writer history makes publish fail
-                    try:     # after Fast DDS's max_blocking_time: wait for acknowledgements and retry
-                        pub.publish(data)
-                        break
-                    except _impl.RCLError:
-                        if not lossless or stop.is_set():
-                            raise
-                        pub.wait_for_all_acked(Duration(seconds=1))
-"""
-
-_SENT = """                counts[topic] += 1
-                sent += 1
-"""
-_SENT_BATCH = """                counts[topic] += 1
-                sent += 1
-                if lossless and sent % 100 == 0:  # BENCH PATCH: bound the lead over the subscribers to 100
-                    for p_ in unique.values():    # messages (no DDS overflow/repair cycles, no cross-topic skew)
-                        p_.wait_for_all_acked(Duration(seconds=args.wait_timeout))
-"""
-
-
-def patched_player() -> Path | None:
-    """bench/out/bag_player_fixed.py: the package's bag_player with the change proposed for
-    kf_estimator/tools/bag_player.py: at rate 0, wait for every subscriber's acknowledgements
-    after each 100 messages, and retry a publish that failed on a full writer history. None when
-    bag_player.py no longer has the lines the patch replaces (then "fixed" runs use it unchanged)."""
-    src = (REPO / "kf_estimator/tools/bag_player.py").read_text()
-    if _PUBLISH not in src or _SENT not in src:
-        return None   # bag_player.py changed (fixed upstream?): the "fixed" runs use it as it is
-    src = src.replace(_PUBLISH, _PUBLISH_RETRY).replace(_SENT, _SENT_BATCH)
-    src = src.replace("from .ros_env import", "from kf_estimator.tools.ros_env import")
-    src = src.replace("from ..nodes.messages import", "from kf_estimator.nodes.messages import")
-    src = src.replace("    from rosgraph_msgs.msg import Clock\n",
-                      "    from rosgraph_msgs.msg import Clock\n"
-                      "    from rclpy.impl.implementation_singleton import rclpy_implementation as _impl\n")
-    out = OUT / "bag_player_fixed.py"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(src)
-    return out
-
-
-def player_cmd(player: str) -> list[str]:
-    """``"real"``: ``python -m kf_estimator.tools.bag_player``; ``"fixed"``: the patched copy."""
-    fixed = patched_player() if player == "fixed" else None
-    return [PY, str(fixed)] if fixed is not None else [PY, "-m", "kf_estimator.tools.bag_player"]
+PLAYER = [PY, "-m", "kf_estimator.tools.bag_player"]
 
 
 def bag_info(path: Path) -> tuple[int, float, list[str]]:
@@ -150,10 +99,10 @@ def replay_in_process(node: str, bag: Path, params: dict | None = None, record: 
 
 
 def replay(node: str, bag: Path, rate: float = 0.0, params: dict | None = None, record: bool = False,
-           timeout: float = 900.0, player: str = "real", executor: str = "auto") -> dict:
-    """Play ``bag`` at ``rate`` through ``node`` spun by ``executor`` (node_host --executor) with the
-    ``player`` ("real" or "fixed"); the node host's JSON plus the player's wall time, or
-    ``{"failed": error}`` when the real player fails to publish."""
+           timeout: float = 900.0, executor: str = "auto") -> dict:
+    """Play ``bag`` at ``rate`` with bag_player through ``node`` spun by ``executor`` (node_host
+    --executor); the node host's JSON plus the player's wall time, or ``{"failed": error}`` when
+    the player fails to publish."""
     count, duration, topics = bag_info(bag)
     if rate > 0:
         timeout = min(timeout, 60.0 + 2.0 * duration / rate)
@@ -178,11 +127,11 @@ def replay(node: str, bag: Path, rate: float = 0.0, params: dict | None = None, 
         if not ready.exists():
             raise RuntimeError(f"{node} did not start: {host.stderr.read()[-2000:] if host.poll() is not None else ''}")
         t0 = time.monotonic()
-        proc = subprocess.run(player_cmd(player) + [str(bag), "--rate", str(rate), "--wait-timeout", "60",
-                                                    "--wait-for-subscribers", "1"],
+        proc = subprocess.run(PLAYER + [str(bag), "--rate", str(rate), "--wait-timeout", "60",
+                                        "--wait-for-subscribers", "1"],
                               env=e, capture_output=True, text=True, timeout=timeout)
         player_wall = time.monotonic() - t0
-        if proc.returncode != 0 and player == "real" and "cannot publish data" in proc.stderr:
+        if proc.returncode != 0 and "cannot publish data" in proc.stderr:
             failure = {"node": node, "bag": bag.name, "rate": rate, "after_s": player_wall,
                        "error": proc.stderr.strip().splitlines()[-1]}
             PLAYER_FAILURES.append(failure)
@@ -196,13 +145,12 @@ def replay(node: str, bag: Path, rate: float = 0.0, params: dict | None = None, 
             host.kill()
             host.wait()
     if proc.returncode != 0 or host.returncode != 0 or not out.exists():
-        raise RuntimeError(f"{node} on {bag.name} at rate {rate} ({player} player): player rc {proc.returncode} "
+        raise RuntimeError(f"{node} on {bag.name} at rate {rate}: player rc {proc.returncode} "
                            f"{proc.stdout[-500:]} {proc.stderr[-1000:]}; host rc {host.returncode} {err[-2000:]}")
     res = json.loads(out.read_text())
     out.unlink()
     ready.unlink(missing_ok=True)
-    res.update(bag=bag.name, rate=rate, bag_messages=count, bag_seconds=duration, player_wall_s=player_wall,
-               player=player)
+    res.update(bag=bag.name, rate=rate, bag_messages=count, bag_seconds=duration, player_wall_s=player_wall)
     return res
 
 
@@ -241,7 +189,7 @@ def throughput(repeats: int) -> dict:
     for _ in range(repeats):
         for ex, by_node in runs.items():
             for node in by_node:
-                by_node[node].append(replay(node, bag, player="fixed", executor=ex))
+                by_node[node].append(replay(node, bag, executor=ex))
     per_executor = {ex: _throughput_rows(r) for ex, r in runs.items()}
     main = per_executor[THROUGHPUT_EXECUTORS[0]]
     ratios = main["ratios"]
@@ -302,7 +250,7 @@ def _same_steps(a: np.ndarray, b: np.ndarray) -> dict:
 
 
 def replay_speed() -> dict:
-    """Item 3: every full replay with the real bag_player and with the fixed copy."""
+    """Item 3: every full replay through bag_player and in one process (``replay``)."""
     cases = [("robot_arm_validation", BAGS / "robot_arm_validation", {}, 2.0),
              ("uav_prbs3", BAGS / "uav_prbs3", UAV_PARAMS, 5.0)]
     rows = []
@@ -310,17 +258,15 @@ def replay_speed() -> dict:
         seg = segment_bag(bag, OUT / "bags" / f"{name}_{seg_s:g}s", seg_s)
         for node in ("echo", *REPLAY_NODES[name]):
             row = {"bag": name, "node": "echo (bound for any rclpy node)" if node == "echo" else node,
-                   "real": _full(replay(node, bag, 0.0, params, executor=REPLAY_EXECUTOR)), "identical_to_rate1": None}
-            if patched_player() is not None:   # the proposed fix, while bag_player does not have it
-                row["fixed"] = _full(replay(node, bag, 0.0, params, player="fixed", executor=REPLAY_EXECUTOR))
+                   "bag_player": _full(replay(node, bag, 0.0, params, executor=REPLAY_EXECUTOR)),
+                   "identical_to_rate1": None}
             if node != "echo":
                 slow = replay(node, seg, 1.0, params, record=True, executor=REPLAY_EXECUTOR)
                 b = _steps(slow)
                 row.update(segment_s=seg_s, segment_steps_rate1=int(b.shape[0]) if b.size else 0,
                            segment_late_rate1=_late(slow))
-                for player in ("real", "fixed") if "fixed" in row else ("real",):
-                    fast = replay(node, seg, 0.0, params, record=True, player=player, executor=REPLAY_EXECUTOR)
-                    row[f"segment_{player}"] = {**_same_steps(_steps(fast), b), "late": _late(fast)}
+                fast = replay(node, seg, 0.0, params, record=True, executor=REPLAY_EXECUTOR)
+                row["segment_bag_player"] = {**_same_steps(_steps(fast), b), "late": _late(fast)}
                 row["in_process"] = _in_process(replay_in_process(node, bag, params))
                 fast = replay_in_process(node, seg, params, record=True)
                 row["segment_in_process"] = {**_same_steps(_steps(fast), b), "late": _late(fast)}
@@ -329,17 +275,16 @@ def replay_speed() -> dict:
             rows.append(row)
     ours = [r for r in rows if r["identical_to_rate1"] is not None]
     goals = {}
-    for player in ("real", "fixed") if any("fixed" in r for r in ours) else ("real",):
-        ok = [r[player] for r in ours if "failed" not in r[player]]
-        worst = min((r["x_real_time"] for r in ok), default=None)
-        failed = len(ours) - len(ok)
-        goals[f"replay_at_least_50x_{player}_player"] = {
-            "value": worst, "target": ">= 50 (worst node/bag)" + (f"; {failed} run(s) failed" if failed else ""),
-            "met": bool(worst is not None and worst >= 50 and not failed)}
-        late = sum(r["late"] for r in ok)
-        goals[f"no_late_message_full_replay_{player}_player"] = {
-            "value": late, "target": "0" + (f"; {failed} run(s) failed" if failed else ""),
-            "met": late == 0 and not failed}
+    ok = [r["bag_player"] for r in ours if "failed" not in r["bag_player"]]
+    worst = min((r["x_real_time"] for r in ok), default=None)
+    failed = len(ours) - len(ok)
+    goals["replay_at_least_50x_bag_player"] = {
+        "value": worst, "target": ">= 50 (worst node/bag)" + (f"; {failed} run(s) failed" if failed else ""),
+        "met": bool(worst is not None and worst >= 50 and not failed)}
+    late = sum(r["late"] for r in ok)
+    goals["no_late_message_full_replay_bag_player"] = {
+        "value": late, "target": "0" + (f"; {failed} run(s) failed" if failed else ""),
+        "met": late == 0 and not failed}
     worst = min(r["in_process"]["x_real_time"] for r in ours)
     goals["replay_at_least_50x_in_process"] = {
         "value": worst, "target": ">= 50 (worst node/bag; the replay command, not bag_player: information)",
@@ -356,7 +301,7 @@ def memory() -> dict:
     bag = long_arm_bag(OUT / "bags" / "arm_600s", 600)
     rows = []
     for node in MEMORY_NODES:
-        r = replay(node, bag, player="fixed")
+        r = replay(node, bag)
         s = r["rss_mb"]["samples"]
         n_warm = 0.1 * r["received"]
         warm = next((v for n, v in s if n >= n_warm), s[0][1] if s else None)
@@ -375,8 +320,8 @@ def memory() -> dict:
                                                  "met": worst < 5.0}}}
 
 
-def markdown(thr: dict | None, rep: dict | None, mem: dict | None, fixed_differs: bool = True) -> str:
-    """Markdown sections of items 2, 3 and 5 (``fixed_differs``: the fixed player is not bag_player itself)."""
+def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
+    """Markdown sections of items 2, 3 and 5."""
     parts = []
     if thr:
         rows = []
@@ -387,23 +332,21 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None, fixed_differs
                       fmt(r["msgs_per_cpu_s"] / e["msgs_per_cpu_s"]), fmt(r["latency_p50_us"]),
                       fmt(r["latency_p99_us"]), fmt(r["busy_fraction"]), fmt(r["idle_fraction"])]
                      for n, r in sec["nodes"].items()]
-        parts.append(f"### 2. Node throughput ({thr['messages']:,} messages of {thr['bag']} at bag_player --rate 0"
-                     f"{' + proposed fix' if fixed_differs else ''}, "
+        parts.append(f"### 2. Node throughput ({thr['messages']:,} messages of {thr['bag']} at bag_player --rate 0, "
                      f"median of {thr['repeats']} interleaved runs; x echo: the echo node on the same executor)\n\n"
                      + table(["node", "executor", "messages/s", "x echo", "messages per CPU s", "x echo",
                               "latency p50 us", "latency p99 us",
                               "in callbacks (fraction of wall)", "waiting for data (fraction)"],
                              rows))
     if rep:
-        players = ["real"] + (["fixed"] if any("fixed" in r for r in rep["rows"]) and fixed_differs else [])
-        label = {"real": "bag_player", "fixed": "bag_player + proposed fix"}
+        players = ["bag_player"]
         rows = []
         for r in rep["rows"]:
             if r["identical_to_rate1"] is None:
                 same = "-"
             else:
                 same = f"{r['segment_s']:g} s, {r['segment_steps_rate1']} steps: " + "; ".join(
-                    f"{label[p]} " + ("yes" if r[f"segment_{p}"]["identical"] else
+                    f"{p} " + ("yes" if r[f"segment_{p}"]["identical"] else
                                       f"NO (max diff {fmt(r[f'segment_{p}']['max_abs_diff'])}, "
                                       f"{r[f'segment_{p}']['late']} late)")
                     for p in players if f"segment_{p}" in r)
@@ -420,8 +363,8 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None, fixed_differs
             rows.append(cells + [same])
         head = ["bag", "node"]
         for p in players:
-            head += [f"{label[p]}: x real time (node wall s)", "messages (late, time jumps, corrected steps)"]
-        kinds = sorted({r["real"].get("executor") or "?" for r in rep["rows"] if "real" in r})
+            head += [f"{p}: x real time (node wall s)", "messages (late, time jumps, corrected steps)"]
+        kinds = sorted({r["bag_player"].get("executor") or "?" for r in rep["rows"] if "bag_player" in r})
         parts.append(f"### 3. Replay at --rate 0 (x real time = data s / node wall s; nodes spun by the "
                      f"{', '.join(kinds)} executor)\n\n"
                      + table(head + ["segment at rate 0 identical to rate 1"], rows))
@@ -446,8 +389,7 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None, fixed_differs
                  fmt(r["rss_after_warmup_mb"]), fmt(r["rss_end_mb"]),
                  f"{fmt(r['peak_rss_mb'])} ({fmt(r['peak_rss_at_ready_mb'])} at start-up)",
                  fmt(r["growth_after_warmup_mb"])] for r in mem["rows"]]
-        parts.append(f"### 5. Memory ({mem['bag']}: 10 minutes of data at bag_player --rate 0"
-                     f"{' + proposed fix' if fixed_differs else ''})\n\n"
+        parts.append(f"### 5. Memory ({mem['bag']}: 10 minutes of data at bag_player --rate 0)\n\n"
                      + table(
             ["node", "messages", "data s", "messages/s", "RSS ready MB", "RSS after warm-up MB", "RSS end MB",
              "peak RSS MB", "growth after warm-up MB"], rows))

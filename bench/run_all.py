@@ -55,8 +55,6 @@ def main(argv: list[str] | None = None) -> int:
             results["errors"][name] = f"{type(exc).__name__}: {exc}"
             traceback.print_exc()
     results["player_failures"] = bench_nodes.PLAYER_FAILURES
-    results["fixed_player"] = "bench/out/bag_player_fixed.py" if bench_nodes.patched_player() else \
-        "bag_player unchanged (the bench patch no longer applies)"
     results["seconds"] = time.perf_counter() - t_all
     results["machine"]["load_average_end"] = load_average()
     (OUT / "results.json").write_text(json.dumps(results, indent=1, default=float))
@@ -80,12 +78,9 @@ def markdown(res: dict) -> str:
            f"({m['cpus']} CPUs, load average {m['load_average']} at the start, {m['load_average_end']} at the end; "
            f"{res['seconds']:.0f} s). Every figure is a ratio or a comparison measured in the same run on the "
            f"same data; the machine is shared, so absolute times are only meaningful next to their peer's.\n"]
-    fixed_differs = res.get("fixed_player", "").endswith(".py")
     goals = []
     for name, s in sec.items():
         for g, v in s.get("goals", {}).items():
-            if "fixed_player" in g and not fixed_differs:
-                continue
             val = v["value"]
             goals.append([name, g.replace("_", " "), fmt(val) if isinstance(val, float) else val, v["target"],
                           "met" if v["met"] else "**missed**"])
@@ -95,18 +90,11 @@ def markdown(res: dict) -> str:
         out.append(bench_filters.markdown(sec["filters"]))
     thr, rep, mem = sec.get("nodes"), sec.get("replay"), sec.get("memory")
     if thr or rep or mem:
-        out.append(bench_nodes.markdown(thr, rep, mem, fixed_differs=fixed_differs))
+        out.append(bench_nodes.markdown(thr, rep, mem))
     if res.get("player_failures"):
         f = res["player_failures"][0]
         out.append(f"bag_player --rate 0 failed {len(res['player_failures'])}x (first: {f['node']} on {f['bag']} "
-                   f"after {f['after_s']:.1f} s: `{f['error']}`). Items 2 and 5 and the \"proposed fix\" column use "
-                   "`bench/out/bag_player_fixed.py`, generated from the package's bag_player with one change at rate "
-                   "0: wait for every subscriber's acknowledgements after each 100 messages (and retry a publish "
-                   "that failed on a full writer history).\n")
-    if (thr or rep or mem) and not fixed_differs:
-        out.append("bag_player already bounds its lead at --rate 0 (acknowledgements every 100 messages, retry on "
-                   "a full writer history): the bench's patch no longer applies, every node run used bag_player "
-                   "as it is.\n")
+                   f"after {f['after_s']:.1f} s: `{f['error']}`); those runs have no figures.\n")
     if "ident" in sec:
         out.append(bench_ident.markdown(sec["ident"]))
     if res["errors"]:
