@@ -250,7 +250,7 @@ class Identification:
 
 
 def identifications(quick: bool) -> list[Identification]:
-    """The identify runs of the job, the longest first.
+    """The identify runs of the job, in the order of the tables.
 
     ``quick``: the subspace estimate without the prediction-error refinement, fewer Monte-Carlo
     models and no order sweep.
@@ -262,22 +262,20 @@ def identifications(quick: bool) -> list[Identification]:
     grey_uav = ("--method", "grey", "--structure", "uav_lateral", "--uncertainty", "--monte-carlo", mc)
     est, val = ("robot_arm_estimation",), "robot_arm_validation"
     runs = [
-        Identification("seed001_uav_lateral", ("uav_prbs1", "uav_prbs2"), "uav_prbs3", uav,
-                       grey_uav + (() if quick else ("--order-sweep",)), "UAV lateral grey box (seed 001)"),
-        Identification("seed000_greybox", est, val, arm, ("--method", "grey", "--structure", "robot_arm_flexible"),
-                       "robot_arm_flexible grey box"),
         Identification("seed000_linsys1", est, val, arm, ss + ("--domain", "continuous"),
                        "ss order 7, continuous (seed 000 linsys1)"),
         Identification("seed000_linsys2", est, val, arm, ss + ("--domain", "discrete"),
                        "ss order 7, discrete (seed 000 linsys2)"),
+        Identification("seed000_greybox", est, val, arm, ("--method", "grey", "--structure", "robot_arm_flexible"),
+                       "robot_arm_flexible grey box"),
         Identification("seed000_bj", est, val, arm, ("--method", "bj", "--orders", "5", "3", "3", "5", "1"),
                        "BJ [5 3 3 5 1] as state space"),
         Identification("seed000_armax", est, val, arm, ("--method", "armax", "--orders", *map(str, ARMAX_ORDERS)),
                        f"batch ARMAX {ARMAX_ORDERS} (initialises the recursive ARMAX node)"),
+        Identification("seed001_uav_lateral", ("uav_prbs1", "uav_prbs2"), "uav_prbs3", uav,
+                       grey_uav + (() if quick else ("--order-sweep",)), "UAV lateral grey box (seed 001)"),
     ]
-    # longest first (measured): the PEM of the continuous ss model on full runs, the grey box on quick ones
-    first = "seed000_greybox" if quick else "seed000_linsys1"
-    return sorted(runs, key=lambda r: r.name != first)
+    return runs
 
 
 def _identify_cmd(job: Job, ident: Identification) -> list[str]:
@@ -293,7 +291,10 @@ def _identify_cmd(job: Job, ident: Identification) -> list[str]:
 
 def step_identify(job: Job, parallel: int = 2, timeout: float = 900.0) -> None:
     """All identify runs, ``parallel`` processes at a time; reads each summary.json."""
-    todo = identifications(job.quick)
+    # longest first (measured): the PEM of the continuous ss model on full runs, the grey box on quick
+    # ones, then the UAV grey box with its Monte-Carlo models
+    longest = ("seed000_greybox" if job.quick else "seed000_linsys1", "seed001_uav_lateral")
+    todo = sorted(identifications(job.quick), key=lambda r: (r.name not in longest, r.name != longest[0]))
     running: list[tuple[Identification, subprocess.Popen, Any, float]] = []
     failures = []
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -333,6 +334,10 @@ def step_identify(job: Job, parallel: int = 2, timeout: float = 900.0) -> None:
             job.say(f"identify {ident.name}: done in {time.monotonic() - t0:.1f} s")
     if failures:
         raise StepFailed("identify", "\n".join(failures))
+    # the tables follow identifications(), not the order in which the processes happened to finish
+    order = [ident.name for ident in identifications(job.quick)]
+    job.models = {k: job.models[k] for k in order if k in job.models} | job.models
+    job.identification = {k: job.identification[k] for k in order if k in job.identification} | job.identification
 
 
 def shipped_models(job: Job) -> None:
