@@ -6,9 +6,12 @@ runs on the same u, y with the same noise description: the model's innovations n
 in process/measurement form without cross covariance (Q = K s2 K', R = s2, N = 0, G = I),
 because the peers have no correlated-noise filter; x(0|-1) = 0, P(0|-1) = I.
 
-Per filter: the wall time of each step call (perf_counter_ns), pooled over ``repeats`` runs
-interleaved with the peers; the figure is the median per step. pykalman filters a whole record
-in one call, so its per-step time is the call's time / T. Outputs are checked equal to our
+Per filter: the wall time of each step call (perf_counter_ns) in each of ``repeats`` runs
+interleaved with the peers; the figure is the median per step of the filter's fastest run
+(every filter alike: the host is a shared VM whose slow spells last seconds, longer than one
+run, so a pooled median mixes quiet and slow runs at random), with the range of the runs'
+medians next to it. pykalman filters a whole record in one call, so its per-step time is the
+call's time / T. Outputs are checked equal to our
 time-varying KF (x(k|k), relative to max |x|) where the algorithm is the same.
 
 Arithmetic floor: flops of the step (module functions ``*_flops``, multiply and add counted
@@ -257,12 +260,14 @@ def run(repeats: int = 3, T: int = T_SAMPLES) -> dict:
     rows = []
     for r in rs:
         t = np.concatenate(r.times)
-        med = float(np.median(t))
+        run_medians = [float(np.median(x)) for x in r.times]
+        med = min(run_medians)
         diff = None
         if r.same_as_kf and r.x is not None and r.x.shape == ref.shape:
             diff = float(np.max(np.abs(r.x - ref)) / scale)
         floor = r.flops / flops_rate
         rows.append({"filter": r.name, "ours": r.ours, "median_step_us": med * 1e6,
+                     "run_medians_us": [v * 1e6 for v in run_medians], "pooled_median_us": float(np.median(t)) * 1e6,
                      "mean_step_us": float(np.mean(t)) * 1e6, "p90_step_us": float(np.percentile(t, 90)) * 1e6,
                      "flops_per_step": r.flops, "floor_us": floor * 1e6, "x_floor": med / floor,
                      "max_rel_diff_vs_our_tv_kf": diff, "note": r.note})
@@ -303,12 +308,14 @@ def run(repeats: int = 3, T: int = T_SAMPLES) -> dict:
 
 def markdown(res: dict) -> str:
     """Markdown section of item 1."""
-    rows = [[r["filter"], fmt(r["median_step_us"]), fmt(r["p90_step_us"]), f"{r['flops_per_step']:,}",
+    rows = [[r["filter"], fmt(r["median_step_us"]),
+             f"{fmt(min(r['run_medians_us']))}-{fmt(max(r['run_medians_us']))}" if "run_medians_us" in r else "-",
+             fmt(r["p90_step_us"]), f"{r['flops_per_step']:,}",
              fmt(r["x_floor"]),
              "-" if r["max_rel_diff_vs_our_tv_kf"] is None else f"{r['max_rel_diff_vs_our_tv_kf']:.1e}"]
             for r in res["filters"]]
     head = (f"### 1. Filter step ({res['model']}, n={res['n']}, {res['samples']:,} samples, "
-            f"{res['repeats']} interleaved runs; arithmetic floor at the measured dgemm rate "
+            f"{res['repeats']} interleaved runs, median of the fastest; arithmetic floor at the measured dgemm rate "
             f"{res['dgemm_gflops']:.1f} GFLOP/s)\n\n")
     rat = res["ratios"]
     lines = [f"- filterpy KalmanFilter / ours KF (default): **{fmt(rat.get('filterpy_kf_over_ours_kf_default'))}x**; "
@@ -318,7 +325,7 @@ def markdown(res: dict) -> str:
              f"(with user functions: {fmt(rat.get('filterpy_ekf_over_ours_ekf_user_functions'))}x); "
              f"filterpy UKF / ours UKF: {fmt(rat.get('filterpy_ukf_over_ours_ukf'))}x; "
              f"pykalman / ours KF (Riccati every step): {fmt(rat.get('pykalman_over_ours_kf_riccati'))}x"]
-    return head + table(["filter", "median us/step", "p90 us/step", "flops/step", "x floor",
+    return head + table(["filter", "median us/step", "run medians us", "p90 us/step (all runs)", "flops/step", "x floor",
                          "max rel. diff x(k|k) vs ours KF"], rows) + "\n\n" + "\n".join(lines) + "\n"
 
 

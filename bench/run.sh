@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The benchmark suite: bash bench/run.sh [--only filters,ident,replay,nodes,memory] [--repeats N]
+# The benchmark suite: bash bench/run.sh [--only filters,ident,replay,nodes,memory] [--repeats N] [--filter-repeats N]
 # Sets up <repo>/.venv-bench (bench/setup.sh) if needed, then runs bench/run_all.py, which writes
 # bench/out/results.json and bench/out/results.md (and copies the full run's table to bench/RESULTS.md).
 set -euo pipefail

@@ -1,6 +1,6 @@
 """Run the benchmark suite; write bench/out/results.json, bench/out/results.md and bench/RESULTS.md.
 
-``python bench/run_all.py [--only filters,nodes,replay,ident,memory] [--repeats N]``
+``python bench/run_all.py [--only filters,nodes,replay,ident,memory] [--repeats N] [--filter-repeats N]``
 (``bash bench/run.sh`` sets up .venv-bench and calls this). Not part of the test suite: it
 never fails on a missed goal, it reports it (goals table at the top of results.md).
 """
@@ -21,7 +21,9 @@ SECTIONS = ("filters", "ident", "replay", "nodes", "memory")
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", default=",".join(SECTIONS), help=f"comma-separated subset of {','.join(SECTIONS)}")
-    ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats of the timed runs (median)")
+    ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats of the node runs (median)")
+    ap.add_argument("--filter-repeats", type=int, default=5,
+                    help="interleaved runs of every filter (the fastest run's median is reported)")
     args = ap.parse_args(argv)
     only = [s for s in args.only.split(",") if s]
     bad = sorted(set(only) - set(SECTIONS))
@@ -36,7 +38,7 @@ def main(argv: list[str] | None = None) -> int:
     import bench_nodes
 
     runners = {
-        "filters": lambda: bench_filters.run(repeats=args.repeats),
+        "filters": lambda: bench_filters.run(repeats=args.filter_repeats),
         "ident": bench_ident.run,
         "replay": bench_nodes.replay_speed,
         "nodes": lambda: bench_nodes.throughput(args.repeats),
