@@ -7,12 +7,17 @@ at most ``window`` messages outstanding, so nothing is dropped by a queue), simu
 continuous seed-000 grey-box model (5 states, torque -> motor speed) sampled at 1 / rate_hz with
 its own noise and a white torque (known truth); ``model`` selects another continuous model file.
 Measured: resident memory (``/proc/self/statm``) after each chunk, the message accounting of the node, every /diagnostics status it published, the predictions it
-published, and the wall time.
+published, and the wall time; with ``trace_heap``, also the Python heap (numpy arrays
+included: numpy reports its buffers to tracemalloc) allocated after warm-up and still alive at
+the end, the leak check that the middleware's own pools (native, outside tracemalloc, grown in
+steps when the transport stalls) do not blur.
 """
 from __future__ import annotations
 
+import gc
 import os
 import time
+import tracemalloc
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -58,6 +63,7 @@ class SoakResult:
     rss_end_mb: float = float("nan")
     rss_max_mb: float = float("nan")
     rss_growth_mb: float = float("nan")
+    heap_growth_mb: float = float("nan")   # Python heap allocated after warm-up, alive at the end (trace_heap)
     wall_s: float = 0.0
     messages_per_s: float = 0.0
     rss_trace: list[tuple[int, float]] = field(default_factory=list)
@@ -84,8 +90,9 @@ def _spin_until(executor: Any, cond: Any, timeout: float) -> bool:
 
 def soak(node: str = "kalman", data_seconds: float = 3600.0, rate_hz: float = 1000.0, chunk: int = 2000,
          window: int = 400, warmup: float = 0.1, particles: int = 200, seed: int = 0,
-         model: Path = SOAK_MODEL, progress: Any = None) -> SoakResult:
-    """Replay ``data_seconds`` of data at ``rate_hz`` through ``node`` ('kalman' or 'pf'); see module docstring."""
+         model: Path = SOAK_MODEL, progress: Any = None, trace_heap: bool = False) -> SoakResult:
+    """Replay ``data_seconds`` of data at ``rate_hz`` through ``node`` ('kalman' or 'pf'); see module
+    docstring (``trace_heap``: tracemalloc from warm-up to the end, which slows the run)."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
     from geometry_msgs.msg import WrenchStamped
@@ -172,6 +179,9 @@ def soak(node: str = "kalman", data_seconds: float = 3600.0, rate_hz: float = 10
             _spin_until(executor, lambda: est.counters.received >= res.sent - window // 2, 30.0)
             if k >= warm_at and np.isnan(res.rss_after_warmup_mb):
                 res.rss_after_warmup_mb = rss_mb()
+                if trace_heap:
+                    gc.collect()
+                    tracemalloc.start()
             res.rss_trace.append((k, rss_mb()))
             if progress is not None:
                 progress(k, total, res)
@@ -189,12 +199,17 @@ def soak(node: str = "kalman", data_seconds: float = 3600.0, rate_hz: float = 10
         res.resets = int(v["resets"])
         res.nis_mean = float(v["nis_mean"])
         res.nis_band = (float(v["nis_band_low"]), float(v["nis_band_high"]))
+        if tracemalloc.is_tracing():
+            gc.collect()
+            res.heap_growth_mb = tracemalloc.get_traced_memory()[0] / 2**20
         res.rss_end_mb = rss_mb()
         res.rss_max_mb = max(r for _, r in res.rss_trace)
         res.rss_growth_mb = res.rss_end_mb - res.rss_after_warmup_mb
         res.messages_per_s = res.sent / max(res.wall_s, 1e-9)
         return res
     finally:
+        if tracemalloc.is_tracing():
+            tracemalloc.stop()
         for nd in (est, feeder):
             executor.remove_node(nd)
             nd.destroy_node()
