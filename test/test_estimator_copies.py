@@ -1,4 +1,4 @@
-"""A copied estimator (copy.deepcopy; pickle where it pickles) continues exactly as the original.
+"""A copied estimator (copy.deepcopy, pickle) continues exactly as the original.
 
 The fused steps write into preallocated buffers through views, which a copy would otherwise
 turn into arrays of their own (a copied fresh KF then ran with P = 0 in its joint product).
@@ -37,11 +37,38 @@ def test_a_deep_copy_continues_exactly_as_the_original(kind, opts, steps_before)
     np.testing.assert_array_equal(est.P, twin.P)
 
 
-@pytest.mark.parametrize("opts", [{}, {"freeze_tol": 0.0}])
-def test_an_unpickled_kalman_filter_continues_exactly_as_the_original(opts):
+def _f_linsys2(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """A user f (module level, so it pickles): the LINSYS2 model's A x + B u."""
+    return _LINSYS2.A @ x + _LINSYS2.B @ u
+
+
+def _h_linsys2(x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    return _LINSYS2.C @ x + _LINSYS2.D @ u
+
+
+_LINSYS2 = load_model(LINSYS2)
+def _user_functions(kind: str) -> object:
+    """The EKF (numerical Jacobians) or UKF with the model given as user f, h."""
+    from kf_estimator.estimators.ekf import ExtendedKalmanFilter
+    from kf_estimator.estimators.ukf import UnscentedKalmanFilter
+
+    cls = ExtendedKalmanFilter if kind == "ekf" else UnscentedKalmanFilter
+    return cls(_LINSYS2, f=_f_linsys2, h=_h_linsys2)
+
+
+PICKLE_CASES = CASES + [("ekf", "user functions"), ("ukf", "user functions")]
+
+
+@pytest.mark.parametrize("kind, opts", PICKLE_CASES)
+def test_an_unpickled_estimator_continues_exactly_as_the_original(kind, opts):
+    """Every estimator pickles (its default functions are module-level callables, not closures;
+    user functions when they pickle themselves) and the copy continues exactly."""
     u, y, model = simulate_linsys2(40, seed=3)
-    kf = build_estimator("kalman", load_model(LINSYS2), **opts)
-    kf.step(u[0], y[0])
-    twin = pickle.loads(pickle.dumps(kf))
+    est = _user_functions(kind) if opts == "user functions" else build_estimator(kind, _LINSYS2, **opts)
+    est.step(u[0], y[0])
+    twin = pickle.loads(pickle.dumps(est))
     for k in range(1, 40):
-        np.testing.assert_array_equal(kf.step(u[k], y[k]).y_pred, twin.step(u[k], y[k]).y_pred)
+        a, b = est.step(u[k], y[k]), twin.step(u[k], y[k])
+        np.testing.assert_array_equal(a.y_pred, b.y_pred)
+        np.testing.assert_array_equal(a.S, b.S)
+    np.testing.assert_array_equal(est.x, twin.x)

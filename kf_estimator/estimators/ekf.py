@@ -61,23 +61,37 @@ class ExtendedKalmanFilter(Estimator):
         self._cov = None if linear else JosephCovariance(sys.G, sys.Q, sys.R, sys.N)
         self._K2 = np.zeros((2 * self.n, self.p))                  # [M; Kp] of the fused general step
         self._GN = sys.G @ sys.N if self._corr else None
-        if f is None:
-            self.f: Function = lambda x, u: A @ x + B @ u
-            self.F_jacobian: Function = F_jacobian or (lambda x, u: A)
-        else:
-            self.f = f
-            self.F_jacobian = F_jacobian or (lambda x, u: numerical_jacobian(self.f, x, u, self.n))
-        if h is None:
-            self.h: Function = lambda x, u: C @ x + D @ u
-            self.H_jacobian: Function = H_jacobian or (lambda x, u: C)
-        else:
-            self.h = h
-            self.H_jacobian = H_jacobian or (lambda x, u: numerical_jacobian(self.h, x, u, self.p))
+        # defaults are bound methods (as cheap to call as closures, and they pickle and deep-copy with
+        # the filter: an EKF pickles whenever the user's functions do)
+        self._A, self._B, self._C, self._D = A, B, C, D
+        self.f: Function = self._linear_f if f is None else f
+        self.F_jacobian: Function = F_jacobian or (self._matrix_A if f is None else self._numerical_F)
+        self.h: Function = self._linear_h if h is None else h
+        self.H_jacobian: Function = H_jacobian or (self._matrix_C if h is None else self._numerical_H)
         self._G, self._Q, self._R, self._N = sys.G, sys.Q, sys.R, sys.N
         GQG = sys.G @ sys.Q @ sys.G.T
         self._GQG = 0.5 * (GQG + GQG.T)
         self._eye = np.eye(self.n)
         self.reset()
+
+    # -- the default functions: the sampled linear model, exact or central-difference Jacobians ------
+    def _linear_f(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self._A @ x + self._B @ u
+
+    def _linear_h(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self._C @ x + self._D @ u
+
+    def _matrix_A(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self._A
+
+    def _matrix_C(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return self._C
+
+    def _numerical_F(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return numerical_jacobian(self.f, x, u, self.n)
+
+    def _numerical_H(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return numerical_jacobian(self.h, x, u, self.p)
 
     def reset(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
         self._x = (self.system.x0 if x0 is None else np.asarray(x0, dtype=float).reshape(self.n)).copy()

@@ -63,12 +63,12 @@ def sigma_points(x: np.ndarray, P: np.ndarray, c: float, out: np.ndarray | None 
     return X
 
 
-def _points_function(fn: Callable, vectorized: bool, k: int) -> Function:
-    """A user function of one point (x (n,), u (m,)), or of points (``vectorized``), as a function of
-    points X (N, n) -> (N, k)."""
+def on_points(fn: Callable, X: np.ndarray, u: np.ndarray, vectorized: bool, k: int) -> np.ndarray:
+    """A user function of one point (x (n,), u (m,)), or of points (``vectorized``), applied to the
+    points X (N, n): (N, k)."""
     if vectorized:
-        return lambda X, u: np.asarray(fn(X, u), dtype=float).reshape(X.shape[0], k)
-    return lambda X, u: np.array([np.asarray(fn(x, u), dtype=float).reshape(-1) for x in X]).reshape(X.shape[0], k)
+        return np.asarray(fn(X, u), dtype=float).reshape(X.shape[0], k)
+    return np.array([np.asarray(fn(x, u), dtype=float).reshape(-1) for x in X]).reshape(X.shape[0], k)
 
 
 class UnscentedKalmanFilter(Estimator):
@@ -93,16 +93,13 @@ class UnscentedKalmanFilter(Estimator):
         # _f / _h: points (k, n) -> (k, n) / (k, p); _fz: points of z = [x; w] (k, n + g) -> f(x, u) + G w.
         # The default linear ones need no reshaping, and _fz is then one product with [A G]'. (ndarray.dot
         # throughout the step: half the call cost of @ on these small arrays.)
-        At, Ct, Gt = A.T, C.T, G.T
-        if f is None:
-            AGt = np.hstack([A, G]).T
-            self._f: Function = lambda X, u: X.dot(At) + B.dot(u)
-            self._fz: Function = lambda Z, u: Z.dot(AGt) + B.dot(u)
-        else:
-            fx = self._f = _points_function(f, vectorized, n)
-            self._fz = lambda Z, u: fx(Z[:, :n], u) + Z[:, n:].dot(Gt)
-        self._h: Function = (lambda X, u: X.dot(Ct) + D.dot(u)) if h is None else \
-            _points_function(h, vectorized, self.p)
+        # They are bound methods (as cheap to call as closures, and they pickle and deep-copy with the
+        # filter: a UKF pickles whenever the user's functions do).
+        self._At, self._AGt, self._Ct, self._Gt, self._B, self._D = A.T, np.hstack([A, G]).T, C.T, G.T, B, D
+        self._user_f, self._user_h, self._vectorized = f, h, vectorized
+        self._f: Function = self._linear_f if f is None else self._points_f
+        self._fz: Function = self._linear_fz if f is None else self._points_fz
+        self._h: Function = self._linear_h if h is None else self._points_h
         self._G, self._Q, self._R, self._N = G, sys.Q, sys.R, sys.N
         self._corr = sys.correlated
         GQG = G @ sys.Q @ G.T
@@ -117,6 +114,25 @@ class UnscentedKalmanFilter(Estimator):
             self._z_prior, self._Pz_prior = np.zeros(L), np.zeros((L, L))   # [x; 0], [[P, 0], [0, Q]]
             self._Pz_prior[n:, n:] = 0.5 * (sys.Q + sys.Q.T)
         self.reset()
+
+    def _linear_f(self, X: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return X.dot(self._At) + self._B.dot(u)
+
+    def _linear_fz(self, Z: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return Z.dot(self._AGt) + self._B.dot(u)
+
+    def _linear_h(self, X: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return X.dot(self._Ct) + self._D.dot(u)
+
+    def _points_f(self, X: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return on_points(self._user_f, X, u, self._vectorized, self.n)
+
+    def _points_fz(self, Z: np.ndarray, u: np.ndarray) -> np.ndarray:
+        n = self.n
+        return on_points(self._user_f, Z[:, :n], u, self._vectorized, n) + Z[:, n:].dot(self._Gt)
+
+    def _points_h(self, X: np.ndarray, u: np.ndarray) -> np.ndarray:
+        return on_points(self._user_h, X, u, self._vectorized, self.p)
 
     def reset(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
         self._x = (self.system.x0 if x0 is None else np.asarray(x0, dtype=float).reshape(self.n)).copy()
