@@ -309,7 +309,7 @@ def run(repeats: int = 3, T: int = T_SAMPLES) -> dict:
 def markdown(res: dict) -> str:
     """Markdown section of item 1."""
     rows = [[r["filter"], fmt(r["median_step_us"]),
-             f"{fmt(min(r['run_medians_us']))}-{fmt(max(r['run_medians_us']))}" if "run_medians_us" in r else "-",
+             f"{fmt(min(r['run_medians_us']))}-{fmt(max(r['run_medians_us']))}",
              fmt(r["p90_step_us"]), f"{r['flops_per_step']:,}",
              fmt(r["x_floor"]),
              "-" if r["max_rel_diff_vs_our_tv_kf"] is None else f"{r['max_rel_diff_vs_our_tv_kf']:.1e}"]

@@ -339,32 +339,24 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
                               "in callbacks (fraction of wall)", "waiting for data (fraction)"],
                              rows))
     if rep:
-        players = ["bag_player"]
         rows = []
         for r in rep["rows"]:
             if r["identical_to_rate1"] is None:
                 same = "-"
             else:
-                same = f"{r['segment_s']:g} s, {r['segment_steps_rate1']} steps: " + "; ".join(
-                    f"{p} " + ("yes" if r[f"segment_{p}"]["identical"] else
-                                      f"NO (max diff {fmt(r[f'segment_{p}']['max_abs_diff'])}, "
-                                      f"{r[f'segment_{p}']['late']} late)")
-                    for p in players if f"segment_{p}" in r)
-            cells = [r["bag"], r["node"]]
-            for player in players:
-                f = r.get(player, {"failed": "not run", "after_s": float("nan")})
-                if "failed" in f:
-                    cells += [f"fails after {fmt(f['after_s'])} s", "-"]
-                    continue
+                seg = r["segment_bag_player"]
+                same = f"{r['segment_s']:g} s, {r['segment_steps_rate1']} steps: bag_player " + (
+                    "yes" if seg["identical"] else f"NO (max diff {fmt(seg['max_abs_diff'])}, {seg['late']} late)")
+            f = r["bag_player"]
+            if "failed" in f:
+                cells = [f"fails after {fmt(f['after_s'])} s", "-"]
+            else:
                 late = "" if f["late"] is None else (f", {f['late']} late, {f.get('time_jumps')} time jumps, "
                                                      f"{f['corrections']}/{f['steps']} corrected")
-                cells += [f"{fmt(f['x_real_time'])}x ({fmt(f['node_span_s'])} s)",
-                          f"{f['messages']}/{f['expected']}{late}"]
-            rows.append(cells + [same])
-        head = ["bag", "node"]
-        for p in players:
-            head += [f"{p}: x real time (node wall s)", "messages (late, time jumps, corrected steps)"]
-        kinds = sorted({r["bag_player"].get("executor") or "?" for r in rep["rows"] if "bag_player" in r})
+                cells = [f"{fmt(f['x_real_time'])}x ({fmt(f['node_span_s'])} s)", f"{f['messages']}/{f['expected']}{late}"]
+            rows.append([r["bag"], r["node"], *cells, same])
+        head = ["bag", "node", "bag_player: x real time (node wall s)", "messages (late, time jumps, corrected steps)"]
+        kinds = sorted({r["bag_player"].get("executor") or "?" for r in rep["rows"]})
         parts.append(f"### 3. Replay at --rate 0 (x real time = data s / node wall s; nodes spun by the "
                      f"{', '.join(kinds)} executor)\n\n"
                      + table(head + ["segment at rate 0 identical to rate 1"], rows))

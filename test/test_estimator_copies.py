@@ -37,6 +37,9 @@ def test_a_deep_copy_continues_exactly_as_the_original(kind, opts, steps_before)
     np.testing.assert_array_equal(est.P, twin.P)
 
 
+_LINSYS2 = load_model(LINSYS2)
+
+
 def _f_linsys2(x: np.ndarray, u: np.ndarray) -> np.ndarray:
     """A user f (module level, so it pickles): the LINSYS2 model's A x + B u."""
     return _LINSYS2.A @ x + _LINSYS2.B @ u
@@ -46,7 +49,6 @@ def _h_linsys2(x: np.ndarray, u: np.ndarray) -> np.ndarray:
     return _LINSYS2.C @ x + _LINSYS2.D @ u
 
 
-_LINSYS2 = load_model(LINSYS2)
 def _user_functions(kind: str) -> object:
     """The EKF (numerical Jacobians) or UKF with the model given as user f, h."""
     from kf_estimator.estimators.ekf import ExtendedKalmanFilter
@@ -61,8 +63,8 @@ PICKLE_CASES = CASES + [("ekf", "user functions"), ("ukf", "user functions")]
 
 @pytest.mark.parametrize("kind, opts", PICKLE_CASES)
 def test_an_unpickled_estimator_continues_exactly_as_the_original(kind, opts):
-    """Every estimator pickles (its default functions are module-level callables, not closures;
-    user functions when they pickle themselves) and the copy continues exactly."""
+    """Every estimator pickles (its default functions are bound methods, not closures; user
+    functions when they pickle themselves) and the copy continues exactly."""
     u, y, model = simulate_linsys2(40, seed=3)
     est = _user_functions(kind) if opts == "user functions" else build_estimator(kind, _LINSYS2, **opts)
     est.step(u[0], y[0])

@@ -261,7 +261,7 @@ def identifications(quick: bool) -> list[Identification]:
     mc = str(QUICK_MONTE_CARLO if quick else MONTE_CARLO)
     grey_uav = ("--method", "grey", "--structure", "uav_lateral", "--uncertainty", "--monte-carlo", mc)
     est, val = ("robot_arm_estimation",), "robot_arm_validation"
-    runs = [
+    return [
         Identification("seed000_linsys1", est, val, arm, ss + ("--domain", "continuous"),
                        "ss order 7, continuous (seed 000 linsys1)"),
         Identification("seed000_linsys2", est, val, arm, ss + ("--domain", "discrete"),
@@ -275,7 +275,6 @@ def identifications(quick: bool) -> list[Identification]:
         Identification("seed001_uav_lateral", ("uav_prbs1", "uav_prbs2"), "uav_prbs3", uav,
                        grey_uav + (() if quick else ("--order-sweep",)), "UAV lateral grey box (seed 001)"),
     ]
-    return runs
 
 
 def _identify_cmd(job: Job, ident: Identification) -> list[str]:
@@ -293,8 +292,9 @@ def step_identify(job: Job, parallel: int = 2, timeout: float = 900.0) -> None:
     """All identify runs, ``parallel`` processes at a time; reads each summary.json."""
     # longest first (measured): the PEM of the continuous ss model on full runs, the grey box on quick
     # ones, then the UAV grey box with its Monte-Carlo models
+    declared = identifications(job.quick)
     longest = ("seed000_greybox" if job.quick else "seed000_linsys1", "seed001_uav_lateral")
-    todo = sorted(identifications(job.quick), key=lambda r: (r.name not in longest, r.name != longest[0]))
+    todo = sorted(declared, key=lambda r: (r.name not in longest, r.name != longest[0]))
     running: list[tuple[Identification, subprocess.Popen, Any, float]] = []
     failures = []
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -335,7 +335,7 @@ def step_identify(job: Job, parallel: int = 2, timeout: float = 900.0) -> None:
     if failures:
         raise StepFailed("identify", "\n".join(failures))
     # the tables follow identifications(), not the order in which the processes happened to finish
-    order = [ident.name for ident in identifications(job.quick)]
+    order = [ident.name for ident in declared]
     job.models = {k: job.models[k] for k in order if k in job.models} | job.models
     job.identification = {k: job.identification[k] for k in order if k in job.identification} | job.identification
 

@@ -128,8 +128,7 @@ class UnscentedKalmanFilter(Estimator):
         return on_points(self._user_f, X, u, self._vectorized, self.n)
 
     def _points_fz(self, Z: np.ndarray, u: np.ndarray) -> np.ndarray:
-        n = self.n
-        return on_points(self._user_f, Z[:, :n], u, self._vectorized, n) + Z[:, n:].dot(self._Gt)
+        return self._points_f(Z[:, :self.n], u) + Z[:, self.n:].dot(self._Gt)
 
     def _points_h(self, X: np.ndarray, u: np.ndarray) -> np.ndarray:
         return on_points(self._user_h, X, u, self._vectorized, self.p)
