@@ -190,3 +190,54 @@ def test_optimal_proposal_needs_the_linear_measurement() -> None:
     with pytest.raises(ValueError, match="option 'proposal'"):
         ParticleFilter(m, particles=10, proposal="auxiliary")
     assert ParticleFilter(m, particles=10, h=lambda X, v: X @ m.C.T).proposal == "bootstrap"
+
+
+def test_forecast_of_the_linear_model_equals_the_propagated_particles() -> None:
+    """With the model's linear maps the forecast propagates the weighted mean only; the same filter
+    given the same maps as a user ``f`` (same random draws) propagates every particle. Checked after
+    each correction (the step's time update pending) and after each prediction, correlated noise."""
+    m = correlated_model()
+    u, y, _ = simulate_model(m, 40, seed=5)
+    f = lambda X, v: X @ m.A.T + v @ m.B.T          # noqa: E731
+    a = ParticleFilter(m, particles=200, seed=4)
+    b = ParticleFilter(m, particles=200, seed=4, f=f)
+    U = np.linspace(-1.0, 1.0, 6 * m.m).reshape(6, m.m)
+    for k in range(len(u)):
+        for est in (a, b):
+            est.correct(y[k], u[k])
+        np.testing.assert_allclose(a.forecast(U, 6), b.forecast(U, 6), rtol=1e-9, atol=1e-12)
+        for est in (a, b):
+            est.predict(u[k])
+        np.testing.assert_allclose(a.forecast(u[k], 3), b.forecast(u[k], 3), rtol=1e-9, atol=1e-12)
+    assert a.forecast(u[0], 0).shape == (0, m.p)
+
+
+@pytest.mark.parametrize("proposal", ["optimal", "bootstrap"])
+def test_covariance_read_late_equals_covariance_read_at_once(proposal: str) -> None:
+    """The step's P is computed when first read: reading every step's P after the whole run (or on a
+    copy of the result) gives what reading it at once gives, and it is the weighted covariance of the
+    cloud (numpy's, with the mixture's component covariance for the optimal proposal)."""
+    import copy
+    import pickle
+
+    m = correlated_model()
+    u, y, _ = simulate_model(m, 80, seed=6)
+    a = ParticleFilter(m, particles=300, seed=1, proposal=proposal)
+    b = ParticleFilter(m, particles=300, seed=1, proposal=proposal)
+    at_once, late = [], []
+    for k in range(len(u)):
+        ra = a.correct(y[k], u[k])
+        at_once.append(ra.P.copy())
+        if proposal == "bootstrap" and a.weights is not a._uniform[0]:   # not resampled: the cloud is the estimate's
+            np.testing.assert_allclose(ra.P, np.cov(a.states.T, aweights=a.weights, bias=True), rtol=1e-9,
+                                       atol=1e-14)
+        a.predict(u[k])
+        late.append(b.correct(y[k], u[k]))
+        b.predict(u[k])
+    assert a.resamples > 5
+    for k, r in enumerate(late):
+        if k % 3 == 0:
+            r = pickle.loads(pickle.dumps(r))
+        elif k % 3 == 1:
+            r = copy.deepcopy(r)
+        np.testing.assert_array_equal(r.P, at_once[k])

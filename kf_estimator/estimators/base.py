@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -49,6 +50,37 @@ class StepResult:
     x: np.ndarray
     P: np.ndarray
     corrected: bool
+
+
+class CovarianceSource(Protocol):
+    """Where a :class:`DeferredCovarianceResult` reads its ``P`` (n, n) from, once."""
+
+    @property
+    def P(self) -> np.ndarray: ...
+
+
+class DeferredCovarianceResult(StepResult):
+    """A :class:`StepResult` whose ``P`` (n, n) is read from ``source.P`` on first access.
+
+    For estimators whose covariance is not part of their recursion (the particle filter: the
+    weighted cloud covariance is a quarter of its step, and the nodes never read it). Equal,
+    copied, pickled and assigned like a StepResult.
+    """
+
+    def __init__(self, source: CovarianceSource, **fields: object) -> None:
+        self._source = source
+        super().__init__(P=None, **fields)   # the dataclass __init__ assigns through the setter below
+
+    @property
+    def P(self) -> np.ndarray:  # type: ignore[override]
+        if self._P is None:
+            self._P = self._source.P
+            self._source = None
+        return self._P
+
+    @P.setter
+    def P(self, value: np.ndarray | None) -> None:
+        self._P = value
 
 
 @dataclass
@@ -154,6 +186,11 @@ class Estimator(ABC):
         self._u_last = u
         return u
 
+    def _uncorrected_result(self, y_pred: np.ndarray, S: np.ndarray) -> StepResult:
+        """The result of a step without a correction: y(k|j) (p,), its S (p, p), copies of the held x, P."""
+        return StepResult(y_pred=y_pred, innovation=np.full(self.p, np.nan), S=S, nis=float("nan"),
+                          n_measured=0, y_corr=y_pred, x=self.x.copy(), P=self.P.copy(), corrected=False)
+
     def step(self, u: np.ndarray | None, y: np.ndarray | None) -> StepResult:
         """One full step: predicted output, correction if ``y`` is given, prediction.
 
@@ -161,12 +198,7 @@ class Estimator(ABC):
         """
         u = self.clean_input(u)
         if y is None:
-            y_pred, S = self.output(u)
-            x = self.x.copy()
-            result = StepResult(
-                y_pred=y_pred, innovation=np.full(self.p, np.nan), S=S, nis=float("nan"),
-                n_measured=0, y_corr=y_pred, x=x, P=self.P.copy(), corrected=False,
-            )
+            result = self._uncorrected_result(*self.output(u))
         else:
             result = self.correct(np.asarray(y, dtype=float).reshape(self.p), u)
         self.predict(u)

@@ -200,3 +200,14 @@ def forecast_inputs(u: np.ndarray, horizon: int, m: int) -> np.ndarray:
     if U.shape != (max(horizon, 1), m) and U.shape != (horizon, m):
         raise ValueError(f"forecast inputs: expected shape ({m},) or ({horizon}, {m}), found {U.shape}")
     return U
+
+
+def linear_forecast(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, x: np.ndarray,
+                    U: np.ndarray) -> np.ndarray:
+    """Outputs (horizon, p) of ``x+ = A x + B u``, ``y = C x + D u`` from state ``x`` (n,) with the
+    inputs ``U`` (horizon, m) (from :func:`forecast_inputs`)."""
+    out = np.empty((U.shape[0], C.shape[0]))
+    for i in range(U.shape[0]):
+        out[i] = C @ x + D @ U[i]
+        x = A @ x + B @ U[i]
+    return out

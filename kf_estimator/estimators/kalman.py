@@ -36,7 +36,7 @@ from scipy.linalg import solve_discrete_lyapunov
 
 from ..model.statespace import StateSpaceModel
 from .base import Estimator, StepResult
-from .common import DiscreteSystem, discrete_system, forecast_inputs
+from .common import DiscreteSystem, discrete_system, forecast_inputs, linear_forecast
 from .design import SteadyStateDesign, dare_design
 from .gaussian import JosephStep, inverse_spd, joseph_correct, predict_covariance
 
@@ -419,9 +419,5 @@ class KalmanFilter(Estimator):
                 x += self._pending[1]
             elif self._pending[1].w_hat is not None:
                 x += self._G @ self._pending[1].w_hat
-        out = np.empty((horizon, self.p))
-        for i in range(horizon):
-            out[i] = self._C @ x + self._D @ U[i]
-            x = self._A @ x + self._B @ U[i]
-        return out
+        return linear_forecast(self._A, self._B, self._C, self._D, x, U[:horizon])
 

@@ -53,6 +53,11 @@ cloud redraws the particles from N(x0, P0) and counts ``health.resets``; the fre
 prior of the next step (a reset inside ``correct`` skips that step's prediction), so after its
 last reset the filter equals a fresh one started on the next step.
 
+Cost: the weighted cloud covariance P(k|k) is computed only when it is read (``StepResult.P``,
+``.P``; a resampling with regularisation needs it): the nodes never read it, and it is a fifth of
+the step. With the model's linear f and h, ``forecast`` propagates the weighted mean (the same
+numbers as propagating every particle).
+
 Reproducible: every random number comes from ``numpy.random.default_rng(seed)``; ``reset``
 re-seeds. ``f``/``h`` (vectorised: X (Np, n), u (m,) -> (Np, n) / (Np, p)) default to the
 sampled linear model. Rs must be positive definite.
@@ -65,8 +70,8 @@ from typing import Callable
 import numpy as np
 
 from ..model.statespace import StateSpaceModel
-from .base import Estimator, StepResult
-from .common import discrete_system, forecast_inputs
+from .base import DeferredCovarianceResult, Estimator, StepResult, _readonly_view
+from .common import discrete_system, forecast_inputs, linear_forecast
 from .design import psd_sqrt, robust_sqrt
 from .gaussian import inverse_spd
 
@@ -100,6 +105,28 @@ def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.nda
     counts[-1] = Np
     counts[1:] -= counts[:-1].copy()
     return np.repeat(np.arange(Np), counts)
+
+
+class CloudMoments:
+    """Weighted mean ``x`` (n,) of the mixture sum_i w_i N(X_i, extra) (``X`` (n, Np), ``w`` (Np,),
+    ``extra`` (n, n) or None) and, computed on its first read, its covariance ``P`` (n, n).
+    ``X`` and ``w`` are kept until then: they must not be changed in place."""
+
+    def __init__(self, X: np.ndarray, w: np.ndarray, extra: np.ndarray | None) -> None:
+        self.x = X.dot(w)
+        self._parts: tuple | None = (X, w, extra)
+        self._P: np.ndarray | None = None
+
+    @property
+    def P(self) -> np.ndarray:
+        if self._P is None:
+            X, w, extra = self._parts
+            dX = X - self.x[:, None]
+            P = (dX * w).dot(dX.T)   # (a Gram product dX dX' would be symmetric but is 3x slower here)
+            if extra is not None:
+                P += extra
+            self._P, self._parts = 0.5 * (P + P.T), None
+        return self._P
 
 
 class ParticleFilter(Estimator):
@@ -249,7 +276,7 @@ class ParticleFilter(Estimator):
         self._sig: tuple[bytes, int] | None = None   # None: the particles are points, else their noise key
         self._w, self._logw = self._uniform
         self._pending: tuple | None = None
-        self._stats: tuple | None = None
+        self._stats: CloudMoments | None = None
         self._restarted = False
 
     @property
@@ -273,27 +300,27 @@ class ParticleFilter(Estimator):
         """Effective sample size 1 / sum w^2."""
         return 1.0 / float(self._w @ self._w)
 
-    def _cloud(self, X: np.ndarray, extra: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """Weighted mean (n,) and covariance (n, n) of the mixture sum_i w_i N(X_i, extra)."""
-        x = X.dot(self._w)
-        dX = X - x[:, None]
-        P = (dX * self._w).dot(dX.T)   # (a Gram product dX dX' would be symmetric but is 3x slower here)
-        if extra is not None:
-            P += extra
-        return x, 0.5 * (P + P.T)
-
-    def _moments(self) -> tuple[np.ndarray, np.ndarray]:
+    def _moments(self) -> CloudMoments:
+        """The moments of the current cloud (or mixture)."""
         if self._stats is None:
-            self._stats = self._cloud(self._X, None if self._sig is None else self._sigma(self._sig)[0])
+            self._stats = CloudMoments(self._X, self._w, None if self._sig is None else self._sigma(self._sig)[0])
         return self._stats
 
     @property
     def x(self) -> np.ndarray:
-        return self._moments()[0]
+        return _readonly_view(self._moments().x)
 
     @property
     def P(self) -> np.ndarray:
-        return self._moments()[1]
+        return _readonly_view(self._moments().P)
+
+    def _result(self, moments: CloudMoments, **fields: object) -> DeferredCovarianceResult:
+        """The step's result with x = the moments' mean and P read from them when first used."""
+        return DeferredCovarianceResult(moments, x=moments.x, **fields)
+
+    def _uncorrected_result(self, y_pred: np.ndarray, S: np.ndarray) -> StepResult:
+        return self._result(self._moments(), y_pred=y_pred, innovation=np.full(self.p, np.nan), S=S,
+                            nis=float("nan"), n_measured=0, y_corr=y_pred, corrected=False)
 
     def _output_stats(self, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """y(k|k-1) (p,) and S (p, p) of the outputs Y (p, Np) of the particles (or means)."""
@@ -326,9 +353,7 @@ class ParticleFilter(Estimator):
         y_pred, S_full = self._output_stats(Y)
         self._pending = None
         if q == 0:
-            x, P = self._moments()
-            return StepResult(y_pred=y_pred, innovation=np.full(self.p, np.nan), S=S_full, nis=float("nan"),
-                              n_measured=0, y_corr=y_pred, x=x, P=P, corrected=False)
+            return self._uncorrected_result(y_pred, S_full)
         Ri, mean_map = self._mask_terms(mask)
         if sig is None:
             Si, L, F, post = Ri, None, None, None
@@ -348,9 +373,7 @@ class ParticleFilter(Estimator):
         if not math.isfinite(top):   # no particle explains y (or y overflows): divergence guard
             self.reset_diverged()
             self._restarted = True   # the fresh cloud is the prior of the NEXT step: no predict now
-            x, P = self._moments()
-            return StepResult(y_pred=y_pred, innovation=np.full(self.p, np.nan), S=S_full, nis=float("nan"),
-                              n_measured=0, y_corr=y_pred, x=x, P=P, corrected=False)
+            return self._uncorrected_result(y_pred, S_full)
         logw -= top
         w = np.exp(logw)
         total = float(w.sum())
@@ -358,7 +381,8 @@ class ParticleFilter(Estimator):
         logw -= math.log(total)
         self._w, self._logw = w, logw
         X = self._X if L is None else self._X + L.dot(V)   # posterior means of the particles
-        x, P = self._cloud(X, post)
+        moments = CloudMoments(X, w, post)   # X is not changed in place below
+        x = moments.x
         y_corr = (self._C @ x + (self._D @ u if self._has_D else 0.0)) if sig is not None else Y @ w
         e = ys - (y_pred if full else y_pred[mask])
         S = S_full if full else S_full[np.ix_(mask, mask)]
@@ -377,12 +401,12 @@ class ParticleFilter(Estimator):
             self.resamples += 1
         moved = L is not None   # then V and A X no longer belong to the particles
         if resampled and self.bandwidth > 0.0:
-            X = self._roughen(X, x, P, post)
+            X = self._roughen(X, x, moments.P, post)
             moved = True
         elif F is not None and F.shape[1]:
-            X += F.dot(self._normals(F.shape[1]))
+            X = X + F.dot(self._normals(F.shape[1]))
         self._X, self._sig = X, None
-        self._stats = (x, P)   # the step's estimate (before resampling: the lower variance one)
+        self._stats = moments   # the step's estimate (before resampling: the lower variance one)
         if moved:   # the residuals of the drawn particles (decorrelation) and A X are recomputed
             AX = None
             if self._corr:
@@ -394,8 +418,8 @@ class ParticleFilter(Estimator):
         else:
             innovation = np.full(self.p, np.nan)
             innovation[mask] = e
-        return StepResult(y_pred=y_pred, innovation=innovation, S=S_full, nis=nis, n_measured=q,
-                          y_corr=y_corr, x=x, P=P, corrected=True)
+        return self._result(moments, y_pred=y_pred, innovation=innovation, S=S_full, nis=nis, n_measured=q,
+                            y_corr=y_corr, corrected=True)
 
     def _roughen(self, X: np.ndarray, x: np.ndarray, P: np.ndarray, post: np.ndarray | None) -> np.ndarray:
         """Regularisation kernel after a resampling (module docstring) on the resampled particle
@@ -438,8 +462,17 @@ class ParticleFilter(Estimator):
 
     def forecast(self, u: np.ndarray, horizon: int) -> np.ndarray:
         """Weighted-mean outputs of the next ``horizon`` steps (horizon, p), noise-free propagation of
-        the particles (or mixture means)."""
+        the particles (or mixture means); with the linear model, that of their weighted mean (the same
+        numbers, n instead of n x Np per step)."""
         U = forecast_inputs(u, horizon, self.m)
+        if self._f is None and self._h is None:
+            x = self._X.dot(self._w)
+            if self._pending is not None:
+                V, mean_map = self._pending[:2]
+                x = self._A @ x + self._B @ U[0]
+                if mean_map is not None:
+                    x += mean_map @ V.dot(self._w)
+            return linear_forecast(self._A, self._B, self._C, self._D, x, U[:horizon])
         X = self._X
         if self._pending is not None:
             V, mean_map, _, AX = self._pending
