@@ -46,8 +46,9 @@ UAV_PARAMS = {
     "outputs": ["/uav/position:point.y", "/uav/imu:linear_acceleration.y@world"],
 }
 ESTIMATOR_NODES = ("kalman", "ekf", "ukf", "pf")
+#: nodes of the memory runs: the bare echo node (its RSS is rclpy's and Fast DDS's alone) and ours
+MEMORY_NODES = ("echo", "kalman", "pf")
 #: nodes replayed per bag (the UAV EKF/UKF runs add minutes and nothing the arm runs do not show)
-MEMORY_NODES = ("kalman", "pf")
 REPLAY_NODES = {"robot_arm_validation": ESTIMATOR_NODES, "uav_prbs3": ("kalman", "pf")}
 #: executor of the replay runs (node_host --executor; auto = what the console scripts pick)
 REPLAY_EXECUTOR = os.environ.get("BENCH_REPLAY_EXECUTOR", "auto")
@@ -314,10 +315,15 @@ def memory() -> dict:
                      "rss_mid_mb": half, "rss_end_mb": end, "peak_rss_mb": r["rss_mb"]["peak"],
                      "growth_after_warmup_mb": (end - warm) if end is not None and warm is not None else None,
                      "rss_samples": s[::10]})
-    worst = max(r["growth_after_warmup_mb"] for r in rows)
+    ours = [r for r in rows if r["node"] != "echo"]
+    worst = max(r["growth_after_warmup_mb"] for r in ours)
+    echo = next(r["growth_after_warmup_mb"] for r in rows if r["node"] == "echo")
     return {"bag": bag.name, "rows": rows,
             "goals": {"no_growth_after_warmup": {"value": worst, "target": "< 5 MB over 9 minutes of data",
-                                                 "met": worst < 5.0}}}
+                                                 "met": worst < 5.0},
+                      "growth_after_warmup_of_the_echo_node": {
+                          "value": echo, "target": "information (the same replay through the bare rclpy node)",
+                          "met": None}}}
 
 
 def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:

@@ -35,12 +35,12 @@ RSS_EVERY = 1000
 
 
 def peak_rss_mb() -> float:
-    """Peak resident set size of this process image in MB (VmHWM: ru_maxrss would include the
-    parent's peak from before the exec)."""
+    """Peak resident set size of this process image in MB (VmHWM, in KiB: ru_maxrss would include
+    the parent's peak from before the exec)."""
     with open("/proc/self/status") as fh:
         for line in fh:
             if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1e3
+                return int(line.split()[1]) * 1024 / 1e6
     return float("nan")
 
 

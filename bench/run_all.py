@@ -85,7 +85,7 @@ def markdown(res: dict) -> str:
         for g, v in s.get("goals", {}).items():
             val = v["value"]
             goals.append([name, g.replace("_", " "), fmt(val) if isinstance(val, float) else val, v["target"],
-                          "met" if v["met"] else "**missed**"])
+                          "-" if v["met"] is None else "met" if v["met"] else "**missed**"])
     if goals:
         out.append("### Goals\n\n" + table(["item", "goal", "measured", "target", ""], goals) + "\n")
     if "filters" in sec:
