@@ -113,7 +113,7 @@ def replay(node: str, bag: Path, rate: float = 0.0, params: dict | None = None, 
     e = env()
     cmd = [PY, HOST, "--node", node, "--expect", str(count), "--out", str(out), "--ready", str(ready),
            "--timeout", str(timeout), "--executor", executor]
-    if node == "echo":
+    if node in ("echo", "sink"):
         cmd += [a for t in topics for a in ("--topic", t)]
     else:
         for k, v in {**COMMON_PARAMS, **(params or {})}.items():
@@ -222,6 +222,7 @@ def _full(res: dict) -> dict:
             "node_span_s": res["span_s"], "player_wall_s": res["player_wall_s"],
             "x_real_time": res["bag_seconds"] / res["span_s"],
             "x_real_time_player_wall": res["bag_seconds"] / res["player_wall_s"],
+            "cpu_us_per_message": 1e6 * res["cpu_s"] / max(res["received"], 1),
             "late": int(c["late"]) if "late" in c else None, "executor": res.get("executor"),
             "time_jumps": int(c["time_jumps"]) if "time_jumps" in c else None,
             "corrections": int(c["corrections"]) if "corrections" in c else None,
@@ -250,6 +251,11 @@ def _same_steps(a: np.ndarray, b: np.ndarray) -> dict:
             "identical": bool(same_shape and nan_same and diff == 0.0)}
 
 
+#: the replay rows of the peers: the bound of any subscriber through bag_player, the bare rclpy node
+PEER_LABELS = {"sink": "sink (raw subscriber doing nothing: bag_player's bound)",
+               "echo": "echo (bare rclpy node, typed messages)"}
+
+
 def replay_speed() -> dict:
     """Item 3: every full replay through bag_player and in one process (``replay``)."""
     cases = [("robot_arm_validation", BAGS / "robot_arm_validation", {}, 2.0),
@@ -257,11 +263,11 @@ def replay_speed() -> dict:
     rows = []
     for name, bag, params, seg_s in cases:
         seg = segment_bag(bag, OUT / "bags" / f"{name}_{seg_s:g}s", seg_s)
-        for node in ("echo", *REPLAY_NODES[name]):
-            row = {"bag": name, "node": "echo (bound for any rclpy node)" if node == "echo" else node,
+        for node in ("sink", "echo", *REPLAY_NODES[name]):
+            row = {"bag": name, "node": PEER_LABELS.get(node, node),
                    "bag_player": _full(replay(node, bag, 0.0, params, executor=REPLAY_EXECUTOR)),
                    "identical_to_rate1": None}
-            if node != "echo":
+            if node not in PEER_LABELS:
                 slow = replay(node, seg, 1.0, params, record=True, executor=REPLAY_EXECUTOR)
                 b = _steps(slow)
                 row.update(segment_s=seg_s, segment_steps_rate1=int(b.shape[0]) if b.size else 0,
@@ -355,13 +361,15 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
                     "yes" if seg["identical"] else f"NO (max diff {fmt(seg['max_abs_diff'])}, {seg['late']} late)")
             f = r["bag_player"]
             if "failed" in f:
-                cells = [f"fails after {fmt(f['after_s'])} s", "-"]
+                cells = [f"fails after {fmt(f['after_s'])} s", "-", "-"]
             else:
                 late = "" if f["late"] is None else (f", {f['late']} late, {f.get('time_jumps')} time jumps, "
                                                      f"{f['corrections']}/{f['steps']} corrected")
-                cells = [f"{fmt(f['x_real_time'])}x ({fmt(f['node_span_s'])} s)", f"{f['messages']}/{f['expected']}{late}"]
+                cells = [f"{fmt(f['x_real_time'])}x ({fmt(f['node_span_s'])} s)", fmt(f.get("cpu_us_per_message")),
+                         f"{f['messages']}/{f['expected']}{late}"]
             rows.append([r["bag"], r["node"], *cells, same])
-        head = ["bag", "node", "bag_player: x real time (node wall s)", "messages (late, time jumps, corrected steps)"]
+        head = ["bag", "node", "bag_player: x real time (node wall s)", "node CPU us per message (all threads)",
+                "messages (late, time jumps, corrected steps)"]
         kinds = sorted({r["bag_player"].get("executor") or "?" for r in rep["rows"]})
         parts.append(f"### 3. Replay at --rate 0 (x real time = data s / node wall s; nodes spun by the "
                      f"{', '.join(kinds)} executor)\n\n"

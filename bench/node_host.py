@@ -1,13 +1,14 @@
 """One node under test in its own process, instrumented from outside its code (items 2, 3, 5).
 
-``python bench/node_host.py --node {echo,kalman,pf,ekf,ukf} --expect N --out RESULT.json
+``python bench/node_host.py --node {echo,sink,kalman,pf,ekf,ukf} --expect N --out RESULT.json
 [--topic TOPIC:pkg/msg/Type ...] [--param NAME=YAML ...] [--record] [--executor KIND] [--bag BAG]``
 
 The node (echo or estimator alike) is spun by the executor its console script would use
 (:func:`kf_estimator.nodes.executor.make_executor`; ``--executor`` auto / events /
 single_threaded, default: ``KF_ESTIMATOR_EXECUTOR`` or auto), with spin_once as there. A subclass
-(kalman/pf/...) or the bare echo node (subscribe, publish the same message object on
-``/echo<topic>``) records, per subscription callback, the steady-clock time at entry and at
+(kalman/pf/...), the bare echo node (subscribe, publish the same message object on
+``/echo<topic>``) or the sink (raw subscriptions whose callback does nothing: what rclpy alone
+costs per received message, and how fast a player can feed anything) records, per subscription callback, the steady-clock time at entry and at
 return; latency = return of the last publish of a step (or of the echo) - entry of the
 callback that released it; idle = time in executor spins that ran no subscription callback
 (the node waiting for data); CPU = process CPU time (all threads) from the first message to the
@@ -88,6 +89,29 @@ class Probe:
             self.n_lat += 1
 
 
+#: the nodes that are not estimators (they take --topic)
+PEERS = ("echo", "sink")
+
+
+def sink_node(topics: list[tuple[str, str]], probe: Probe, context: Any) -> Any:
+    """Raw (CDR bytes) reliable keep-all subscriptions whose callback only records its times."""
+    from rclpy.node import Node
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    from kf_estimator.nodes.messages import import_type
+
+    node = Node("sink_node", context=context)
+    qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+
+    def cb(_: bytes) -> None:
+        probe.enter()
+        probe.leave()
+
+    for topic, type_name in topics:
+        node.create_subscription(import_type(type_name), topic, cb, qos, raw=True)
+    return node
+
+
 def echo_node(topics: list[tuple[str, str]], probe: Probe, context: Any) -> Any:
     """The bare rclpy echo node: for each topic, subscribe and publish the same message object."""
     from rclpy.node import Node
@@ -140,10 +164,10 @@ def estimator_node(kind: str, params: dict[str, Any], probe: Probe, context: Any
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--node", required=True, choices=("echo", "kalman", "pf", "ekf", "ukf"))
+    ap.add_argument("--node", required=True, choices=(*PEERS, "kalman", "pf", "ekf", "ukf"))
     ap.add_argument("--expect", type=int, required=True, help="messages to receive before stopping")
     ap.add_argument("--out", required=True)
-    ap.add_argument("--topic", action="append", default=[], help="echo: TOPIC:pkg/msg/Type")
+    ap.add_argument("--topic", action="append", default=[], help="echo / sink: TOPIC:pkg/msg/Type")
     ap.add_argument("--param", action="append", default=[], help="NAME=VALUE (YAML)")
     ap.add_argument("--record", action="store_true")
     ap.add_argument("--timeout", type=float, default=600.0)
@@ -163,15 +187,16 @@ def main(argv: list[str] | None = None) -> int:
     ctx = Context()
     rclpy.init(context=ctx)
     rss0 = rss_mb()
-    if args.node == "echo":
-        node = echo_node([tuple(t.rsplit(":", 1)) for t in args.topic], probe, ctx)
+    if args.node in PEERS:
+        node = (echo_node if args.node == "echo" else sink_node)([tuple(t.rsplit(":", 1)) for t in args.topic],
+                                                                 probe, ctx)
     else:
         params = {}
         for p in args.param:
             k, v = p.split("=", 1)
             params[k] = yaml.safe_load(v)
         node = estimator_node(args.node, params, probe, ctx)
-    ex, executor_kind = make_executor(ctx, args.executor, timers=args.node != "echo" and node.values["mode"] == "timer")
+    ex, executor_kind = make_executor(ctx, args.executor, timers=args.node not in PEERS and node.values["mode"] == "timer")
     ex.add_node(node)
     rss_ready = rss_mb()
     peak_ready = peak_rss_mb()
@@ -192,11 +217,11 @@ def main(argv: list[str] | None = None) -> int:
         if probe.n == n0 and probe.first is not None:
             idle += clock() - t0
     timed_out = probe.n < args.expect
-    if args.node != "echo":
+    if args.node not in PEERS:
         probe.t_in = None
         node.flush()
     cpu = time.process_time() - probe.cpu0   # all threads of the process (executor + DDS) since the first message
-    summary = node.summary() if args.node != "echo" else ""
+    summary = node.summary() if args.node not in PEERS else ""
     ns = max(probe.last_end - (probe.first or 0), 1)
     lat = np.sort(probe.latency[:probe.n_lat])
 
