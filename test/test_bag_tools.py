@@ -311,6 +311,36 @@ def test_three_processes_validation_fit_equals_the_core(tmp_path, ros_context, e
     print(f"correction_every={every}: node fit {fit_node:.6f} %, core fit {fit_core:.6f} %")
 
 
+def test_node_exit_waits_for_reliable_subscribers_at_most_its_bound(tmp_path, short_bag):
+    """At exit a node waits until its reliable subscribers acknowledged its outputs, at most
+    EXIT_DELIVERY_S: a recorder frozen with SIGSTOP (it cannot acknowledge) holds the node's exit
+    for that bound, with a warning (what it did not acknowledge is lost with the node's writers)."""
+    from kf_estimator.nodes.base import EXIT_DELIVERY_S
+
+    bag, _, _ = short_bag
+    params = tmp_path / "kalman.yaml"
+    params.write_text("/**:\n  ros__parameters:\n    qos: reliable\n    qos_depth: 0\n")
+    rec = Proc("kf_estimator.tools.bag_recorder", str(tmp_path / "recorded"), "--topics", PREDICTED)
+    node = Proc("kf_estimator.nodes.kalman_node", "--ros-args", "--params-file", str(params))
+    try:
+        assert rec.wait_line(f"recording {PREDICTED}", 30), rec.text() + node.text()
+        rec.p.send_signal(signal.SIGSTOP)
+        play = player(str(bag), "--rate", "0", "--wait-for-subscribers", "1")
+        assert play.returncode == 0, play.stderr
+        t0 = time.monotonic()
+        node_rc = node.stop()
+        held = time.monotonic() - t0
+        rec.p.send_signal(signal.SIGCONT)
+    finally:
+        if rec.p.poll() is None:
+            rec.p.send_signal(signal.SIGCONT)
+        node.stop()
+        rec_rc = rec.stop()
+    assert node_rc == 0 and rec_rc == 0, node.text() + rec.text()
+    assert "did not acknowledge every output" in node.text(), node.text()
+    assert EXIT_DELIVERY_S - 0.2 <= held < EXIT_DELIVERY_S + 8.0, held
+
+
 def test_default_parameters_give_the_same_numbers_at_rate_0_and_1(ros_context, executor, tmp_path):
     """Cross-topic arrival skew does not matter (per-topic watermark): one 1000-step bag (2000 messages)
     replayed at rate 0 and rate 1 into kalman_nodes with the default time parameters (reorder_window,

@@ -65,6 +65,7 @@ import numpy as np
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.duration import Duration
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy_impl
 from rclpy.node import Node
@@ -82,6 +83,7 @@ from ..estimators.multirate import is_correction_step
 from ..model.model_file import ModelFileError, load_model
 from ..model.statespace import StateSpaceModel
 from ..share import share_path
+from ..tools.ros_env import fast_acknowledgements
 from . import messages
 from .diagnostics import Counters, NISWindow, RateMeter, StepTimer
 from .executor import ExecutorChoiceError, make_executor
@@ -789,6 +791,19 @@ class EstimatorNode(Node):
                 out.append(f"{group.topic} is published as {', '.join(others)}, expected {group.type_name}")
         return out
 
+    def wait_for_delivery(self, timeout_s: float) -> bool:
+        """Wait, at most ``timeout_s`` seconds in all, until every reliable subscriber acknowledged
+        everything this node's reliable publishers sent (nothing to wait for with best-effort
+        QoS); True when all did. At exit, so that a recorder loses no step the node published."""
+        deadline = time.monotonic() + timeout_s
+        for pub in self.publishers:
+            if pub.qos_profile.reliability != ReliabilityPolicy.RELIABLE:
+                continue
+            left = deadline - time.monotonic()
+            if left <= 0.0 or not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+                return False
+        return True
+
     def summary(self) -> str:
         """One line of message accounting for the log at exit."""
         v = self.diagnostic_values()
@@ -908,6 +923,11 @@ def stop_node(node: EstimatorNode | None, executor: Any) -> None:
         rclpy.shutdown()
 
 
+#: heartbeat of the console scripts' reliable publishers, and their wait for acknowledgements at exit (s)
+EXIT_HEARTBEAT_S = 0.05
+EXIT_DELIVERY_S = 2.0
+
+
 def run_node(cls: type[EstimatorNode], argv: Sequence[str] | None = None) -> int:
     """Console-script main: start ROS, build the node, spin until SIGINT/SIGTERM; exit code.
 
@@ -915,6 +935,8 @@ def run_node(cls: type[EstimatorNode], argv: Sequence[str] | None = None) -> int
     by default rclpy's EventsExecutor in ``mode: data`` when this rclpy has one, else and in
     ``mode: timer`` the SingleThreadedExecutor).
 
+    On SIGINT/SIGTERM the node processes its reorder buffer, publishes /diagnostics, waits up to
+    EXIT_DELIVERY_S for its reliable subscribers' acknowledgements and prints its accounting.
     Start-up errors (bad parameter, params file, model file) print one line and return 2.
     """
     args = list(sys.argv if argv is None else argv)
@@ -923,6 +945,10 @@ def run_node(cls: type[EstimatorNode], argv: Sequence[str] | None = None) -> int
     if problem:
         print(f"{prog}: error: {problem}", file=sys.stderr)
         return 2
+    # reliable outputs: a sample the transport dropped is repaired within a heartbeat (with Fast
+    # DDS's default 3 s a recorder once missed 1,061 of 2,000 predictions of a node stopped 0.5 s
+    # after a burst)
+    fast_acknowledgements(EXIT_HEARTBEAT_S)
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # rclpy reports a bad params file / ROS argument here
@@ -945,6 +971,9 @@ def run_node(cls: type[EstimatorNode], argv: Sequence[str] | None = None) -> int
         node.publish_diagnostics()
         for _ in range(5):
             executor.spin_once(timeout_sec=0.0)
+        if not node.wait_for_delivery(EXIT_DELIVERY_S):
+            node.get_logger().warning(f"reliable subscribers did not acknowledge every output within "
+                                      f"{EXIT_DELIVERY_S:g} s of the stop")
         print(f"{prog}: {node.summary()}", file=sys.stderr, flush=True)
         return 0
     finally:

@@ -40,7 +40,8 @@ FAST_ACK_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
 def fast_acknowledgements(heartbeat_s: float = 0.02) -> None:
     """Fast DDS: a writer heartbeat of ``heartbeat_s`` seconds (< 1; Fast DDS default 3 s), so that
     waiting for acknowledgements (the player's bounded lead at --rate 0, the end of a lossless
-    replay) takes about one heartbeat. Call before rclpy.init; keeps a user's own
+    replay, a node's exit) and the repair of a sample the transport dropped take about one
+    heartbeat. Call before rclpy.init; keeps a user's own
     FASTDDS_DEFAULT_PROFILES_FILE and does nothing for another RMW."""
     if os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE") or "fastrtps" not in os.environ.get(
             "RMW_IMPLEMENTATION", "rmw_fastrtps_cpp"):
