@@ -113,7 +113,7 @@ def replay(node: str, bag: Path, rate: float = 0.0, params: dict | None = None, 
     e = env()
     cmd = [PY, HOST, "--node", node, "--expect", str(count), "--out", str(out), "--ready", str(ready),
            "--timeout", str(timeout), "--executor", executor]
-    if node in ("echo", "sink"):
+    if node in PEER_LABELS:
         cmd += [a for t in topics for a in ("--topic", t)]
     else:
         for k, v in {**COMMON_PARAMS, **(params or {})}.items():

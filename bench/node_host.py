@@ -4,20 +4,21 @@
 [--topic TOPIC:pkg/msg/Type ...] [--param NAME=YAML ...] [--record] [--executor KIND] [--bag BAG]``
 
 The node (echo or estimator alike) is spun by the executor its console script would use
-(:func:`kf_estimator.nodes.executor.make_executor`; ``--executor`` auto / events /
-single_threaded, default: ``KF_ESTIMATOR_EXECUTOR`` or auto), with spin_once as there. A subclass
-(kalman/pf/...), the bare echo node (subscribe, publish the same message object on
-``/echo<topic>``) or the sink (raw subscriptions whose callback does nothing: what rclpy alone
-costs per received message, and how fast a player can feed anything) records, per subscription callback, the steady-clock time at entry and at
-return; latency = return of the last publish of a step (or of the echo) - entry of the
-callback that released it; idle = time in executor spins that ran no subscription callback
-(the node waiting for data); CPU = process CPU time (all threads) from the first message to the
-end, so messages per CPU second compares nodes independently of how fast the player feeds them. RSS (``/proc/self/statm``) is sampled every 1000 messages and the
-peak is VmHWM of ``/proc/self/status``. It stops once ``--expect`` messages were received
-(then flushes the reorder buffer) or after ``--timeout`` seconds; ``--record`` keeps the
-published prediction / innovation / std per step (stamp ns) for the identity checks. ``--bag``
-feeds a bag in this process (the ``replay`` command's ``feed_bag``: deserialised messages handed
-to the node's subscription callbacks) instead of waiting for a player.
+(:func:`kf_estimator.nodes.executor.make_executor`; ``--executor`` auto / events / single_threaded,
+default: ``KF_ESTIMATOR_EXECUTOR`` or auto), with spin_once as there. A subclass (kalman/pf/...),
+the bare echo node (subscribe, publish the same message object on ``/echo<topic>``) or the sink (raw
+subscriptions whose callback does nothing: what rclpy alone costs per received message, and how fast
+a player can feed anything) records, per subscription callback, the steady-clock time at entry and
+at return; latency = return of the last publish of a step (or of the echo) - entry of the callback
+that released it; idle = time in executor spins that ran no subscription callback (the node waiting
+for data); CPU = process CPU time (all threads) from the first message to the end, so messages per
+CPU second compares nodes independently of how fast the player feeds them. RSS
+(``/proc/self/statm``) is sampled every 1000 messages and the peak is VmHWM of
+``/proc/self/status``. It stops once ``--expect`` messages were received (then flushes the reorder
+buffer) or after ``--timeout`` seconds; ``--record`` keeps the published prediction / innovation /
+std per step (stamp ns) for the identity checks. ``--bag`` feeds a bag in this process (the
+``replay`` command's ``feed_bag``: deserialised messages handed to the node's subscription
+callbacks) instead of waiting for a player.
 """
 from __future__ import annotations
 

@@ -63,8 +63,8 @@ class DeferredCovarianceResult(StepResult):
     """A :class:`StepResult` whose ``P`` (n, n) is read from ``source.P`` on first access.
 
     For estimators whose covariance is not part of their recursion (the particle filter: the
-    weighted cloud covariance is a quarter of its step, and the nodes never read it). Equal,
-    copied, pickled and assigned like a StepResult.
+    weighted cloud covariance is about a fifth of its step, and the nodes never read it). Read,
+    assigned, copied and pickled like a StepResult.
     """
 
     def __init__(self, source: CovarianceSource, **fields: object) -> None:

@@ -54,8 +54,8 @@ prior of the next step (a reset inside ``correct`` skips that step's prediction)
 last reset the filter equals a fresh one started on the next step.
 
 Cost: the weighted cloud covariance P(k|k) is computed only when it is read (``StepResult.P``,
-``.P``; a resampling with regularisation needs it): the nodes never read it, and it is a fifth of
-the step. With the model's linear f and h, ``forecast`` propagates the weighted mean (the same
+``.P``; a resampling with regularisation needs it): the nodes never read it, and it is about a
+fifth of the step. With the model's linear f and h, ``forecast`` propagates the weighted mean (the same
 numbers as propagating every particle).
 
 Reproducible: every random number comes from ``numpy.random.default_rng(seed)``; ``reset``

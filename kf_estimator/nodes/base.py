@@ -923,8 +923,9 @@ def stop_node(node: EstimatorNode | None, executor: Any) -> None:
         rclpy.shutdown()
 
 
-#: heartbeat of the console scripts' reliable publishers, and their wait for acknowledgements at exit (s)
-EXIT_HEARTBEAT_S = 0.05
+#: heartbeat of the console scripts' reliable publishers (s)
+NODE_HEARTBEAT_S = 0.05
+#: their longest wait for the reliable subscribers' acknowledgements at exit (s)
 EXIT_DELIVERY_S = 2.0
 
 
@@ -948,7 +949,7 @@ def run_node(cls: type[EstimatorNode], argv: Sequence[str] | None = None) -> int
     # reliable outputs: a sample the transport dropped is repaired within a heartbeat (with Fast
     # DDS's default 3 s a recorder once missed 1,061 of 2,000 predictions of a node stopped 0.5 s
     # after a burst)
-    fast_acknowledgements(EXIT_HEARTBEAT_S)
+    fast_acknowledgements(NODE_HEARTBEAT_S)
     try:
         rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     except Exception as exc:  # rclpy reports a bad params file / ROS argument here
