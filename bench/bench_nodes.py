@@ -365,7 +365,7 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
             else:
                 late = "" if f["late"] is None else (f", {f['late']} late, {f.get('time_jumps')} time jumps, "
                                                      f"{f['corrections']}/{f['steps']} corrected")
-                cells = [f"{fmt(f['x_real_time'])}x ({fmt(f['node_span_s'])} s)", fmt(f.get("cpu_us_per_message")),
+                cells = [f"{fmt(f['x_real_time'])}x ({fmt(f['node_span_s'])} s)", fmt(f["cpu_us_per_message"]),
                          f"{f['messages']}/{f['expected']}{late}"]
             rows.append([r["bag"], r["node"], *cells, same])
         head = ["bag", "node", "bag_player: x real time (node wall s)", "node CPU us per message (all threads)",
