@@ -41,17 +41,3 @@ def segment_bag(src: Path, path: Path, seconds: float) -> Path:
         path.parent.mkdir(parents=True, exist_ok=True)
         trim_bag(src, path, seconds)
     return path
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with Reader(src) as reader:
-        end = reader.start_time + int(round(seconds * 1e9))
-        writer = Writer(path, version=8)
-        with writer:
-            conns = {}
-            for c in reader.connections:
-                profiles = getattr(c.ext, "offered_qos_profiles", None) or []
-                conns[c.id] = writer.add_connection(c.topic, c.msgtype, msgdef=c.msgdef.data,
-                                                    rihs01=c.digest, offered_qos_profiles=profiles)
-            for c, stamp, raw in reader.messages():
-                if stamp < end:
-                    writer.write(conns[c.id], stamp, raw)
-    return path

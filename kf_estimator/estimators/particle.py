@@ -58,7 +58,8 @@ Cost: the weighted cloud covariance P(k|k) is computed only when it is read (``S
 fifth of the step. With the model's linear f and h, ``forecast`` propagates the weighted mean (the same
 numbers as propagating every particle).
 
-Reproducible: every random number comes from ``numpy.random.default_rng(seed)``; ``reset``
+Reproducible: every random number comes from ``numpy.random.Generator(numpy.random.SFC64(seed))``
+(SFC64: its normals cost about a fifth less than those of the default PCG64 here); ``reset``
 re-seeds. ``f``/``h`` (vectorised: X (Np, n), u (m,) -> (Np, n) / (Np, p)) default to the
 sampled linear model. Rs must be positive definite.
 """
@@ -108,24 +109,36 @@ def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.nda
 
 
 class CloudMoments:
-    """Weighted mean ``x`` (n,) of the mixture sum_i w_i N(X_i, extra) (``X`` (n, Np), ``w`` (Np,),
-    ``extra`` (n, n) or None) and, computed on its first read, its covariance ``P`` (n, n).
-    ``X`` and ``w`` are kept until then: they must not be changed in place."""
+    """Weighted mean ``x`` (n,) of the mixture sum_i w_i N(M_i, extra) of the means ``M = X + L V``
+    (``X`` (n, Np), ``w`` (Np,), ``extra`` (n, n) or None, ``shift`` = (L (n, q), V (q, Np)) or None:
+    M = X), and, formed on their first read, ``means`` M (n, Np) and the covariance ``P`` (n, n).
+    ``X``, ``L`` and ``V`` are kept until then: they must not be changed in place."""
 
-    def __init__(self, X: np.ndarray, w: np.ndarray, extra: np.ndarray | None) -> None:
+    def __init__(self, X: np.ndarray, w: np.ndarray, extra: np.ndarray | None,
+                 shift: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         self.x = X.dot(w)
-        self._parts: tuple | None = (X, w, extra)
+        if shift is not None:
+            self.x += shift[0].dot(shift[1].dot(w))
+        self._parts: tuple | None = (X, w, extra, shift)
+        self._means: np.ndarray | None = X if shift is None else None
         self._P: np.ndarray | None = None
+
+    @property
+    def means(self) -> np.ndarray:
+        if self._means is None:
+            X, _, _, (L, V) = self._parts
+            self._means = X + L.dot(V)
+        return self._means
 
     @property
     def P(self) -> np.ndarray:
         if self._P is None:
-            X, w, extra = self._parts
-            dX = X - self.x[:, None]
+            dX = self.means - self.x[:, None]
+            _, w, extra, _ = self._parts
             P = (dX * w).dot(dX.T)   # (a Gram product dX dX' would be symmetric but is 3x slower here)
             if extra is not None:
                 P += extra
-            self._P, self._parts = 0.5 * (P + P.T), None
+            self._P, self._parts, self._means = 0.5 * (P + P.T), None, None
         return self._P
 
 
@@ -213,10 +226,13 @@ class ParticleFilter(Estimator):
             return out
         return np.asarray(self._f(X.T, u), dtype=float).reshape(X.shape[1], self.n).T.copy()
 
-    def _normals(self, rows: int) -> np.ndarray:
-        """(rows, Np) standard normals from the seeded generator. (Drawing blocks for several steps
-        saves nothing: ~10 ns per normal against ~1 us per call, and a block refill is a latency spike.)"""
-        return self._rng.standard_normal((rows, self.particles))
+    def _normals(self, rows: int, out: np.ndarray | None = None) -> np.ndarray:
+        """(rows, Np) standard normals from the seeded generator (written into ``out`` when given,
+        C-contiguous). (Drawing blocks for several steps saves nothing: ~10 ns per normal against
+        ~1 us per call, and a block refill is a latency spike.)"""
+        if out is None:
+            return self._rng.standard_normal((rows, self.particles))
+        return self._rng.standard_normal(out=out)
 
     # -- cached noise terms ----------------------------------------------------------------
     def _mask_terms(self, mask: np.ndarray) -> tuple:
@@ -248,8 +264,8 @@ class ParticleFilter(Estimator):
         return t
 
     def _gain(self, key: tuple[bytes, int], mask: np.ndarray) -> tuple:
-        """(S^-1 (q, q), L (n, q), posterior factor (n, r), C Sigma C' + R (p, p), posterior Sigma (n, n))
-        of the optimal proposal for the noise ``key`` and measurement ``mask``."""
+        """(S^-1 (q, q), L (n, q), posterior factor F (n, r), C Sigma C' + R (p, p), posterior Sigma (n, n),
+        [L F] (n, q + r)) of the optimal proposal for the noise ``key`` and measurement ``mask``."""
         gk = key + (mask.tobytes(),)
         t = self._gain_cache.get(gk)
         if t is None:
@@ -262,13 +278,14 @@ class ParticleFilter(Estimator):
             post = IL @ Sig @ IL.T + L @ self._R[np.ix_(mask, mask)] @ L.T
             post = 0.5 * (post + post.T)
             CSC = self._C @ Sig @ self._C.T + self._R
-            t = self._gain_cache[gk] = (Si, L, reduced_factor(post, self._noise_scale), 0.5 * (CSC + CSC.T), post)
+            F = reduced_factor(post, self._noise_scale)
+            t = self._gain_cache[gk] = (Si, L, F, 0.5 * (CSC + CSC.T), post, np.hstack([L, F]))
         return t
 
     # -- interface ---------------------------------------------------------------------
     def reset(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
         """Draw fresh particles from N(x0, P0) (the model's unless given) with the re-seeded generator."""
-        self._rng = np.random.default_rng(self.seed)
+        self._rng = np.random.Generator(np.random.SFC64(self.seed))
         x0 = self.system.x0 if x0 is None else np.asarray(x0, dtype=float).reshape(self.n)
         P0 = self.system.P0 if P0 is None else np.asarray(P0, dtype=float).reshape(self.n, self.n)
         L = psd_sqrt(P0)
@@ -344,7 +361,7 @@ class ParticleFilter(Estimator):
     def correct(self, y: np.ndarray, u: np.ndarray) -> StepResult:
         y = np.asarray(y, dtype=float).reshape(self.p)
         u = np.asarray(u, dtype=float).reshape(self.m)
-        finite = math.isfinite(float(y @ y))
+        finite = math.isfinite(sum(y.tolist()))   # fast path (the sum overflows only past 1e308)
         mask = self._all if finite else np.isfinite(y)
         q = self.p if finite else int(mask.sum())
         self.health.nonfinite_measurements += self.p - q
@@ -356,9 +373,9 @@ class ParticleFilter(Estimator):
             return self._uncorrected_result(y_pred, S_full)
         Ri, mean_map = self._mask_terms(mask)
         if sig is None:
-            Si, L, F, post = Ri, None, None, None
+            Si, L, F, post, LF = Ri, None, None, None, None
         else:
-            Si, L, F, _, post = self._gain(sig, mask)
+            Si, L, F, _, post, LF = self._gain(sig, mask)
         full = q == self.p
         ys = y if full else y[mask]
         V = ys[:, None] - (Y if full else Y[mask])                 # (q, Np) per-particle residuals
@@ -368,7 +385,8 @@ class ParticleFilter(Estimator):
             loglik *= -0.5 * Si[0, 0]
         else:
             loglik = -0.5 * np.sum((Si @ V) * V, axis=0)
-        logw = self._logw + loglik
+        # equal weights (after a resampling) add a constant that the normalisation removes
+        logw = loglik if self._logw is self._uniform[1] else self._logw + loglik
         top = float(logw.max())
         if not math.isfinite(top):   # no particle explains y (or y overflows): divergence guard
             self.reset_diverged()
@@ -380,31 +398,38 @@ class ParticleFilter(Estimator):
         w /= total
         logw -= math.log(total)
         self._w, self._logw = w, logw
-        X = self._X if L is None else self._X + L.dot(V)   # posterior means of the particles
-        moments = CloudMoments(X, w, post)   # X is not changed in place below
+        # the particles' posterior means X + L V are formed only when read (resampling, P)
+        moments = CloudMoments(self._X, w, post, None if L is None else (L, V))
         x = moments.x
         y_corr = (self._C @ x + (self._D @ u if self._has_D else 0.0)) if sig is not None else Y @ w
         e = ys - (y_pred if full else y_pred[mask])
         S = S_full if full else S_full[np.ix_(mask, mask)]
-        nis = float(e @ e) / float(S[0, 0]) if q == 1 else float(e @ inverse_spd(S) @ e)
+        nis = float(e[0]) ** 2 / float(S[0, 0]) if q == 1 else float(e @ inverse_spd(S) @ e)
         resampled = 1.0 / float(w @ w) < self.resample_threshold * self.particles
+        moved = L is not None   # then V and A X no longer belong to the particles
         if resampled:
             idx = systematic_resample(w, self._rng)
             # np.take keeps C order (fancy indexing X[:, idx] returns Fortran order, which slows
             # every later product)
-            X = np.take(X, idx, axis=1)
+            X = np.take(moments.means, idx, axis=1)
             if self._corr:
                 V = np.take(V, idx, axis=1)
             if AX is not None:
                 AX = np.take(AX, idx, axis=1)
             self._w, self._logw = self._uniform
             self.resamples += 1
-        moved = L is not None   # then V and A X no longer belong to the particles
-        if resampled and self.bandwidth > 0.0:
-            X = self._roughen(X, x, moments.P, post)
-            moved = True
-        elif F is not None and F.shape[1]:
-            X = X + F.dot(self._normals(F.shape[1]))
+            if self.bandwidth > 0.0:
+                X = self._roughen(X, x, moments.P, post)
+                moved = True
+            elif F is not None and F.shape[1]:
+                X = X + F.dot(self._normals(F.shape[1]))
+        elif L is not None:   # the posterior means and their noise in one product: X + [L F] [V; xi]
+            Z = np.empty((q + F.shape[1], self.particles))
+            Z[:q] = V
+            self._normals(F.shape[1], out=Z[q:])
+            X = self._X + LF.dot(Z)
+        else:
+            X = self._X
         self._X, self._sig = X, None
         self._stats = moments   # the step's estimate (before resampling: the lower variance one)
         if moved:   # the residuals of the drawn particles (decorrelation) and A X are recomputed
