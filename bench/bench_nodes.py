@@ -11,14 +11,17 @@ full keep-all writer history) is recorded as a failed run, not retried.
    interleaved runs; messages/s = messages received / (last callback end - first callback
    start) in the node process, and per CPU second of the node process (independent of how fast
    the player feeds it); latency = callback entry -> return of the step's last publish.
-3. Replay: the robot-arm and UAV validation bags at ``--rate 0`` through the echo node (the
-   bound for any rclpy node) and the estimator nodes: data seconds per wall second (bag
-   duration / the node's processing span), late messages (dropped by the reorder buffer) and
-   corrected steps of the full replay; outputs of a short segment (2 s arm, 5 s UAV) at rate 0
-   compared with rate 1, step by step (stamps, predictions, innovations, S).
-5. Memory: a 10-minute robot-arm bag (240,000 messages) at ``--rate 0`` through kalman_node
-   and pf_node: peak RSS and the RSS growth from the end of warm-up (10 % of the messages) to
-   the end.
+3. Replay: the robot-arm and UAV validation bags at ``--rate 0`` through the sink (a raw
+   subscriber doing nothing: the player's bound), the echo node and the estimator nodes, and
+   in the estimator node's own process (``replay``'s feed loop), ``REPLAY_REPEATS`` interleaved
+   full runs each: data seconds per wall second (bag duration / the node's processing span) of
+   the fastest run with the spread of all, late messages (dropped by the reorder buffer) and time
+   jumps (the most of any run) and corrected steps; outputs of a short segment (2 s arm, 5 s
+   UAV) at rate 0 compared with rate 1, step by step (stamps, predictions, innovations, S).
+5. Memory: a 10-minute robot-arm bag (240,000 messages) through the echo node, kalman_node
+   and pf_node, at ``--rate 0`` (saturated: the node's middleware queues hold a backlog; the
+   goal) and at a rate each keeps up with (``MEMORY_PACED_RATE``): peak RSS and the RSS growth
+   from the end of warm-up (10 % of the messages) to the end.
 """
 from __future__ import annotations
 
@@ -48,10 +51,16 @@ UAV_PARAMS = {
 ESTIMATOR_NODES = ("kalman", "ekf", "ukf", "pf")
 #: nodes of the memory runs: the bare echo node (its RSS is rclpy's and Fast DDS's alone) and ours
 MEMORY_NODES = ("echo", "kalman", "pf")
+#: the paced memory runs: a bag_player rate each node keeps up with (about half its messages/s at
+#: saturation, item 2), so that no backlog builds in its middleware queues
+MEMORY_PACED_RATE = {"echo": 10.0, "kalman": 10.0, "pf": 5.0}
 #: nodes replayed per bag (the UAV EKF/UKF runs add minutes and nothing the arm runs do not show)
 REPLAY_NODES = {"robot_arm_validation": ESTIMATOR_NODES, "uav_prbs3": ("kalman", "pf")}
 #: executor of the replay runs (node_host --executor; auto = what the console scripts pick)
 REPLAY_EXECUTOR = os.environ.get("BENCH_REPLAY_EXECUTOR", "auto")
+#: interleaved full replays per node and bag (each way); a row reports the fastest (single runs of
+#: 0.3-1 s spread up to 2x between runs on this shared host)
+REPLAY_REPEATS = int(os.environ.get("BENCH_REPLAY_REPEATS", "3"))
 _domain = [0]
 
 #: bag_player failures seen in this run (case, error)
@@ -242,6 +251,27 @@ def _in_process(res: dict) -> dict:
             "steps": int(c["steps"]) if "steps" in c else None, "summary": res["summary"]}
 
 
+def _fastest(runs: list[dict]) -> dict:
+    """The fastest of interleaved runs' figures (by x real time) with every run's x real time
+    (``x_real_time_runs``) and the largest late / time-jump counts of any of them; a failed run
+    makes the whole row a failure."""
+    failed = next((r for r in runs if "failed" in r), None)
+    if failed is not None:
+        return failed
+    best = dict(max(runs, key=lambda r: r["x_real_time"]))
+    best["x_real_time_runs"] = [r["x_real_time"] for r in runs]
+    for k in ("late", "time_jumps"):
+        counts = [r[k] for r in runs if r[k] is not None]
+        best[k] = max(counts) if counts else None
+    return best
+
+
+def _runs(x: dict) -> str:
+    """'; runs 16.4-26.3x' (the spread of a row's runs) or '' for a single run."""
+    xs = x.get("x_real_time_runs") or []
+    return f"; runs {fmt(min(xs))}-{fmt(max(xs))}x" if len(xs) > 1 else ""
+
+
 def _same_steps(a: np.ndarray, b: np.ndarray) -> dict:
     """Step-by-step comparison of two recorded runs (stamps, predictions, innovations, S)."""
     same_shape = a.shape == b.shape
@@ -263,9 +293,16 @@ def replay_speed() -> dict:
     rows = []
     for name, bag, params, seg_s in cases:
         seg = segment_bag(bag, OUT / "bags" / f"{name}_{seg_s:g}s", seg_s)
-        for node in ("sink", "echo", *REPLAY_NODES[name]):
-            row = {"bag": name, "node": PEER_LABELS.get(node, node),
-                   "bag_player": _full(replay(node, bag, 0.0, params, executor=REPLAY_EXECUTOR)),
+        nodes = ("sink", "echo", *REPLAY_NODES[name])
+        full: dict[str, list[dict]] = {node: [] for node in nodes}
+        inproc: dict[str, list[dict]] = {node: [] for node in nodes if node not in PEER_LABELS}
+        for _ in range(REPLAY_REPEATS):   # interleaved: a slow spell of the host hits every node alike
+            for node in nodes:
+                full[node].append(_full(replay(node, bag, 0.0, params, executor=REPLAY_EXECUTOR)))
+                if node in inproc:
+                    inproc[node].append(_in_process(replay_in_process(node, bag, params)))
+        for node in nodes:
+            row = {"bag": name, "node": PEER_LABELS.get(node, node), "bag_player": _fastest(full[node]),
                    "identical_to_rate1": None}
             if node not in PEER_LABELS:
                 slow = replay(node, seg, 1.0, params, record=True, executor=REPLAY_EXECUTOR)
@@ -274,7 +311,7 @@ def replay_speed() -> dict:
                            segment_late_rate1=_late(slow))
                 fast = replay(node, seg, 0.0, params, record=True, executor=REPLAY_EXECUTOR)
                 row["segment_bag_player"] = {**_same_steps(_steps(fast), b), "late": _late(fast)}
-                row["in_process"] = _in_process(replay_in_process(node, bag, params))
+                row["in_process"] = _fastest(inproc[node])
                 fast = replay_in_process(node, seg, params, record=True)
                 row["segment_in_process"] = {**_same_steps(_steps(fast), b), "late": _late(fast)}
                 row["identical_to_rate1"] = all(v["identical"] for k, v in row.items() if k.startswith("segment_")
@@ -303,33 +340,44 @@ def replay_speed() -> dict:
     return {"rows": rows, "goals": goals}
 
 
+def _memory_row(node: str, bag: Path, rate: float) -> dict:
+    """RSS figures of one replay of ``bag`` through ``node`` at ``rate`` (warm-up: its first 10 % of messages)."""
+    r = replay(node, bag, rate)
+    s = r["rss_mb"]["samples"]
+    warm = next((v for n, v in s if n >= 0.1 * r["received"]), s[0][1] if s else None)
+    end = s[-1][1] if s else None
+    half = next((v for n, v in s if n >= 0.55 * r["received"]), None)
+    return {"node": node, "rate": rate, "messages": r["received"], "expected": r["expected"],
+            "data_s": r["bag_seconds"], "wall_s": r["span_s"], "msgs_per_s": r["msgs_per_s"],
+            "rss_ready_mb": r["rss_mb"]["ready"], "peak_rss_at_ready_mb": r["rss_mb"]["peak_at_ready"],
+            "rss_after_warmup_mb": warm,
+            "rss_mid_mb": half, "rss_end_mb": end, "peak_rss_mb": r["rss_mb"]["peak"],
+            "growth_after_warmup_mb": (end - warm) if end is not None and warm is not None else None,
+            "rss_samples": s[::10]}
+
+
 def memory() -> dict:
-    """Item 5."""
+    """Item 5: each node at --rate 0 (saturated: the goal) and at the paced rate it keeps up with."""
     bag = long_arm_bag(OUT / "bags" / "arm_600s", 600)
-    rows = []
-    for node in MEMORY_NODES:
-        r = replay(node, bag)
-        s = r["rss_mb"]["samples"]
-        n_warm = 0.1 * r["received"]
-        warm = next((v for n, v in s if n >= n_warm), s[0][1] if s else None)
-        end = s[-1][1] if s else None
-        half = next((v for n, v in s if n >= 0.55 * r["received"]), None)
-        rows.append({"node": node, "messages": r["received"], "expected": r["expected"],
-                     "data_s": r["bag_seconds"], "wall_s": r["span_s"], "msgs_per_s": r["msgs_per_s"],
-                     "rss_ready_mb": r["rss_mb"]["ready"], "peak_rss_at_ready_mb": r["rss_mb"]["peak_at_ready"],
-                     "rss_after_warmup_mb": warm,
-                     "rss_mid_mb": half, "rss_end_mb": end, "peak_rss_mb": r["rss_mb"]["peak"],
-                     "growth_after_warmup_mb": (end - warm) if end is not None and warm is not None else None,
-                     "rss_samples": s[::10]})
-    ours = [r for r in rows if r["node"] != "echo"]
-    worst = max(r["growth_after_warmup_mb"] for r in ours)
-    echo = next(r["growth_after_warmup_mb"] for r in rows if r["node"] == "echo")
+    rows = [_memory_row(node, bag, 0.0) for node in MEMORY_NODES]
+    rows += [_memory_row(node, bag, MEMORY_PACED_RATE[node]) for node in MEMORY_NODES]
+
+    def worst(rate0: bool) -> float:
+        return max(r["growth_after_warmup_mb"] for r in rows if r["node"] != "echo" and (r["rate"] == 0) == rate0)
+
+    def echo(rate0: bool) -> float:
+        return next(r["growth_after_warmup_mb"] for r in rows if r["node"] == "echo" and (r["rate"] == 0) == rate0)
+
     return {"bag": bag.name, "rows": rows,
-            "goals": {"no_growth_after_warmup": {"value": worst, "target": "< 5 MB over 9 minutes of data",
-                                                 "met": worst < 5.0},
+            "goals": {"no_growth_after_warmup": {"value": worst(True), "target": "< 5 MB over 9 minutes of data",
+                                                 "met": worst(True) < 5.0},
                       "growth_after_warmup_of_the_echo_node": {
-                          "value": echo, "target": "information (the same replay through the bare rclpy node)",
-                          "met": None}}}
+                          "value": echo(True), "target": "information (the same replay through the bare rclpy node)",
+                          "met": None},
+                      "growth_after_warmup_paced": {
+                          "value": worst(False),
+                          "target": "information (ours at the paced rate: no middleware backlog; echo "
+                                    f"{fmt(echo(False))} MB)", "met": None}}}
 
 
 def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
@@ -365,39 +413,42 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
             else:
                 late = "" if f["late"] is None else (f", {f['late']} late, {f.get('time_jumps')} time jumps, "
                                                      f"{f['corrections']}/{f['steps']} corrected")
-                cells = [f"{fmt(f['x_real_time'])}x ({fmt(f['node_span_s'])} s)", fmt(f["cpu_us_per_message"]),
+                cells = [f"{fmt(f['x_real_time'])}x ({fmt(f['node_span_s'])} s{_runs(f)})", fmt(f["cpu_us_per_message"]),
                          f"{f['messages']}/{f['expected']}{late}"]
             rows.append([r["bag"], r["node"], *cells, same])
         head = ["bag", "node", "bag_player: x real time (node wall s)", "node CPU us per message (all threads)",
                 "messages (late, time jumps, corrected steps)"]
         kinds = sorted({r["bag_player"].get("executor") or "?" for r in rep["rows"]})
-        parts.append(f"### 3. Replay at --rate 0 (x real time = data s / node wall s; nodes spun by the "
-                     f"{', '.join(kinds)} executor)\n\n"
+        parts.append(f"### 3. Replay at --rate 0 (x real time = data s / node wall s, the fastest of "
+                     f"{REPLAY_REPEATS} interleaved runs; nodes spun by the {', '.join(kinds)} executor)\n\n"
                      + table(head + ["segment at rate 0 identical to rate 1"], rows))
         rows = []
         for r in rep["rows"]:
             if "in_process" not in r:
                 continue
             f, g = r["in_process"], r["segment_in_process"]
-            rows.append([r["bag"], r["node"], f"{fmt(f['x_real_time'])}x ({fmt(f['wall_s'])} s)",
+            rows.append([r["bag"], r["node"], f"{fmt(f['x_real_time'])}x ({fmt(f['wall_s'])} s{_runs(f)})",
                          f"{f['messages']}/{f['expected']}, {f['late']} late, {f['time_jumps']} time jumps, "
                          f"{f['corrections']}/{f['steps']} corrected",
                          f"{r['segment_s']:g} s, {g['steps']} steps: " + (
                              "yes" if g["identical"] else f"NO (max diff {fmt(g['max_abs_diff'])})")])
         if rows:
             parts.append("In one process (`replay NODE BAG`: the bag read and deserialised in the node's process "
-                         "and handed to its subscription callbacks; x real time = data s / wall s of that loop)"
+                         "and handed to its subscription callbacks; x real time = data s / wall s of that loop, "
+                         f"the fastest of {REPLAY_REPEATS} interleaved runs)"
                          "\n\n" + table(["bag", "node", "x real time (wall s)",
                                           "messages (late, time jumps, corrected steps)",
                                           "segment identical to bag_player at rate 1"], rows))
     if mem:
-        rows = [[r["node"], f"{r['messages']:,}", fmt(r["data_s"]), fmt(r["msgs_per_s"]), fmt(r["rss_ready_mb"]),
+        rows = [[r["node"], "0 (as fast as possible)" if r["rate"] == 0 else f"{r['rate']:g}",
+                 f"{r['messages']:,}", fmt(r["data_s"]), fmt(r["msgs_per_s"]), fmt(r["rss_ready_mb"]),
                  fmt(r["rss_after_warmup_mb"]), fmt(r["rss_end_mb"]),
                  f"{fmt(r['peak_rss_mb'])} ({fmt(r['peak_rss_at_ready_mb'])} at start-up)",
                  fmt(r["growth_after_warmup_mb"])] for r in mem["rows"]]
-        parts.append(f"### 5. Memory ({mem['bag']}: 10 minutes of data at bag_player --rate 0)\n\n"
+        parts.append(f"### 5. Memory ({mem['bag']}: 10 minutes of data through bag_player, at --rate 0 and at a "
+                     "rate the node keeps up with; warm-up: the first 10 % of the messages)\n\n"
                      + table(
-            ["node", "messages", "data s", "messages/s", "RSS ready MB", "RSS after warm-up MB", "RSS end MB",
+            ["node", "bag_player --rate", "messages", "data s", "messages/s", "RSS ready MB", "RSS after warm-up MB", "RSS end MB",
              "peak RSS MB", "growth after warm-up MB"], rows))
     return "\n\n".join(parts) + "\n"
 

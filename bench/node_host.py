@@ -94,15 +94,21 @@ class Probe:
 PEERS = ("echo", "sink")
 
 
+def peer_qos() -> Any:
+    """The peers' QoS: reliable keep-all, as the estimator nodes' under the bench's params."""
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+
+
 def sink_node(topics: list[tuple[str, str]], probe: Probe, context: Any) -> Any:
     """Raw (CDR bytes) reliable keep-all subscriptions whose callback only records its times."""
     from rclpy.node import Node
-    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     from kf_estimator.nodes.messages import import_type
 
     node = Node("sink_node", context=context)
-    qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+    qos = peer_qos()
 
     def cb(_: bytes) -> None:
         probe.enter()
@@ -116,12 +122,11 @@ def sink_node(topics: list[tuple[str, str]], probe: Probe, context: Any) -> Any:
 def echo_node(topics: list[tuple[str, str]], probe: Probe, context: Any) -> Any:
     """The bare rclpy echo node: for each topic, subscribe and publish the same message object."""
     from rclpy.node import Node
-    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     from kf_estimator.nodes.messages import import_type
 
     node = Node("echo_node", context=context)
-    qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+    qos = peer_qos()
     for topic, type_name in topics:
         cls = import_type(type_name)
         pub = node.create_publisher(cls, f"/echo{topic}", qos)
