@@ -55,8 +55,10 @@ last reset the filter equals a fresh one started on the next step.
 
 Cost: the weighted cloud covariance P(k|k) is computed only when it is read (``StepResult.P``,
 ``.P``; a resampling with regularisation needs it): the nodes never read it, and it is about a
-fifth of the step. With the model's linear f and h, ``forecast`` propagates the weighted mean (the same
-numbers as propagating every particle).
+fifth of the step. So are the optimal proposal's posterior means X + L V (a resampling reads
+them): a step without resampling draws the particles from them in one product, X + [L F] [V; xi].
+With the model's linear f and h, ``forecast`` propagates the weighted mean (the same numbers as
+propagating every particle).
 
 Reproducible: every random number comes from ``numpy.random.Generator(numpy.random.SFC64(seed))``
 (SFC64: its normals cost about a fifth less than those of the default PCG64 here); ``reset``
