@@ -9,7 +9,7 @@ import pytest
 from estimator_cases import correlated_model, seed_model, simulate, simulate_model
 from kf_estimator.estimators import KalmanFilter, ParticleFilter, run
 from kf_estimator.estimators.common import discrete_system
-from kf_estimator.estimators.particle import systematic_resample
+from kf_estimator.estimators.particle import CloudMoments, systematic_resample
 
 
 def test_pf_tracks_the_kalman_posterior_on_a_linear_gaussian_model() -> None:
@@ -241,3 +241,27 @@ def test_covariance_read_late_equals_covariance_read_at_once(proposal: str) -> N
         elif k % 3 == 1:
             r = copy.deepcopy(r)
         np.testing.assert_array_equal(r.P, at_once[k])
+
+
+@pytest.mark.parametrize("order", ["means first", "P first"])
+def test_cloud_moments_of_shifted_means_equal_numpy_weighted_moments(order: str) -> None:
+    """The moments of the mixture sum_i w_i N(X_i + L V_i, extra), formed lazily from (X, L, V),
+    equal numpy's weighted mean and covariance of the explicit means plus extra, whichever of
+    ``means`` and ``P`` is read first; the inputs are left as they were."""
+    rng = np.random.default_rng(3)
+    n, q, Np = 4, 2, 500
+    X, L, V = rng.standard_normal((n, Np)), rng.standard_normal((n, q)), rng.standard_normal((q, Np))
+    w = rng.random(Np)
+    w /= w.sum()
+    extra = np.diag([0.1, 0.2, 0.3, 0.4])
+    kept = (X.copy(), L.copy(), V.copy())
+    mom = CloudMoments(X, w, extra, (L, V))
+    M = X + L @ V
+    np.testing.assert_allclose(mom.x, np.average(M, axis=1, weights=w), rtol=1e-12, atol=1e-14)
+    first, second = ("means", "P") if order == "means first" else ("P", "means")
+    got = {first: getattr(mom, first)}
+    got[second] = getattr(mom, second)
+    np.testing.assert_allclose(got["means"], M, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(got["P"], np.cov(M, aweights=w, bias=True) + extra, rtol=1e-10, atol=1e-14)
+    for before, after in zip(kept, (X, L, V)):
+        np.testing.assert_array_equal(before, after)

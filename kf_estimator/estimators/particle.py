@@ -140,7 +140,7 @@ class CloudMoments:
             P = (dX * w).dot(dX.T)   # (a Gram product dX dX' would be symmetric but is 3x slower here)
             if extra is not None:
                 P += extra
-            self._P, self._parts, self._means = 0.5 * (P + P.T), None, None
+            self._P, self._parts = 0.5 * (P + P.T), None   # the means stay: formed above
         return self._P
 
 
@@ -228,13 +228,10 @@ class ParticleFilter(Estimator):
             return out
         return np.asarray(self._f(X.T, u), dtype=float).reshape(X.shape[1], self.n).T.copy()
 
-    def _normals(self, rows: int, out: np.ndarray | None = None) -> np.ndarray:
-        """(rows, Np) standard normals from the seeded generator (written into ``out`` when given,
-        C-contiguous). (Drawing blocks for several steps saves nothing: ~10 ns per normal against
-        ~1 us per call, and a block refill is a latency spike.)"""
-        if out is None:
-            return self._rng.standard_normal((rows, self.particles))
-        return self._rng.standard_normal(out=out)
+    def _normals(self, rows: int) -> np.ndarray:
+        """(rows, Np) standard normals from the seeded generator. (Drawing blocks for several steps
+        saves nothing: ~10 ns per normal against ~1 us per call, and a block refill is a latency spike.)"""
+        return self._rng.standard_normal((rows, self.particles))
 
     # -- cached noise terms ----------------------------------------------------------------
     def _mask_terms(self, mask: np.ndarray) -> tuple:
@@ -428,7 +425,7 @@ class ParticleFilter(Estimator):
         elif L is not None:   # the posterior means and their noise in one product: X + [L F] [V; xi]
             Z = np.empty((q + F.shape[1], self.particles))
             Z[:q] = V
-            self._normals(F.shape[1], out=Z[q:])
+            self._rng.standard_normal(out=Z[q:])   # the noise rows, drawn in place
             X = self._X + LF.dot(Z)
         else:
             X = self._X
