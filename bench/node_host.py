@@ -90,10 +90,6 @@ class Probe:
             self.n_lat += 1
 
 
-#: the nodes that are not estimators (they take --topic)
-PEERS = ("echo", "sink")
-
-
 def peer_qos() -> Any:
     """The peers' QoS: reliable keep-all, as the estimator nodes' under the bench's params."""
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -139,6 +135,10 @@ def echo_node(topics: list[tuple[str, str]], probe: Probe, context: Any) -> Any:
 
         node.create_subscription(cls, topic, cb, qos)
     return node
+
+
+#: the nodes that are not estimators (they take --topic), by name
+PEERS = {"echo": echo_node, "sink": sink_node}
 
 
 def estimator_node(kind: str, params: dict[str, Any], probe: Probe, context: Any) -> Any:
@@ -194,8 +194,7 @@ def main(argv: list[str] | None = None) -> int:
     rclpy.init(context=ctx)
     rss0 = rss_mb()
     if args.node in PEERS:
-        node = (echo_node if args.node == "echo" else sink_node)([tuple(t.rsplit(":", 1)) for t in args.topic],
-                                                                 probe, ctx)
+        node = PEERS[args.node]([tuple(t.rsplit(":", 1)) for t in args.topic], probe, ctx)
     else:
         params = {}
         for p in args.param:
