@@ -51,6 +51,14 @@ def correlated_model() -> StateSpaceModel:
                            x0=np.zeros(3), P0=np.eye(3))
 
 
+def uncorrelated_model(outputs: int = 2) -> StateSpaceModel:
+    """:func:`correlated_model` with N = 0 (independent process and measurement noise), keeping
+    its first ``outputs`` outputs (1 or 2)."""
+    m = correlated_model()
+    return m.with_changes(C=m.C[:outputs], D=m.D[:outputs], R=m.R[:outputs, :outputs],
+                          N=np.zeros((m.G.shape[1], outputs)), name=f"uncorrelated3_p{outputs}")
+
+
 def simulate_model(model: StateSpaceModel, T: int, seed: int, u_std: float = 1.0
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """:func:`simulate` with a discrete model's own noise description."""

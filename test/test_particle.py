@@ -6,14 +6,20 @@ import time
 import numpy as np
 import pytest
 
-from estimator_cases import correlated_model, seed_model, simulate, simulate_model
+from estimator_cases import correlated_model, seed_model, simulate, simulate_model, uncorrelated_model
 from kf_estimator.estimators import KalmanFilter, ParticleFilter, run
 from kf_estimator.estimators.common import discrete_system
 from kf_estimator.estimators.particle import CloudMoments, systematic_resample
 
 
-def test_pf_tracks_the_kalman_posterior_on_a_linear_gaussian_model() -> None:
-    """5000 particles, 500 steps, correlated noise (3 states, 2 outputs).
+NOISE_MODELS = {"correlated": correlated_model, "uncorrelated": uncorrelated_model,
+                "uncorrelated, 1 output": lambda: uncorrelated_model(1)}
+
+
+@pytest.mark.parametrize("noise", list(NOISE_MODELS))
+def test_pf_tracks_the_kalman_posterior_on_a_linear_gaussian_model(noise: str) -> None:
+    """5000 particles, 500 steps, 3 states; correlated noise (2 outputs) and independent noise
+    (2 outputs, 1 output: there the prediction propagates the particles' draw, see correct).
 
     Tolerance: the Monte-Carlo error of a weighted mean is about sqrt(P / ESS) with ESS >= N/2 = 2500
     (resampling below that), i.e. ~0.02 posterior std; resampling noise carried over steps inflates it
@@ -22,7 +28,7 @@ def test_pf_tracks_the_kalman_posterior_on_a_linear_gaussian_model() -> None:
     PF's covariance to average within 3% of the KF's (relative MC error of a variance ~ sqrt(2 / ESS)).
     Measured on seeds 0-2: RMS 0.03-0.04, max 0.3-0.65, covariance ratio 0.997-1.002.
     """
-    m = correlated_model()
+    m = NOISE_MODELS[noise]()
     u, y, _ = simulate_model(m, 500, seed=31)
     kf = run(KalmanFilter(m, freeze_tol=0.0), u, y)
     est = ParticleFilter(m, particles=5000, seed=0)
@@ -33,6 +39,8 @@ def test_pf_tracks_the_kalman_posterior_on_a_linear_gaussian_model() -> None:
     assert abs(np.mean(pf.P_diag / kf.P_diag) - 1.0) < 0.03
     assert 0 < est.resamples < 500
     np.testing.assert_allclose(pf.y_pred, kf.y_pred, rtol=0, atol=0.2 * np.sqrt(kf.S_diag.max()))
+    # the corrected output of the linear measurement: C x(k|k) + D u(k)
+    np.testing.assert_allclose(pf.y_corr, pf.x @ m.C.T + u @ m.D.T, rtol=1e-9, atol=1e-12)
 
 
 def test_optimal_proposal_on_the_badly_scaled_continuous_model() -> None:
@@ -163,13 +171,16 @@ def test_first_correction_from_a_point_prior_is_the_kalman_update(proposal: str)
         assert np.abs(z).max() < 0.2            # ... but within ~5 Monte-Carlo errors sqrt(1 / ESS)
 
 
+@pytest.mark.parametrize("noise", list(NOISE_MODELS))
 @pytest.mark.parametrize("proposal,user", [("optimal", "f"), ("bootstrap", "f"), ("bootstrap", "fh")])
-def test_user_functions_equal_to_the_model_give_the_same_numbers(proposal: str, user: str) -> None:
+def test_user_functions_equal_to_the_model_give_the_same_numbers(proposal: str, user: str, noise: str) -> None:
     """The general path (vectorised user ``f``, and ``h`` with the bootstrap proposal) on the model's
     own linear maps: the same random draws, so the same estimates up to floating-point summation
     order. The bootstrap case also with one correction in 3 (the optimal proposal propagates the
-    mixture exactly between corrections only with the model's linear f: with a user f it draws)."""
-    m = correlated_model()
+    mixture exactly between corrections only with the model's linear f: with a user f it draws).
+    With independent noise and the model's f, the optimal proposal's draw is propagated in the
+    prediction's product (see correct): the user f draws, then propagates, as two steps."""
+    m = NOISE_MODELS[noise]()
     u, y, _ = simulate_model(m, 60, seed=8)
     if proposal == "bootstrap":
         y[1::3] = np.nan
@@ -192,11 +203,12 @@ def test_optimal_proposal_needs_the_linear_measurement() -> None:
     assert ParticleFilter(m, particles=10, h=lambda X, v: X @ m.C.T).proposal == "bootstrap"
 
 
-def test_forecast_of_the_linear_model_equals_the_propagated_particles() -> None:
+@pytest.mark.parametrize("noise", list(NOISE_MODELS))
+def test_forecast_of_the_linear_model_equals_the_propagated_particles(noise: str) -> None:
     """With the model's linear maps the forecast propagates the weighted mean only; the same filter
     given the same maps as a user ``f`` (same random draws) propagates every particle. Checked after
-    each correction (the step's time update pending) and after each prediction, correlated noise."""
-    m = correlated_model()
+    each correction (the step's time update pending) and after each prediction."""
+    m = NOISE_MODELS[noise]()
     u, y, _ = simulate_model(m, 40, seed=5)
     f = lambda X, v: X @ m.A.T + v @ m.B.T          # noqa: E731
     a = ParticleFilter(m, particles=200, seed=4)
@@ -212,15 +224,16 @@ def test_forecast_of_the_linear_model_equals_the_propagated_particles() -> None:
     assert a.forecast(u[0], 0).shape == (0, m.p)
 
 
+@pytest.mark.parametrize("noise", list(NOISE_MODELS))
 @pytest.mark.parametrize("proposal", ["optimal", "bootstrap"])
-def test_covariance_read_late_equals_covariance_read_at_once(proposal: str) -> None:
+def test_covariance_read_late_equals_covariance_read_at_once(proposal: str, noise: str) -> None:
     """The step's P is computed when first read: reading every step's P after the whole run (or on a
     copy of the result) gives what reading it at once gives, and it is the weighted covariance of the
     cloud (numpy's, with the mixture's component covariance for the optimal proposal)."""
     import copy
     import pickle
 
-    m = correlated_model()
+    m = NOISE_MODELS[noise]()
     u, y, _ = simulate_model(m, 80, seed=6)
     a = ParticleFilter(m, particles=300, seed=1, proposal=proposal)
     b = ParticleFilter(m, particles=300, seed=1, proposal=proposal)

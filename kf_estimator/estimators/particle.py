@@ -57,8 +57,12 @@ Cost: the weighted cloud covariance P(k|k) is computed only when it is read (``S
 ``.P``; a resampling with regularisation needs it): the nodes never read it, and it is about a
 fifth of the step. So are the optimal proposal's posterior means X + L V (a resampling reads
 them): a step without resampling draws the particles from them in one product, X + [L F] [V; xi].
-With the model's linear f and h, ``forecast`` propagates the weighted mean (the same numbers as
-propagating every particle).
+With the model's linear f and independent noise (N = 0) that draw is left to the prediction, which
+propagates it in the same product: A (X + [L F] [V; xi]) + B u = [A | B u | A L F] [X; 1; V; xi]
+(the rows after X are reserved when the particles are predicted; the drawn particles are formed
+only if read in between). With the model's linear f and h, ``forecast`` propagates the weighted
+mean (the same numbers as propagating every particle). The log-weights are kept shifted to a
+maximum of 0; ``log_weights`` subtracts the normaliser when read.
 
 Reproducible: every random number comes from ``numpy.random.Generator(numpy.random.SFC64(seed))``
 (SFC64: its normals cost about a fifth less than those of the default PCG64 here); ``reset``
@@ -203,10 +207,28 @@ class ParticleFilter(Estimator):
         self._mask_cache: dict[bytes, tuple] = {}
         self._sigma_cache: dict[tuple[bytes, int], tuple] = {}
         self._gain_cache: dict[tuple, tuple] = {}
+        self._ones = np.ones(self.n * self.particles)   # the finiteness test of a predicted cloud (a dot)
         self.resamples = 0
         self.reset()
 
-    # -- model functions (particles are stored as columns: X (n, Np)) -----------------
+    # -- the particles (stored as columns: X (n, Np)) ----------------------------------------
+    @property
+    def _X(self) -> np.ndarray:
+        """The particles (n, Np), or the mixture means; a draw that :meth:`correct` left to the
+        next prediction (``_move``) is formed when they are read before it."""
+        move = self._move
+        if move is not None:
+            W, k, LF, _ = move
+            n = self.n
+            self._Xr = W[:n] + LF.dot(W[n + 1:n + 1 + k])
+            self._move = None
+        return self._Xr
+
+    @_X.setter
+    def _X(self, X: np.ndarray) -> None:
+        self._Xr, self._move, self._buf = X, None, None
+
+    # -- model functions --------------------------------------------------------------
     def _hx(self, X: np.ndarray, u: np.ndarray, with_ax: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
         """(h(X) (p, Np), A X (n, Np) when ``with_ax`` and linear, else None)."""
         if self._h is None:
@@ -264,7 +286,9 @@ class ParticleFilter(Estimator):
 
     def _gain(self, key: tuple[bytes, int], mask: np.ndarray) -> tuple:
         """(S^-1 (q, q), L (n, q), posterior factor F (n, r), C Sigma C' + R (p, p), posterior Sigma (n, n),
-        [L F] (n, q + r)) of the optimal proposal for the noise ``key`` and measurement ``mask``."""
+        [L F] (n, q + r), [A | 0 | A L F] (n, n + 1 + q + r): the linear prediction of the drawn
+        particles, its column n set to B u when used) of the optimal proposal for the noise ``key``
+        and measurement ``mask``."""
         gk = key + (mask.tobytes(),)
         t = self._gain_cache.get(gk)
         if t is None:
@@ -278,7 +302,9 @@ class ParticleFilter(Estimator):
             post = 0.5 * (post + post.T)
             CSC = self._C @ Sig @ self._C.T + self._R
             F = reduced_factor(post, self._noise_scale)
-            t = self._gain_cache[gk] = (Si, L, F, 0.5 * (CSC + CSC.T), post, np.hstack([L, F]))
+            LF = np.hstack([L, F])
+            fused = np.hstack([self._A, np.zeros((self.n, 1)), self._A @ LF])
+            t = self._gain_cache[gk] = (Si, L, F, 0.5 * (CSC + CSC.T), post, LF, fused)
         return t
 
     # -- interface ---------------------------------------------------------------------
@@ -291,6 +317,7 @@ class ParticleFilter(Estimator):
         self._X = x0[:, None] + L @ self._rng.standard_normal((self.n, self.particles))
         self._sig: tuple[bytes, int] | None = None   # None: the particles are points, else their noise key
         self._w, self._logw = self._uniform
+        self._lognorm = 0.0   # log-weights = _logw - _lognorm (the subtraction is left to a read)
         self._pending: tuple | None = None
         self._stats: CloudMoments | None = None
         self._restarted = False
@@ -309,7 +336,7 @@ class ParticleFilter(Estimator):
     @property
     def log_weights(self) -> np.ndarray:
         """Normalised log-weights (Np,)."""
-        return self._logw
+        return self._logw - self._lognorm
 
     @property
     def ess(self) -> float:
@@ -340,9 +367,14 @@ class ParticleFilter(Estimator):
 
     def _output_stats(self, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """y(k|k-1) (p,) and S (p, p) of the outputs Y (p, Np) of the particles (or means)."""
-        y = Y.dot(self._w)
-        dY = Y - y[:, None]
-        S = (dY * self._w).dot(dY.T)
+        w = self._w
+        y = Y.dot(w)
+        if self.p == 1:   # 1-D products (a (1, Np) by (Np, 1) product costs ~1 us more)
+            dy = Y[0] - y[0]
+            S = np.array([[dy.dot(dy * w)]])
+        else:
+            dY = Y - y[:, None]
+            S = (dY * w).dot(dY.T)
         S += self._R if self._sig is None else self._gain(self._sig, self._all)[3]
         return y, (S if self.p == 1 else 0.5 * (S + S.T))
 
@@ -360,21 +392,22 @@ class ParticleFilter(Estimator):
     def correct(self, y: np.ndarray, u: np.ndarray) -> StepResult:
         y = np.asarray(y, dtype=float).reshape(self.p)
         u = np.asarray(u, dtype=float).reshape(self.m)
+        X0 = self._X
         finite = math.isfinite(sum(y.tolist()))   # fast path (the sum overflows only past 1e308)
         mask = self._all if finite else np.isfinite(y)
         q = self.p if finite else int(mask.sum())
         self.health.nonfinite_measurements += self.p - q
         sig = self._sig
-        Y, AX = self._hx(self._X, u, with_ax=sig is None)
+        Y, AX = self._hx(X0, u, with_ax=sig is None)
         y_pred, S_full = self._output_stats(Y)
         self._pending = None
         if q == 0:
             return self._uncorrected_result(y_pred, S_full)
         Ri, mean_map = self._mask_terms(mask)
         if sig is None:
-            Si, L, F, post, LF = Ri, None, None, None, None
+            Si, L, F, post, LF, fused = Ri, None, None, None, None, None
         else:
-            Si, L, F, _, post, LF = self._gain(sig, mask)
+            Si, L, F, _, post, LF, fused = self._gain(sig, mask)
         full = q == self.p
         ys = y if full else y[mask]
         V = ys[:, None] - (Y if full else Y[mask])                 # (q, Np) per-particle residuals
@@ -391,21 +424,26 @@ class ParticleFilter(Estimator):
             self.reset_diverged()
             self._restarted = True   # the fresh cloud is the prior of the NEXT step: no predict now
             return self._uncorrected_result(y_pred, S_full)
-        logw -= top
+        logw -= top   # kept unnormalised, max 0 (a constant shift does not change the next weights)
         w = np.exp(logw)
         total = float(w.sum())
         w /= total
-        logw -= math.log(total)
-        self._w, self._logw = w, logw
+        self._w, self._logw, self._lognorm = w, logw, math.log(total)
         # the particles' posterior means X + L V are formed only when read (resampling, P)
-        moments = CloudMoments(self._X, w, post, None if L is None else (L, V))
+        moments = CloudMoments(X0, w, post, None if L is None else (L, V))
         x = moments.x
-        y_corr = (self._C @ x + (self._D @ u if self._has_D else 0.0)) if sig is not None else Y @ w
+        if sig is None:
+            y_corr = Y @ w
+        else:
+            y_corr = self._C @ x
+            if self._has_D:
+                y_corr += self._D @ u
         e = ys - (y_pred if full else y_pred[mask])
         S = S_full if full else S_full[np.ix_(mask, mask)]
         nis = float(e[0]) ** 2 / float(S[0, 0]) if q == 1 else float(e @ inverse_spd(S) @ e)
         resampled = 1.0 / float(w @ w) < self.resample_threshold * self.particles
         moved = L is not None   # then V and A X no longer belong to the particles
+        move = None
         if resampled:
             idx = systematic_resample(w, self._rng)
             # np.take keeps C order (fancy indexing X[:, idx] returns Fortran order, which slows
@@ -416,20 +454,37 @@ class ParticleFilter(Estimator):
             if AX is not None:
                 AX = np.take(AX, idx, axis=1)
             self._w, self._logw = self._uniform
+            self._lognorm = 0.0
             self.resamples += 1
             if self.bandwidth > 0.0:
                 X = self._roughen(X, x, moments.P, post)
                 moved = True
             elif F is not None and F.shape[1]:
                 X = X + F.dot(self._normals(F.shape[1]))
+        elif L is not None and self._f is None and not self._corr:
+            # the draw X + [L F] [V; xi] is left to the prediction, which propagates it in the same
+            # product: W = [X; 1; V; xi] (the rows after X reserved by the last prediction, if it did)
+            n, k = self.n, q + F.shape[1]
+            W = self._buf
+            if W is None or W.shape[0] < n + 1 + k:
+                W = np.empty((n + 1 + k, self.particles))
+                W[:n] = X0
+                W[n] = 1.0
+            W[n + 1:n + 1 + q] = V
+            self._rng.standard_normal(out=W[n + 1 + q:n + 1 + k])   # the noise rows, drawn in place
+            X, move = W[:n], (W, k, LF, fused)
         elif L is not None:   # the posterior means and their noise in one product: X + [L F] [V; xi]
             Z = np.empty((q + F.shape[1], self.particles))
             Z[:q] = V
-            self._rng.standard_normal(out=Z[q:])   # the noise rows, drawn in place
-            X = self._X + LF.dot(Z)
+            self._rng.standard_normal(out=Z[q:])
+            X = X0 + LF.dot(Z)
         else:
-            X = self._X
-        self._X, self._sig = X, None
+            X = X0
+        if move is None:
+            self._X = X
+        else:
+            self._Xr, self._move, self._buf = X, move, None
+        self._sig = None
         self._stats = moments   # the step's estimate (before resampling: the lower variance one)
         if moved:   # the residuals of the drawn particles (decorrelation) and A X are recomputed
             AX = None
@@ -464,7 +519,17 @@ class ParticleFilter(Estimator):
             self._restarted = False
             return
         self._stats = None
-        if self._sig is not None and self._optimal and self._f is None and self._sig[1] < MAX_OPEN_LOOP:
+        move, out = self._move, None
+        if move is not None:   # the draw correct left, propagated: [A | B u | A L F] [X; 1; V; xi]
+            W, k, _, fused = move
+            n = self.n
+            fused[:, n] = self._B.dot(u)
+            out = np.empty((n + 1 + k, self.particles))   # rows after X: the next correction's W
+            X = out[:n]
+            np.dot(fused, W[:n + 1 + k], out=X)
+            out[n] = 1.0
+            key = (pend[2], 1)
+        elif self._sig is not None and self._optimal and self._f is None and self._sig[1] < MAX_OPEN_LOOP:
             X, key = self._fx(self._X, u), (self._sig[0], self._sig[1] + 1)   # the mixture, exactly
         else:
             self._materialise()
@@ -476,10 +541,11 @@ class ParticleFilter(Estimator):
                 if mean_map is not None:
                     X += mean_map.dot(V)
                 key = (start, 1)
-        if not math.isfinite(float(X.sum())):
+        if not math.isfinite(float(self._ones.dot(X.ravel()))):
             self.reset_diverged()
             return
         self._X = X
+        self._buf = out
         self._sig = key if self._sigma(key)[1].shape[1] else None   # Sigma = 0: the means are the particles
         if not self._optimal:
             self._materialise()
