@@ -21,13 +21,16 @@ import numpy as np
 from scipy.stats import chi2
 
 from estimator_cases import seed_model, simulate
+from kf_estimator.model.statespace import StateSpaceModel
 from kf_estimator.estimators import armax_tvkf  # noqa: F401  (registers the "armax" kind)
 from kf_estimator.estimators.common import discrete_system
 from kf_estimator.estimators.factory import build_estimator
 
-#: seed-000 model files and the prediction period used for the continuous ones (s)
+#: seed-000 model files and the prediction period used for the continuous ones (s); a name with the
+#: suffix INDEPENDENT is the discrete model with its noise made independent (see :func:`health_model`)
+INDEPENDENT = "+independent"
 MODELS = {"seed000_linsys2": None, "seed000_linsys1_continuous": 0.005, "seed000_greybox_continuous": 0.005,
-          "seed000_bj_ss": None}
+          "seed000_bj_ss": None, "seed000_linsys2" + INDEPENDENT: None}
 #: estimator configurations: name -> (factory kind, options)
 CONFIGS: dict[str, tuple[str, dict[str, Any]]] = {
     "kalman": ("kalman", {}),
@@ -66,17 +69,29 @@ class HealthResult:
         return self.nis_band[0] <= self.nis_mean <= self.nis_band[1]
 
 
+def health_model(model_name: str) -> StateSpaceModel:
+    """The seed model ``model_name`` (a key of MODELS). With the INDEPENDENT suffix: the discrete
+    innovations model x+ = A x + B u + K e, y = C x + e with the process noise K w drawn apart from
+    the measurement noise v (G = K, Q = R = Lambda, N = 0; the particle filter's path without
+    decorrelation)."""
+    if not model_name.endswith(INDEPENDENT):
+        return seed_model(model_name)
+    m = seed_model(model_name[:-len(INDEPENDENT)])
+    lam = np.asarray(m.noise_variance, dtype=float)
+    return m.with_changes(G=m.K, Q=lam, R=lam, N=np.zeros((m.K.shape[1], m.p)), name=model_name)
+
+
 def build(config: str, model_name: str) -> Any:
     """The estimator ``config`` (see CONFIGS) on the seed model ``model_name``."""
     kind, options = CONFIGS[config]
-    return build_estimator(kind, seed_model(model_name), prediction_period=MODELS[model_name], **options)
+    return build_estimator(kind, health_model(model_name), prediction_period=MODELS[model_name], **options)
 
 
 def health_run(config: str, model_name: str, steps: int, check_every: int = 100, seed: int = 0,
                chunk: int = 50_000) -> HealthResult:
     """Run ``steps`` steps of ``config`` on ``model_name`` and collect the figures (module docstring)."""
     est = build(config, model_name)
-    s = discrete_system(seed_model(model_name), MODELS[model_name])
+    s = discrete_system(health_model(model_name), MODELS[model_name])
     GQG = s.G @ s.Q @ s.G.T
     noise_scale = float(np.max(np.abs(GQG)))
     res = HealthResult(config=config, model=model_name, steps=steps)

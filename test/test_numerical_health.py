@@ -17,13 +17,14 @@ import math
 import numpy as np
 import pytest
 
-from health_run import health_run
+from health_run import INDEPENDENT, health_model, health_run
 from kf_estimator.estimators.factory import build_estimator
 from kf_estimator.estimators.guard import NISGuard, guarded_step
 from estimator_cases import seed_model, simulate
 
 LINSYS1 = "seed000_linsys1_continuous"   # badly scaled: C[0, 0] ~ -852
 LINSYS2 = "seed000_linsys2"
+LINSYS2_INDEPENDENT = LINSYS2 + INDEPENDENT   # N = 0: the PF propagates its draw in the prediction
 
 CASES = [
     ("kalman", LINSYS1, 20_000), ("kalman_steady", LINSYS1, 20_000), ("ekf", LINSYS1, 6_000),
@@ -32,6 +33,7 @@ CASES = [
     ("ukf", LINSYS2, 2_000), ("pf", LINSYS2, 3_000), ("armax", LINSYS2, 2_000),
     ("kalman", "seed000_greybox_continuous", 20_000), ("pf", "seed000_greybox_continuous", 3_000),
     ("kalman", "seed000_bj_ss", 20_000), ("ukf", "seed000_bj_ss", 1_500),
+    ("kalman", LINSYS2_INDEPENDENT, 20_000), ("pf", LINSYS2_INDEPENDENT, 3_000),
 ]
 
 
@@ -51,13 +53,14 @@ def test_covariance_stays_symmetric_psd_and_the_filter_consistent(config, model,
     check_health(r, consistent=config != "armax")
 
 
-@pytest.mark.parametrize("kind", ["kalman", "ekf", "ukf", "pf"])
+@pytest.mark.parametrize("kind,model_name", [("kalman", LINSYS2), ("ekf", LINSYS2), ("ukf", LINSYS2),
+                                             ("pf", LINSYS2), ("pf", LINSYS2_INDEPENDENT)])
 @pytest.mark.parametrize("bad_input", [1e308, 1e300], ids=["overflowing", "huge-finite"])
-def test_divergence_guard_resets_and_the_filter_recovers(kind, bad_input):
+def test_divergence_guard_resets_and_the_filter_recovers(kind, model_name, bad_input):
     """20 steps of a huge input drive the state to overflow (each estimator's non-finite guard) or
     to a finite but useless value (the NIS guard of :func:`guarded_step`): the filter is reset,
     counted, and on good data it then equals a fresh filter started after its last reset (exact)."""
-    model = seed_model(LINSYS2)
+    model = health_model(model_name)
     s = build_estimator("kalman", model).system
     u, y, _ = simulate(s.A, s.B, s.C, s.D, s.G, s.Q, s.R, s.N, 500, seed=3, u_std=0.1)
     u[200:220] = bad_input

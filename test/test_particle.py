@@ -75,6 +75,38 @@ def test_pf_on_the_seed000_innovations_model_runs_the_model_predictor() -> None:
     assert np.sqrt(np.mean(err ** 2)) < 0.05 * np.sqrt(m.noise_variance[0, 0])
 
 
+@pytest.mark.parametrize("resampled_before", [False, True], ids=["weighted cloud", "equal weights"])
+def test_weights_of_a_measurement_no_particle_is_near_are_the_normalised_likelihoods(resampled_before: bool) -> None:
+    """A measurement 60 sigma beyond every particle: every log-likelihood is below -1000, so the
+    exponential of each underflows; the weights must still be the normalised likelihoods
+    (scipy's softmax of the log-weights, the oracle) and the step a correction, not a reset."""
+    from scipy.special import log_softmax, softmax
+
+    m = uncorrelated_model(1)
+    # an ordinary correction first: its unequal weights are kept, or resampled to equal ones
+    pf = ParticleFilter(m, particles=400, seed=3, proposal="bootstrap",
+                        resample_threshold=1.0 if resampled_before else 0.0)
+    u = np.array([0.3])
+    pf.predict(u)
+    pf.correct(m.C @ pf.x + 0.2, u)
+    pf.predict(u)
+    pf.resample_threshold = 0.0   # the weights of the next correction stay readable
+    logw0 = pf.log_weights.copy()
+    assert (np.ptp(logw0) == 0.0) == resampled_before
+    X = pf.states.copy()                        # (Np, n): the bootstrap cloud's points
+    R = float(pf.system.R[0, 0])
+    Yp = X @ m.C[0] + float(m.D[0] @ u)
+    y = np.array([Yp.max() + 60.0 * np.sqrt(R)])
+    loglik = -0.5 * (y[0] - Yp) ** 2 / R
+    assert loglik.max() < -1000.0   # exp underflows below -745
+    r = pf.correct(y, u)
+    assert r.corrected and pf.health.resets == 0 and np.all(np.isfinite(r.x))
+    expect = softmax(logw0 + loglik)
+    np.testing.assert_allclose(pf.weights, expect, rtol=1e-9, atol=1e-300)
+    np.testing.assert_allclose(pf.log_weights, log_softmax(logw0 + loglik), rtol=1e-9, atol=1e-9)
+    assert abs(pf.weights.sum() - 1.0) < 1e-12
+
+
 def test_reproducible_with_a_seed() -> None:
     m = correlated_model()
     u, y, _ = simulate_model(m, 100, seed=4)

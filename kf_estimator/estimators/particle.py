@@ -61,8 +61,9 @@ With the model's linear f and independent noise (N = 0) that draw is left to the
 propagates it in the same product: A (X + [L F] [V; xi]) + B u = [A | B u | A L F] [X; 1; V; xi]
 (the rows after X are reserved when the particles are predicted; the drawn particles are formed
 only if read in between). With the model's linear f and h, ``forecast`` propagates the weighted
-mean (the same numbers as propagating every particle). The log-weights are kept shifted to a
-maximum of 0; ``log_weights`` subtracts the normaliser when read.
+mean (the same numbers as propagating every particle). The log-weights are kept unnormalised
+(<= 0; shifted to a maximum of 0 only when their exponentials underflow, ``MIN_WEIGHT_SUM``);
+``log_weights`` subtracts the normaliser when read.
 
 Reproducible: every random number comes from ``numpy.random.Generator(numpy.random.SFC64(seed))``
 (SFC64: its normals cost about a fifth less than those of the default PCG64 here); ``reset``
@@ -86,6 +87,10 @@ Function = Callable[[np.ndarray, np.ndarray], np.ndarray]
 PROPOSALS = ("optimal", "bootstrap")
 #: predictions without a correction propagated as a Gaussian mixture before the particles are drawn
 MAX_OPEN_LOOP = 64
+#: the kept log-weights (unnormalised, <= 0) are shifted to a maximum of 0 when the sum of their
+#: exponentials falls below this: above it the largest weight is >= 1e-103, so only weights below
+#: 1e-205 of it (nothing in any sum) leave the normal double range
+MIN_WEIGHT_SUM = 1e-100
 
 
 def reduced_factor(M: np.ndarray, scale: float | None = None, tol: float = 1e-12) -> np.ndarray:
@@ -418,15 +423,18 @@ class ParticleFilter(Estimator):
         else:
             loglik = -0.5 * np.sum((Si @ V) * V, axis=0)
         # equal weights (after a resampling) add a constant that the normalisation removes
-        logw = loglik if self._logw is self._uniform[1] else self._logw + loglik
-        top = float(logw.max())
-        if not math.isfinite(top):   # no particle explains y (or y overflows): divergence guard
-            self.reset_diverged()
-            self._restarted = True   # the fresh cloud is the prior of the NEXT step: no predict now
-            return self._uncorrected_result(y_pred, S_full)
-        logw -= top   # kept unnormalised, max 0 (a constant shift does not change the next weights)
+        logw = loglik if self._logw is self._uniform[1] else self._logw + loglik   # <= 0
         w = np.exp(logw)
         total = float(w.sum())
+        if not total > MIN_WEIGHT_SUM:   # tiny (or NaN): shifted to a maximum of 0 first
+            top = float(logw.max())
+            if not math.isfinite(top):   # no particle explains y (or y overflows): divergence guard
+                self.reset_diverged()
+                self._restarted = True   # the fresh cloud is the prior of the NEXT step: no predict now
+                return self._uncorrected_result(y_pred, S_full)
+            logw -= top   # a constant shift does not change the normalised weights
+            w = np.exp(logw)
+            total = float(w.sum())
         w /= total
         self._w, self._logw, self._lognorm = w, logw, math.log(total)
         # the particles' posterior means X + L V are formed only when read (resampling, P)
