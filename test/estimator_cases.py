@@ -51,12 +51,20 @@ def correlated_model() -> StateSpaceModel:
                            x0=np.zeros(3), P0=np.eye(3))
 
 
+def independent_noise(model: StateSpaceModel, name: str) -> StateSpaceModel:
+    """``model`` with its noise description (:meth:`StateSpaceModel.noise`: G, Q, R; the
+    innovations form G = K, Q = R = noise_variance) and N = 0: process and measurement noise
+    drawn apart."""
+    nz = model.noise()
+    return model.with_changes(G=nz.G, Q=nz.Q, R=nz.R, N=np.zeros_like(nz.N), name=name)
+
+
 def uncorrelated_model(outputs: int = 2) -> StateSpaceModel:
-    """:func:`correlated_model` with N = 0 (independent process and measurement noise), keeping
-    its first ``outputs`` outputs (1 or 2)."""
+    """:func:`correlated_model` with N = 0 (:func:`independent_noise`), keeping its first
+    ``outputs`` outputs (1 or 2)."""
     m = correlated_model()
-    return m.with_changes(C=m.C[:outputs], D=m.D[:outputs], R=m.R[:outputs, :outputs],
-                          N=np.zeros((m.G.shape[1], outputs)), name=f"uncorrelated3_p{outputs}")
+    m = m.with_changes(C=m.C[:outputs], D=m.D[:outputs], R=m.R[:outputs, :outputs], N=m.N[:, :outputs])
+    return independent_noise(m, f"uncorrelated3_p{outputs}")
 
 
 def simulate_model(model: StateSpaceModel, T: int, seed: int, u_std: float = 1.0

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from scipy.stats import chi2
 
-from estimator_cases import seed_model, simulate
+from estimator_cases import independent_noise, seed_model, simulate
 from kf_estimator.model.statespace import StateSpaceModel
 from kf_estimator.estimators import armax_tvkf  # noqa: F401  (registers the "armax" kind)
 from kf_estimator.estimators.common import discrete_system
@@ -76,9 +76,7 @@ def health_model(model_name: str) -> StateSpaceModel:
     decorrelation)."""
     if not model_name.endswith(INDEPENDENT):
         return seed_model(model_name)
-    m = seed_model(model_name[:-len(INDEPENDENT)])
-    lam = np.asarray(m.noise_variance, dtype=float)
-    return m.with_changes(G=m.K, Q=lam, R=lam, N=np.zeros((m.K.shape[1], m.p)), name=model_name)
+    return independent_noise(seed_model(model_name[:-len(INDEPENDENT)]), model_name)
 
 
 def build(config: str, model_name: str) -> Any:

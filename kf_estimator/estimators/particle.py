@@ -233,6 +233,13 @@ class ParticleFilter(Estimator):
     def _X(self, X: np.ndarray) -> None:
         self._Xr, self._move, self._buf = X, None, None
 
+    def _cloud_buffer(self, k: int) -> np.ndarray:
+        """W (n + 1 + k, Np) for the fused prediction: rows [0, n) the particles (unset), row n
+        ones, then k rows (unset) for [V; xi]."""
+        W = np.empty((self.n + 1 + k, self.particles))
+        W[self.n] = 1.0
+        return W
+
     # -- model functions --------------------------------------------------------------
     def _hx(self, X: np.ndarray, u: np.ndarray, with_ax: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
         """(h(X) (p, Np), A X (n, Np) when ``with_ax`` and linear, else None)."""
@@ -469,23 +476,23 @@ class ParticleFilter(Estimator):
                 moved = True
             elif F is not None and F.shape[1]:
                 X = X + F.dot(self._normals(F.shape[1]))
-        elif L is not None and self._f is None and not self._corr:
-            # the draw X + [L F] [V; xi] is left to the prediction, which propagates it in the same
-            # product: W = [X; 1; V; xi] (the rows after X reserved by the last prediction, if it did)
+        elif L is not None:   # the posterior means and their noise in one product: X + [L F] Z, Z = [V; xi]
             n, k = self.n, q + F.shape[1]
-            W = self._buf
-            if W is None or W.shape[0] < n + 1 + k:
-                W = np.empty((n + 1 + k, self.particles))
+            # with the model's f and independent noise the draw is left to the prediction, which
+            # propagates it in the same product: W = [X; 1; Z] (rows after X reserved by the last
+            # prediction, if it made them)
+            fuse = self._f is None and not self._corr
+            W = self._buf if fuse else None
+            if fuse and (W is None or W.shape[0] < n + 1 + k):
+                W = self._cloud_buffer(k)
                 W[:n] = X0
-                W[n] = 1.0
-            W[n + 1:n + 1 + q] = V
-            self._rng.standard_normal(out=W[n + 1 + q:n + 1 + k])   # the noise rows, drawn in place
-            X, move = W[:n], (W, k, LF, fused)
-        elif L is not None:   # the posterior means and their noise in one product: X + [L F] [V; xi]
-            Z = np.empty((q + F.shape[1], self.particles))
+            Z = np.empty((k, self.particles)) if W is None else W[n + 1:n + 1 + k]
             Z[:q] = V
-            self._rng.standard_normal(out=Z[q:])
-            X = X0 + LF.dot(Z)
+            self._rng.standard_normal(out=Z[q:])   # the noise rows, drawn in place
+            if W is None:
+                X = X0 + LF.dot(Z)
+            else:
+                X, move = W[:n], (W, k, LF, fused)
         else:
             X = X0
         if move is None:
@@ -532,10 +539,9 @@ class ParticleFilter(Estimator):
             W, k, _, fused = move
             n = self.n
             fused[:, n] = self._B.dot(u)
-            out = np.empty((n + 1 + k, self.particles))   # rows after X: the next correction's W
+            out = self._cloud_buffer(k)   # rows after X: the next correction's W
             X = out[:n]
             np.dot(fused, W[:n + 1 + k], out=X)
-            out[n] = 1.0
             key = (pend[2], 1)
         elif self._sig is not None and self._optimal and self._f is None and self._sig[1] < MAX_OPEN_LOOP:
             X, key = self._fx(self._X, u), (self._sig[0], self._sig[1] + 1)   # the mixture, exactly
