@@ -109,20 +109,20 @@ def test_node_replays_bag_and_publishes_parameters_and_variance(tmp_path: Path, 
 ])
 def test_bad_parameters_are_named_startup_errors(ros_context, overrides, key) -> None:
     from kf_estimator.nodes.armax_rls_node import ArmaxRlsNode
-    from kf_estimator.nodes.base import STARTUP_ERRORS
+    from kf_estimator.errors import KfEstimatorError
 
     given = params(**overrides)
     given = [p for p in given if p.value is not None]
-    with pytest.raises(STARTUP_ERRORS, match=key):
+    with pytest.raises(KfEstimatorError, match=key):
         ArmaxRlsNode(context=ros_context, parameter_overrides=given)
 
 
 def test_missing_orders_without_model_file_is_a_named_error(ros_context) -> None:
     from kf_estimator.nodes.armax_rls_node import ArmaxRlsNode
-    from kf_estimator.nodes.base import STARTUP_ERRORS
+    from kf_estimator.errors import KfEstimatorError
 
     given = [p for p in params() if p.name != "orders"]
-    with pytest.raises(STARTUP_ERRORS, match="orders"):
+    with pytest.raises(KfEstimatorError, match="orders"):
         ArmaxRlsNode(context=ros_context, parameter_overrides=given)
 
 

@@ -23,7 +23,7 @@ from kf_estimator.estimators.factory import build_estimator
 from kf_estimator.estimators.multirate import run
 from kf_estimator.identification.metrics import fit_percent
 from kf_estimator.model.model_file import load_model
-from kf_estimator.nodes.base import DEFAULT_MODEL
+from kf_estimator.nodes.common_params import DEFAULT_MODEL
 from kf_estimator.nodes.kalman_node import KalmanNode
 
 PY = sys.executable
@@ -315,7 +315,7 @@ def test_node_exit_waits_for_reliable_subscribers_at_most_its_bound(tmp_path, sh
     """At exit a node waits until its reliable subscribers acknowledged its outputs, at most
     EXIT_DELIVERY_S: a recorder frozen with SIGSTOP (it cannot acknowledge) holds the node's exit
     for that bound, with a warning (what it did not acknowledge is lost with the node's writers)."""
-    from kf_estimator.nodes.base import EXIT_DELIVERY_S
+    from kf_estimator.nodes.runner import EXIT_DELIVERY_S
 
     bag, _, _ = short_bag
     params = tmp_path / "kalman.yaml"

@@ -166,7 +166,7 @@ def test_bad_params_file_value_is_refused_naming_the_parameter(tmp_path_factory,
 @settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(name=st.from_regex(r"[a-z][a-z_]{3,15}", fullmatch=True))
 def test_unknown_parameter_is_refused_by_name(tmp_path_factory, capfd, name):
-    from kf_estimator.nodes.base import COMMON
+    from kf_estimator.nodes.common_params import COMMON
 
     if name in {s.name for s in COMMON} | {"steady_state", "use_model_gain", "use_sim_time"}:
         return

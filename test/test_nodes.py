@@ -596,7 +596,7 @@ def test_an_unsubscribed_output_is_published_once_someone_subscribes(ros_context
 def test_a_refused_publish_is_counted_and_the_step_goes_on(ros_context, executor, monkeypatch):
     """The middleware refusing an output message (RCLError, e.g. a full keep-all history) neither
     raises out of the step nor stops the other outputs: counted in publish_errors, WARN."""
-    from kf_estimator.nodes import base
+    from kf_estimator.nodes import outputs
 
     u, y, _ = simulate_linsys2(50, seed=2)
     h = Harness(ros_context, executor, KalmanNode)
@@ -605,7 +605,7 @@ def test_a_refused_publish_is_counted_and_the_step_goes_on(ros_context, executor
 
     def refuse(self, msg):
         if self is target:
-            raise base.RCLError("Failed to publish: cannot publish data")
+            raise outputs.RCLError("Failed to publish: cannot publish data")
         return original(self, msg)
 
     monkeypatch.setattr(type(target), "publish", refuse)

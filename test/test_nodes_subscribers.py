@@ -95,7 +95,7 @@ def test_without_subscribers_nothing_is_built_or_published(ros_context, monkeypa
     node.flush()
     assert node.counters.steps == 450 and node.counters.processed == 900
     assert calls == {"fill": 0, "publish": 0}
-    assert set(node.subscribers.values()) == {0} and len(node.subscribers) == len(node._outputs) == 5
+    assert set(node.subscribers.values()) == {0} and len(node.subscribers) == len(node.outputs.step_publishers) == 5
     node.destroy_node()
 
 

@@ -31,8 +31,10 @@ from std_msgs.msg import Float64, Float64MultiArray, MultiArrayDimension
 from ..estimators.armax_tvkf import build_armax
 from ..model.model_file import load_model
 from ..model.statespace import Signal, StateSpaceModel
-from .base import EstimatorNode, StartupError, run_node
+from .base import EstimatorNode
+from .errors import StartupError
 from .params import ParamSpec
+from .runner import run_node
 
 
 class ArmaxRlsNode(EstimatorNode):

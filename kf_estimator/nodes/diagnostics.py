@@ -15,6 +15,7 @@ import math
 import time
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 from scipy.stats import chi2
@@ -99,8 +100,8 @@ class NISWindow:
 
     For M corrections with d_i measured entries, sum(NIS) ~ chi2(sum d_i) when the filter is
     consistent, so the band of the mean is chi2.ppf([a/2, 1 - a/2], sum d) / M. The default
-    a = 0.001 (a 99.9 % band): with 95 % a consistent filter warned on 5.7 % of its statuses in a
-    600 s soak (bench/soak.py), a false alarm every twenty seconds.
+    a = 0.001 (a 99.9 % band) because a status is published every second: a 95 % band makes a
+    consistent filter warn every few tens of seconds.
     """
 
     def __init__(self, size: int = 500, alpha: float = 0.001) -> None:
@@ -125,3 +126,107 @@ class NISWindow:
     def clear(self) -> None:
         """Forget all values."""
         self.values.clear()
+
+
+#: the keys of the one-line accounting printed at exit (:func:`summary_line`)
+SUMMARY_KEYS = ("received", "processed", "late", "rejected", "rejected_non_finite", "rejected_missing_field",
+                "rejected_bad_stamp", "rejected_bad_length", "buffered", "steps", "corrections", "time_jumps",
+                "resets")
+
+
+def status_values(c: Counters, timer: StepTimer, rate: RateMeter, nis: NISWindow, health: Any, buffered: int,
+                  period_ns: int, timed_out: Sequence[str]) -> dict[str, str]:
+    """The key/values of a node's /diagnostics status, as strings.
+
+    Parameters
+    ----------
+    c, timer, rate, nis
+        The node's counters, step timer, rate meter and NIS window.
+    health
+        The estimator's :class:`~kf_estimator.estimators.base.Health` (resets, non-finite
+        measurements / inputs, gated entries, ``extra`` counts of the guards).
+    buffered
+        Messages in the reorder buffer now.
+    period_ns
+        Prediction period (ns).
+    timed_out
+        Topics whose sensor timed out.
+    """
+    mean_us, max_us = timer.summary()
+    nis_mean, low, high, m = nis.summary()
+    out = {
+        "received": c.received, "processed": c.processed, "late": c.late,
+        "rejected": c.rejected_total, **{f"rejected_{k}": n for k, n in c.rejected.items()},
+        "buffered": buffered, "non_finite_values": c.non_finite_values,
+        "non_finite_measurements": health.nonfinite_measurements, "non_finite_inputs": health.nonfinite_inputs,
+        "superseded": c.superseded, "unused_measurements": c.unused_measurements,
+        "time_jumps": c.time_jumps, "resets": c.resets + health.resets, "steps": c.steps,
+        "callback_errors": c.callback_errors, "publish_errors": c.publish_errors,
+        "divergence_resets": health.extra.get("nis_resets", 0), "incompatible_qos": c.incompatible_qos,
+        "gated": health.gated, "gate_resets": health.extra.get("gate_resets", 0),
+        "corrections": c.corrections, "achieved_rate_hz": f"{rate.rate():.3f}",
+        "prediction_rate_hz": f"{1e9 / period_ns:.3f}",
+        "compute_time_mean_us": f"{mean_us:.1f}", "compute_time_max_us": f"{max_us:.1f}",
+        "nis_mean": f"{nis_mean:.4g}", "nis_band_low": f"{low:.4g}", "nis_band_high": f"{high:.4g}",
+        "nis_window": m, "sensor_timeout": ",".join(timed_out) or "none",
+    }
+    return {k: str(val) for k, val in out.items()}
+
+
+def summary_line(values: Mapping[str, str]) -> str:
+    """One line of message accounting (``key=value`` for :data:`SUMMARY_KEYS`) from status values."""
+    return " ".join(f"{k}={values[k]}" for k in SUMMARY_KEYS)
+
+
+class StatusReport:
+    """The problems a /diagnostics status names (WARN when any); remembers the event counts of the
+    previous report so that a reset or refused message is reported once, in the next status."""
+
+    def __init__(self) -> None:
+        self._reported: dict[str, int] = {}   # key -> its total at the last report
+
+    def since_report(self, key: str, values: Mapping[str, str]) -> int:
+        """How much the count ``values[key]`` grew since the last call for ``key`` (which it records)."""
+        total = int(values[key])
+        grown = total - self._reported.get(key, 0)
+        self._reported[key] = total
+        return max(grown, 0)
+
+    def problems(self, values: Mapping[str, str], nis: NISWindow, type_mismatches: Sequence[str],
+                 qos_events: Mapping[str, str], timed_out: Sequence[str], gate_run: int) -> list[str]:
+        """One text per problem of this status.
+
+        Parameters
+        ----------
+        values
+            :func:`status_values` of this status.
+        nis
+            The NIS window (its mean against its chi-square band, once it holds 20 corrections).
+        type_mismatches
+            Subscribed topics published with another type.
+        qos_events
+            Topic -> last incompatible QoS policy of its subscription.
+        timed_out
+            Topics whose sensor timed out.
+        gate_run
+            Corrections in a row the Mahalanobis gate rejects everything before it resets (0: no gate).
+        """
+        out = list(type_mismatches)
+        for topic, kind in sorted(qos_events.items()):
+            out.append(f"incompatible QoS on {topic} (policy {kind}): a publisher's messages never arrive")
+        if n := self.since_report("divergence_resets", values):
+            out.append(f"divergence: the NIS guard reset the filter {n} time(s) since the last report "
+                       f"({values['divergence_resets']} in all)")
+        if n := self.since_report("publish_errors", values):
+            out.append(f"{n} output message(s) refused by the middleware since the last report "
+                       f"(a subscriber not keeping up with a reliable keep-all history)")
+        if n := self.since_report("gate_resets", values):
+            out.append(f"lost: the Mahalanobis gate rejected every measurement for {gate_run} corrections "
+                       f"in a row; filter reset {n} time(s) since the last report")
+        if timed_out:
+            out.append(f"sensor timeout: {', '.join(timed_out)} (predicting only)")
+        nis_mean, low, high, m = nis.summary()
+        if m >= 20 and not (low <= nis_mean <= high):
+            out.append(f"NIS mean {nis_mean:.3g} outside the {100 * (1 - nis.alpha):g}% chi-square band "
+                       f"[{low:.3g}, {high:.3g}]")
+        return out

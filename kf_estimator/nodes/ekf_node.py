@@ -3,7 +3,8 @@ from __future__ import annotations
 
 from typing import Sequence
 
-from .base import EstimatorNode, run_node
+from .base import EstimatorNode
+from .runner import run_node
 
 
 class EKFNode(EstimatorNode):

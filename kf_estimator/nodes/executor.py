@@ -12,21 +12,23 @@
 Both run every callback (subscriptions, timers, services, QoS events) in the thread that
 calls ``spin_once``; the EventsExecutor dispatches from an event queue in C++ instead of
 rebuilding a wait set in Python on every spin, which is most of rclpy's per-message cost.
-Two differences (measured with rclpy 9.1.2): while messages keep arriving faster than they are
-handled, it runs timers rarely (5 of 200 ticks/s of a 5 ms timer at saturation, 196-201 at
-400-2000 msg/s), and it takes a backlog one subscription at a time (all queued messages of one
-topic, then the next), where the SingleThreadedExecutor alternates between topics.
+Two differences: while messages keep arriving faster than they are handled, it runs timers
+rarely (so work driven by timers takes the SingleThreadedExecutor), and it takes a backlog one
+subscription at a time (all queued messages of one topic, then the next), where the
+SingleThreadedExecutor alternates between topics.
 """
 from __future__ import annotations
 
 import os
 from typing import Any
 
+from ..errors import KfEstimatorError
+
 ENV = "KF_ESTIMATOR_EXECUTOR"
 CHOICES = ("auto", "events", "single_threaded")
 
 
-class ExecutorChoiceError(RuntimeError):
+class ExecutorChoiceError(KfEstimatorError):
     """``KF_ESTIMATOR_EXECUTOR`` names no executor, or one this rclpy does not have."""
 
 

@@ -3,8 +3,9 @@ from __future__ import annotations
 
 from typing import Any, Sequence
 
-from .base import EstimatorNode, run_node
+from .base import EstimatorNode
 from .params import ParamSpec
+from .runner import run_node
 
 
 class KalmanNode(EstimatorNode):

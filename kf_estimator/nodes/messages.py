@@ -33,6 +33,7 @@ from typing import Any, Sequence
 from rclpy.serialization import deserialize_message
 
 from ..data.channels import Channel, ChannelError, field_names, read_channel, write_channel
+from ..errors import KfEstimatorError
 
 SUPPORTED = (
     "sensor_msgs/msg/JointState",
@@ -62,7 +63,7 @@ FIRST_FIELD = {
 }
 
 
-class MessageTypeError(ValueError):
+class MessageTypeError(KfEstimatorError):
     """An unsupported or inconsistent topic type; the message names topic and type."""
 
 

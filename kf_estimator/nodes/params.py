@@ -4,18 +4,23 @@ Every parameter is declared with dynamic typing (so a params file may give ``1``
 ``1.0`` is meant) and then validated here; a wrong type, shape or range raises
 :class:`ParameterError` naming the parameter, what was expected and the value found.
 Validation is plain Python (rclpy is imported only by :func:`declare`).
+
+A :class:`ParamSpec` carries everything a parameter's contract needs (type, range, choices,
+description, whether it may change while the node runs), so that a ROS parameter descriptor,
+an on-set-parameters check or a ``--help`` table can all be derived from the same table.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Any, Iterable, Sequence
+from dataclasses import dataclass, replace
+from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from ..errors import KfEstimatorError
 
 
-class ParameterError(ValueError):
+class ParameterError(KfEstimatorError):
     """A parameter with a wrong type, shape or range; the message names it."""
 
     def __init__(self, name: str, expected: str, value: Any) -> None:
@@ -62,6 +67,8 @@ class ParamSpec:
 
     ``optional``: None (not set) is allowed and means "use the model's / built-in value".
     ``minimum`` with ``strict`` (> instead of >=) applies to float and int kinds.
+    ``runtime_changeable``: the node can take a new value while it runs (none does yet: every
+    parameter is read once at start-up).
     """
 
     name: str
@@ -72,6 +79,7 @@ class ParamSpec:
     minimum: float | None = None
     strict: bool = False
     choices: tuple[str, ...] | None = None
+    runtime_changeable: bool = False
 
     def expected(self) -> str:
         """Human description of what is accepted."""
@@ -131,6 +139,14 @@ class ParamSpec:
         if self.choices is not None and value not in self.choices:
             raise bad
         return value
+
+
+def with_defaults(specs: Sequence[ParamSpec], defaults: Mapping[str, Any], owner: str = "") -> tuple[ParamSpec, ...]:
+    """``specs`` with the defaults of ``defaults`` (name -> value) applied; every name must be a spec's."""
+    unknown = set(defaults) - {s.name for s in specs}
+    if unknown:  # pragma: no cover - programming error
+        raise ValueError(f"{owner} defaults name no parameter: {sorted(unknown)}")
+    return tuple(replace(s, default=defaults[s.name]) if s.name in defaults else s for s in specs)
 
 
 def validate_all(specs: Sequence[ParamSpec], values: dict[str, Any]) -> dict[str, Any]:

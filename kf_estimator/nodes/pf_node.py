@@ -4,8 +4,9 @@ from __future__ import annotations
 from typing import Any, Sequence
 
 from ..estimators.particle import PROPOSALS
-from .base import EstimatorNode, run_node
+from .base import EstimatorNode
 from .params import ParamSpec
+from .runner import run_node
 
 
 class PFNode(EstimatorNode):

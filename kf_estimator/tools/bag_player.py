@@ -17,7 +17,8 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from .ros_env import fast_acknowledgements, init_ros, qos_from_rosbags, split_ros_args, stop_event
+from ..nodes.transport import fast_acknowledgements
+from .ros_env import init_ros, qos_from_rosbags, split_ros_args, stop_event
 
 PROG = "bag_player"
 

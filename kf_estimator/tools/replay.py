@@ -225,9 +225,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{PROG}: error: --out {args.out} exists (choose a new folder)", file=sys.stderr)
         return 2
     cls = node_class(args.node)
-    from ..nodes.base import NodeStartError, check_params_files, start_node, stop_node
+    from ..nodes.errors import StartupError
+    from ..nodes.params_file import check_params_files
+    from ..nodes.runner import start_node, stop_node
 
-    problem = check_params_files([PROG, *ros_args], cls.common_specs() + tuple(cls.PARAMETERS))
+    problem = check_params_files([PROG, *ros_args], cls.parameter_specs())
     if problem:
         print(f"{PROG}: error: {problem}", file=sys.stderr)
         return 2
@@ -238,7 +240,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         try:   # the node's timers and services run between messages: an executor that runs timers
             node, executor, _ = start_node(cls, timers=True)
-        except NodeStartError as exc:
+        except StartupError as exc:
             print(f"{PROG}: error: {exc}", file=sys.stderr)
             return 2
         if node.values["mode"] != "data":

@@ -1,11 +1,12 @@
-"""What the command-line tools share: ROS argument split, ROS start-up, stop signals, QoS mapping."""
+"""What the command-line tools share: ROS argument split, ROS start-up, stop signals, QoS mapping.
+
+The DDS settings the nodes also use (fast acknowledgements) live in :mod:`kf_estimator.nodes.transport`:
+the tools import the nodes, never the other way.
+"""
 from __future__ import annotations
 
-import atexit
-import os
 import signal
 import sys
-import tempfile
 import threading
 from typing import Sequence
 
@@ -24,35 +25,6 @@ def split_ros_args(argv: Sequence[str]) -> tuple[list[str], list[str]]:
     rest = args[i:]
     end = rest.index("--") if "--" in rest else len(rest)
     return args[:i] + rest[end + 1:], rest[:end]
-
-
-FAST_ACK_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
-<dds xmlns="http://www.eprosima.com">
-  <profiles>
-    <data_writer profile_name="kf_estimator_fast_ack" is_default_profile="true">
-      <times><heartbeat_period><sec>0</sec><nanosec>{nanosec}</nanosec></heartbeat_period></times>
-    </data_writer>
-  </profiles>
-</dds>
-"""
-
-
-def fast_acknowledgements(heartbeat_s: float = 0.02) -> None:
-    """Fast DDS: a writer heartbeat of ``heartbeat_s`` seconds (< 1; Fast DDS default 3 s), so that
-    waiting for acknowledgements (the player's bounded lead at --rate 0, the end of a lossless
-    replay, a node's exit) and the repair of a sample the transport dropped take about one
-    heartbeat. Call before rclpy.init; keeps a user's own
-    FASTDDS_DEFAULT_PROFILES_FILE and does nothing for another RMW."""
-    if os.environ.get("FASTDDS_DEFAULT_PROFILES_FILE") or "fastrtps" not in os.environ.get(
-            "RMW_IMPLEMENTATION", "rmw_fastrtps_cpp"):
-        return
-    if not 0.0 < heartbeat_s < 1.0:
-        raise ValueError(f"heartbeat_s: expected seconds in (0, 1), found {heartbeat_s!r}")
-    fd, path = tempfile.mkstemp(prefix="kf_estimator_fastdds_", suffix=".xml")
-    with os.fdopen(fd, "w") as fh:
-        fh.write(FAST_ACK_PROFILE.format(nanosec=int(round(heartbeat_s * 1e9))))
-    atexit.register(os.unlink, path)
-    os.environ["FASTDDS_DEFAULT_PROFILES_FILE"] = path
 
 
 def init_ros(prog: str, ros_args: Sequence[str]) -> bool:

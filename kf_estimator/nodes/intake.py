@@ -1,0 +1,214 @@
+"""Message intake of an estimator node: topic groups, subscriptions, reading and checking one
+message, and the steady-clock arrival times that let silent topics stop holding the reorder
+buffer back (the time ordering itself is :mod:`kf_estimator.nodes.scheduler`'s).
+
+Reading a message (:func:`read_message`) is plain Python on any object with the message's
+fields; a message that cannot be used raises :class:`Rejected` with the reason it is counted
+under (see :mod:`kf_estimator.nodes.diagnostics`).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Callable, NamedTuple, Sequence
+
+from ..data.channels import Channel, ChannelError
+from . import messages
+from .errors import StartupError
+
+
+@dataclass
+class TopicGroup:
+    """One subscribed topic: its type and the input / output channels it carries (model indices)."""
+
+    topic: str
+    type_name: str
+    cls: type
+    inputs: list[tuple[int, Channel]] = field(default_factory=list)
+    outputs: list[tuple[int, Channel]] = field(default_factory=list)
+    stamped: bool = True
+    frame_id: str = ""
+    readers: dict[Channel, messages.ChannelReader] = field(default_factory=dict)
+    decoder: messages.Decoder | None = None   # the subscription's CDR bytes -> message
+
+    def __post_init__(self) -> None:
+        self.joint_state = self.type_name == "sensor_msgs/msg/JointState"   # array lengths to check
+        self._plan: tuple[list[tuple[int, messages.ChannelReader]], ...] | None = None   # read_all's readers
+
+    def read_all(self, msg: Any) -> tuple[list[tuple[int, float]], list[tuple[int, float]]]:
+        """(model index, value) of the input and of the output channels in ``msg``, the readers
+        looked up once (the channel lists are fixed once the node has started; raises ChannelError)."""
+        plan = self._plan
+        if plan is None:
+            plan = self._plan = (self._readers_of(self.inputs), self._readers_of(self.outputs))
+        ins, outs = plan
+        return ([(i, r.read(msg)) for i, r in ins] if ins else [],
+                [(i, r.read(msg)) for i, r in outs] if outs else [])
+
+    def _readers_of(self, channels: list[tuple[int, Channel]]) -> list[tuple[int, messages.ChannelReader]]:
+        readers = self.readers
+        for _, ch in channels:
+            if ch not in readers:
+                readers[ch] = messages.ChannelReader(ch)
+        return [(i, readers[ch]) for i, ch in channels]
+
+
+class Payload(NamedTuple):
+    """What one accepted message contributes: (model index, value) for inputs and outputs."""
+
+    group: TopicGroup
+    inputs: list[tuple[int, float]]
+    outputs: list[tuple[int, float]]
+
+
+_new_payload = tuple.__new__   # Payload(...) without NamedTuple's Python-level __new__ (once per message)
+
+
+def topic_groups(inputs: Sequence[Channel], outputs: Sequence[Channel],
+                 topic_types: Sequence[str]) -> dict[str, TopicGroup]:
+    """Topic -> its :class:`TopicGroup` for the model's input and output channels, in first-use order.
+
+    Parameters
+    ----------
+    inputs, outputs
+        The channels of the model's inputs / outputs (model order).
+    topic_types
+        ``TOPIC:pkg/msg/Type`` entries for topics whose first field does not tell the type.
+
+    Raises StartupError naming the channel parameters when a type is unknown or inconsistent.
+    """
+    try:
+        overrides = messages.parse_topic_types(topic_types)
+        types = messages.resolve_types(list(inputs) + list(outputs), overrides)
+    except (messages.MessageTypeError, ChannelError) as exc:
+        raise StartupError(f"parameter 'inputs'/'outputs': {exc}") from None
+    groups: dict[str, TopicGroup] = {}
+    for role, channels in (("inputs", inputs), ("outputs", outputs)):
+        for i, ch in enumerate(channels):
+            if ch.topic not in groups:
+                cls = messages.message_class(types[ch.topic])
+                groups[ch.topic] = TopicGroup(ch.topic, types[ch.topic], cls, stamped=messages.has_header(cls),
+                                              decoder=messages.Decoder(types[ch.topic], cls))
+            getattr(groups[ch.topic], role).append((i, ch))
+    return groups
+
+
+class Rejected(Exception):
+    """A message that cannot be used: ``reason`` (a diagnostics reject reason) and what was wrong."""
+
+    def __init__(self, reason: str, text: str) -> None:
+        super().__init__(text)
+        self.reason = reason
+
+
+def read_message(group: TopicGroup, msg: Any, clock_ns: Callable[[], int]) -> tuple[int, Payload, int]:
+    """(stamp ns, payload, number of non-finite values dropped) of one message of ``group``.
+
+    An unstamped type takes ``clock_ns()`` (the node clock on arrival). The non-finite values of
+    a message with some finite ones are dropped; raises :class:`Rejected` (reasons
+    ``bad_length``, ``missing_field``, ``non_finite``, ``bad_stamp``) when it cannot be used.
+    The group learns the frame_id of the first stamped message.
+    """
+    if group.joint_state:
+        bad = messages.length_mismatch(msg)
+        if bad:
+            raise Rejected("bad_length", bad)
+    try:
+        ins, outs = group.read_all(msg)
+    except ChannelError as exc:
+        raise Rejected("missing_field", str(exc)) from None
+    isfinite = math.isfinite
+    n_bad = 0
+    for _, x in ins:
+        if not isfinite(x):
+            n_bad += 1
+    for _, x in outs:
+        if not isfinite(x):
+            n_bad += 1
+    if n_bad:   # the rare path: drop the non-finite values (all of them: reject the message)
+        if n_bad == len(ins) + len(outs):
+            raise Rejected("non_finite", f"no finite value in {[x for _, x in ins + outs]}")
+        ins = [(i, x) for i, x in ins if isfinite(x)]
+        outs = [(i, x) for i, x in outs if isfinite(x)]
+    if group.stamped:   # the type has a header (has_header at start-up)
+        t = msg.header.stamp
+        stamp = t.sec * 1_000_000_000 + t.nanosec
+    else:
+        stamp = clock_ns()
+    if stamp is None or stamp <= 0:
+        raise Rejected("bad_stamp", f"header stamp {stamp} ns is not set")
+    if group.stamped and not group.frame_id:
+        group.frame_id = msg.header.frame_id
+    return stamp, _new_payload(Payload, (group, ins, outs)), n_bad
+
+
+class Arrivals:
+    """Steady-clock arrival times per topic and the flush_timeout rule for silent topics.
+
+    A topic is silent when it has delivered nothing for ``flush_timeout`` s of steady-clock time
+    (counted from the timeline's first message for a topic that has not delivered in it); a
+    silent topic does not hold the reorder buffer's release back. ``flush_timeout`` 0: never.
+    """
+
+    def __init__(self, topics: Sequence[str], flush_timeout: float) -> None:
+        self.topics = list(topics)
+        self.flush_timeout = float(flush_timeout)
+        self.last = -math.inf                 # steady-clock time of the last message of any topic
+        self.of: dict[str, float] = {}        # topic -> steady-clock time of its last message
+        self.start: float | None = None       # steady-clock time of the timeline's first message
+        self._oldest_ref = -math.inf          # silent()'s bound: the oldest reference time it saw
+
+    def arrived(self, topic: str, now: float) -> None:
+        """A message of ``topic`` at steady-clock time ``now`` (s)."""
+        self.last = now
+        self.of[topic] = now
+        if self.start is None:
+            self.start = now
+
+    def new_timeline(self, start: float | None) -> None:
+        """The timeline restarts at ``start`` (None: at the next message)."""
+        self.start = start
+
+    def silent(self, now: float) -> list[str]:
+        """Topics without a message for flush_timeout s at steady-clock time ``now``.
+
+        The oldest reference time of the last look bounds them all (arrivals and timeline starts
+        only grow), so while ``now`` is within flush_timeout of it no topic is looked at."""
+        timeout = self.flush_timeout
+        start = self.start
+        if timeout <= 0 or start is None or now - self._oldest_ref < timeout:
+            return []
+        arrival = self.of
+        out = []
+        oldest = math.inf
+        for t in self.topics:
+            last = arrival.get(t, 0.0)
+            ref = last if last > start else start
+            if now - ref >= timeout:
+                out.append(t)
+            if ref < oldest:
+                oldest = ref
+        self._oldest_ref = oldest
+        return out
+
+
+def subscribe(node: Any, group: TopicGroup, qos: Any, on_raw: Callable[[TopicGroup, bytes], None],
+              on_incompatible_qos: Callable[[TopicGroup, Any], None]) -> Any:
+    """A raw subscription of ``node`` to ``group``'s topic: its callback gets the CDR bytes and
+    calls ``on_raw(group, raw)`` (which decodes them with ``group.decoder``); rclpy's
+    requested-incompatible-QoS event calls ``on_incompatible_qos(group, info)``."""
+    from rclpy.event_handler import SubscriptionEventCallbacks
+
+    events = SubscriptionEventCallbacks(incompatible_qos=lambda info: on_incompatible_qos(group, info))
+    return node.create_subscription(group.cls, group.topic, lambda raw: on_raw(group, raw),
+                                    qos, event_callbacks=events, raw=True)
+
+
+def type_mismatches(node: Any, groups: Sequence[TopicGroup]) -> list[str]:
+    """Subscribed topics that someone publishes with another type (they never reach ``node``)."""
+    out = []
+    for group in groups:
+        others = sorted({i.topic_type for i in node.get_publishers_info_by_topic(group.topic)} - {group.type_name})
+        if others:
+            out.append(f"{group.topic} is published as {', '.join(others)}, expected {group.type_name}")
+    return out
