@@ -1,0 +1,67 @@
+"""The diagnostics part of the nodes without ROS: status values, the exit line, and the problems
+a status names (each event reported once)."""
+from __future__ import annotations
+
+from scipy.stats import chi2
+
+from kf_estimator.estimators.base import HealthCounters
+from kf_estimator.nodes.diagnostics import (SUMMARY_KEYS, Counters, NISWindow, RateMeter, StatusReport, StepTimer,
+                                            status_values, summary_line)
+
+
+def values(counters=None, health=None, nis=None, timed_out=()):
+    return status_values(counters or Counters(), StepTimer(), RateMeter(), nis or NISWindow(),
+                         health or HealthCounters(), 3, 5_000_000, list(timed_out))
+
+
+def test_status_values_count_the_node_and_the_estimator():
+    c = Counters(received=10, processed=5, late=1, resets=2)
+    c.reject("bad_stamp")
+    h = HealthCounters(resets=3, gated=4, extra={"nis_resets": 1})
+    v = values(c, h, timed_out=["/a", "/b"])
+    assert all(isinstance(x, str) for x in v.values())
+    assert v["received"] == "10" and v["rejected"] == "1" and v["rejected_bad_stamp"] == "1"
+    assert v["buffered"] == "3" and v["resets"] == "5" and v["divergence_resets"] == "1" and v["gated"] == "4"
+    assert v["gate_resets"] == "0" and v["prediction_rate_hz"] == "200.000" and v["sensor_timeout"] == "/a,/b"
+    assert values()["sensor_timeout"] == "none"
+
+
+def test_summary_line_is_the_accounting_keys():
+    line = summary_line(values(Counters(received=7)))
+    assert [kv.split("=")[0] for kv in line.split()] == list(SUMMARY_KEYS) and "received=7" in line
+
+
+def test_an_event_is_a_problem_in_the_next_status_only():
+    report = StatusReport()
+    nis = NISWindow()
+    assert report.problems(values(), nis, [], {}, [], 0) == []
+    h = HealthCounters(extra={"nis_resets": 2})
+    first = report.problems(values(health=h), nis, [], {}, [], 0)
+    assert len(first) == 1 and first[0].startswith("divergence: the NIS guard reset the filter 2 time(s)")
+    assert report.problems(values(health=h), nis, [], {}, [], 0) == []
+    c = Counters(publish_errors=4)
+    assert report.problems(values(c, h), nis, [], {}, [], 0)[0].startswith("4 output message(s) refused")
+
+
+def test_standing_problems_are_named_every_time():
+    report = StatusReport()
+    got = report.problems(values(timed_out=["/a"]), NISWindow(), ["/x is published as T"], {"/y": "RELIABILITY"},
+                          ["/a"], 0)
+    assert got == ["/x is published as T", "incompatible QoS on /y (policy RELIABILITY): a publisher's messages "
+                   "never arrive", "sensor timeout: /a (predicting only)"]
+
+
+def test_a_nis_mean_outside_its_chi_square_band_is_a_problem_from_20_corrections():
+    nis = NISWindow()
+    for _ in range(19):
+        nis.add(10.0, 1)
+    assert StatusReport().problems(values(nis=nis), nis, [], {}, [], 0) == []
+    nis.add(10.0, 1)
+    high = chi2.ppf(1 - nis.alpha / 2, 20) / 20
+    assert high < 10.0
+    got = StatusReport().problems(values(nis=nis), nis, [], {}, [], 0)
+    assert len(got) == 1 and got[0].startswith("NIS mean 10 outside the 99.9% chi-square band")
+    consistent = NISWindow()
+    for _ in range(20):
+        consistent.add(1.0, 1)
+    assert StatusReport().problems(values(nis=consistent), consistent, [], {}, [], 0) == []
