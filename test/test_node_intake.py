@@ -96,7 +96,9 @@ def test_a_topic_is_silent_after_flush_timeout_without_a_message():
     assert a.silent(11.3) == ["a", "b"]
     a.new_timeline(None)
     a.arrived("b", 20.0)
-    assert a.start == 20.0 and a.silent(20.4) == [] and a.silent(20.6) == ["a"]
+    assert a.start == 20.0 and a.silent(20.4) == []
+    a.arrived("b", 20.3)
+    assert a.silent(20.6) == ["a"]   # a's last message is from the old timeline: counted from 20.0
 
 
 def test_flush_timeout_zero_never_silences():
