@@ -66,7 +66,8 @@ def test_node_replays_bag_and_publishes_parameters_and_variance(tmp_path: Path, 
     peer.create_subscription(Float64MultiArray, f"{ns}/parameters", lambda m: got["theta"].append(m), qos)
     peer.create_subscription(Float64MultiArray, f"{ns}/parameter_variance", lambda m: got["var"].append(m), qos)
     peer.create_subscription(Float64, f"{ns}/output_error_variance", lambda m: got["oe"].append(m.data), qos)
-    pubs = {TORQUE: peer.create_publisher(WrenchStamped, TORQUE, qos), JOINTS: peer.create_publisher(JointState, JOINTS, qos)}
+    pubs = {TORQUE: peer.create_publisher(WrenchStamped, TORQUE, qos),
+            JOINTS: peer.create_publisher(JointState, JOINTS, qos)}
     outs = [node.pub_predicted[0], node.pub_parameters, node.pub_parameter_var, node.pub_oe_var]
     assert spin_until(executor, lambda: all(p.get_subscription_count() >= 1 for p in list(pubs.values()) + outs),
                       10.0)
@@ -76,7 +77,7 @@ def test_node_replays_bag_and_publishes_parameters_and_variance(tmp_path: Path, 
             pubs[conn.topic].publish(bytes(raw))
     assert spin_until(executor, lambda: node.counters.received >= count, 30.0), node.summary()
     node.flush()
-    assert spin_until(executor, lambda: len(got["theta"]) >= N and len(got["oe"]) >= N and len(got["pred"]) >= N, 30.0), \
+    assert spin_until(executor, lambda: min(len(got["theta"]), len(got["oe"]), len(got["pred"])) >= N, 30.0), \
         (len(got["theta"]), node.summary())
 
     # the same samples offline

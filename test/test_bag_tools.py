@@ -5,7 +5,6 @@ Every wait is bounded; the bags are short (rate 1 takes about a second).
 """
 from __future__ import annotations
 
-import os
 import re
 import signal
 import subprocess

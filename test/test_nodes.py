@@ -5,7 +5,6 @@ the factory builds; the node must publish the same numbers (1e-12) and account f
 """
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 
@@ -322,8 +321,9 @@ def test_integers_are_accepted_where_floats_are_expected(ros_context):
     from rclpy.parameter import Parameter
 
     node = KalmanNode(context=ros_context, parameter_overrides=[
-        Parameter("model_file", value=str(LINSYS2)), Parameter("reorder_window", value=0), Parameter("time_jump_threshold", value=2),
-        Parameter("R", value=[1]), Parameter("Q", value=[1, 1, 1, 1, 1, 1, 1]), Parameter("prediction_period", value=0.005)])
+        Parameter("model_file", value=str(LINSYS2)), Parameter("reorder_window", value=0),
+        Parameter("time_jump_threshold", value=2), Parameter("R", value=[1]),
+        Parameter("Q", value=[1, 1, 1, 1, 1, 1, 1]), Parameter("prediction_period", value=0.005)])
     try:
         assert node.values["reorder_window"] == 0.0 and isinstance(node.values["time_jump_threshold"], float)
         np.testing.assert_array_equal(node.estimator.system.R, [[1.0]])

@@ -13,7 +13,6 @@ from conftest import JOINTS, TORQUE, Harness, simulate_linsys2, spin_for, spin_u
 
 from kf_estimator.estimators.factory import build_estimator
 from kf_estimator.estimators.multirate import run
-from kf_estimator.model.model_file import load_model
 from kf_estimator.nodes.kalman_node import KalmanNode
 
 T0_NS = 100_000_000_000

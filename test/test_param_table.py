@@ -44,8 +44,8 @@ def test_a_changed_spec_changes_the_table():
     assert other == "| `gain` | unset | an integer >= 1 or unset | x \\| y |"
 
 
-@pytest.mark.parametrize("value, text", [(None, "unset"), (False, "`false`"), ("", '`""`'), ([1.0, 2.0], "`[1.0, 2.0]`"),
-                                         (("a",), '`["a"]`')])
+@pytest.mark.parametrize("value, text", [(None, "unset"), (False, "`false`"), ("", '`""`'),
+                                         ([1.0, 2.0], "`[1.0, 2.0]`"), (("a",), '`["a"]`')])
 def test_defaults_are_written_as_a_params_file_writes_them(value, text):
     from kf_estimator.nodes.param_table import format_value
 

@@ -102,7 +102,8 @@ def test_replay_command_runs_a_node_on_a_bag(arm_bag):
     assert m and int(m.group(1)) == 400 and float(m.group(2)) == pytest.approx(0.9975, abs=1e-3), proc.stdout
     assert f"{TORQUE}: 200" in proc.stdout and f"{JOINTS}: 200" in proc.stdout
     summary = dict(kv.split("=") for kv in proc.stdout.strip().splitlines()[-1].split(": ", 1)[1].split())
-    assert (summary["received"], summary["steps"], summary["corrections"], summary["late"]) == ("400", "200", "200", "0")
+    counts = (summary["received"], summary["steps"], summary["corrections"], summary["late"])
+    assert counts == ("400", "200", "200", "0")
 
 
 @pytest.mark.parametrize("args, message", [

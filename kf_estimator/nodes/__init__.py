@@ -1,2 +1,3 @@
-"""ROS 2 estimator nodes: the shared :class:`~kf_estimator.nodes.base.EstimatorNode` and one console
-script per estimator (see README.md here). ``scheduler``, ``params`` and ``diagnostics`` do not import rclpy."""
+"""ROS 2 estimator nodes: :class:`~kf_estimator.nodes.base.EstimatorNode` wrapping one estimator, one
+console script per estimator, and the node's parts (docs/nodes.md). ``scheduler``, ``params``,
+``common_params``, ``params_file`` and ``diagnostics`` do not import rclpy."""

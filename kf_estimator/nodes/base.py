@@ -81,7 +81,7 @@ from .scheduler import INPUT, MEASUREMENT, InputHold, ReorderBuffer, SensorWatch
 from .transport import input_qos, output_qos
 
 _monotonic, _perf_counter_ns = time.monotonic, time.perf_counter_ns   # looked up once (per message / step)
-_BUFFERED = Verdict.BUFFERED   # a module constant: looked up on the class once, not per message
+_BUFFERED = Verdict.BUFFERED   # a module constant: on_message runs per message
 
 
 class EstimatorNode(Node):
@@ -120,13 +120,17 @@ class EstimatorNode(Node):
                  node_name: str | None = None, namespace: str | None = None) -> None:
         super().__init__(node_name or self.NODE_NAME, context=context, namespace=namespace,
                          parameter_overrides=parameter_overrides)
+        try:
+            self._set_up()
+        except (ModelFileError, ChannelError) as exc:   # the user errors of the model and data layers
+            raise StartupError(str(exc)) from None
+
+    def _set_up(self) -> None:
+        """Parameters, model, estimator, topic groups, the time ordering, publishers, subscriptions."""
         self.values = self._read_parameters()
         v = self.values
         self._timer_mode = v["mode"] == "timer"
-        try:   # the model and data layers' own user errors
-            self.model = self.load_model(self._model_path(v["model_file"]))
-        except (ModelFileError, ChannelError) as exc:
-            raise StartupError(str(exc)) from None
+        self.model = self.load_model(self._model_path(v["model_file"]))
         self.input_channels = self._channels("inputs", v["inputs"], self.model.m, "inputs")
         self.output_channels = self._channels("outputs", v["outputs"], self.model.p, "outputs")
         self.estimator = self._make_estimator()

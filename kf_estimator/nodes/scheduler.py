@@ -57,7 +57,8 @@ class Verdict(Enum):
     JUMP_FORWARD = "jump_forward"
 
 
-# the members as module constants: an Enum member looked up on its class costs ~0.2 us (per message)
+# the members as module constants: push() runs once per message, and an attribute lookup on the Enum
+# class costs more than a global
 _BUFFERED, _LATE, _JUMP_BACK, _JUMP_FORWARD = Verdict.BUFFERED, Verdict.LATE, Verdict.JUMP_BACK, Verdict.JUMP_FORWARD
 _heappush = heapq.heappush
 
