@@ -5,7 +5,6 @@ the factory builds; the node must publish the same numbers (1e-12) and account f
 """
 from __future__ import annotations
 
-import os
 import subprocess
 import sys
 
@@ -322,8 +321,9 @@ def test_integers_are_accepted_where_floats_are_expected(ros_context):
     from rclpy.parameter import Parameter
 
     node = KalmanNode(context=ros_context, parameter_overrides=[
-        Parameter("model_file", value=str(LINSYS2)), Parameter("reorder_window", value=0), Parameter("time_jump_threshold", value=2),
-        Parameter("R", value=[1]), Parameter("Q", value=[1, 1, 1, 1, 1, 1, 1]), Parameter("prediction_period", value=0.005)])
+        Parameter("model_file", value=str(LINSYS2)), Parameter("reorder_window", value=0),
+        Parameter("time_jump_threshold", value=2), Parameter("R", value=[1]),
+        Parameter("Q", value=[1, 1, 1, 1, 1, 1, 1]), Parameter("prediction_period", value=0.005)])
     try:
         assert node.values["reorder_window"] == 0.0 and isinstance(node.values["time_jump_threshold"], float)
         np.testing.assert_array_equal(node.estimator.system.R, [[1.0]])
@@ -596,7 +596,7 @@ def test_an_unsubscribed_output_is_published_once_someone_subscribes(ros_context
 def test_a_refused_publish_is_counted_and_the_step_goes_on(ros_context, executor, monkeypatch):
     """The middleware refusing an output message (RCLError, e.g. a full keep-all history) neither
     raises out of the step nor stops the other outputs: counted in publish_errors, WARN."""
-    from kf_estimator.nodes import base
+    from kf_estimator.nodes import outputs
 
     u, y, _ = simulate_linsys2(50, seed=2)
     h = Harness(ros_context, executor, KalmanNode)
@@ -605,7 +605,7 @@ def test_a_refused_publish_is_counted_and_the_step_goes_on(ros_context, executor
 
     def refuse(self, msg):
         if self is target:
-            raise base.RCLError("Failed to publish: cannot publish data")
+            raise outputs.RCLError("Failed to publish: cannot publish data")
         return original(self, msg)
 
     monkeypatch.setattr(type(target), "publish", refuse)

@@ -13,7 +13,6 @@ from conftest import JOINTS, TORQUE, Harness, simulate_linsys2, spin_for, spin_u
 
 from kf_estimator.estimators.factory import build_estimator
 from kf_estimator.estimators.multirate import run
-from kf_estimator.model.model_file import load_model
 from kf_estimator.nodes.kalman_node import KalmanNode
 
 T0_NS = 100_000_000_000
@@ -95,7 +94,7 @@ def test_without_subscribers_nothing_is_built_or_published(ros_context, monkeypa
     node.flush()
     assert node.counters.steps == 450 and node.counters.processed == 900
     assert calls == {"fill": 0, "publish": 0}
-    assert set(node.subscribers.values()) == {0} and len(node.subscribers) == len(node._outputs) == 5
+    assert set(node.subscribers.values()) == {0} and len(node.subscribers) == len(node.outputs.step_publishers) == 5
     node.destroy_node()
 
 
