@@ -15,7 +15,7 @@ ros_wheels=(
   "ros-rclpy[fastrtps]" ros-std-msgs ros-sensor-msgs ros-geometry-msgs
   ros-diagnostic-msgs ros-std-srvs ros-rosgraph-msgs
 )
-test_tools=(pytest pytest-timeout hypothesis pykalman filterpy colcon-common-extensions colcon-ros)
+test_tools=(pytest pytest-timeout hypothesis pykalman filterpy ruff colcon-common-extensions colcon-ros)
 
 # A system ROS 2 is one whose rclpy the system python imports (after sourcing /opt/ros/*/setup.bash).
 system_ros=0
