@@ -105,7 +105,7 @@ def open_bag(path: str | os.PathLike) -> Iterator[AnyReader]:
     try:
         reader = AnyReader([folder], default_typestore=get_typestore(Stores.LATEST))
         reader.open()
-    except (*_BAG_ERRORS, FileNotFoundError) as err:
+    except (*_BAG_ERRORS, OSError) as err:
         raise DataError(f"bag '{folder}': cannot be opened ({_reason(err)})") from None
     try:
         yield reader

@@ -19,13 +19,15 @@ import re
 from dataclasses import dataclass
 from typing import Any
 
+from .errors import DataError
+
 
 _PART = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)$")
 _INDEX = re.compile(r"\[(\d+)\]")
 FRAMES = ("world",)
 
 
-class ChannelError(ValueError):
+class ChannelError(DataError):
     """A channel string that cannot be parsed or a field that a message does not have."""
 
 

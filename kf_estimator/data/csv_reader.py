@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import csv
 import os
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Sequence
+from typing import Iterator, Sequence, TextIO
 
 import numpy as np
 
@@ -30,12 +31,24 @@ def _float(text: str, path: Path, line: int, column: str) -> float:
         raise DataError(f"CSV '{path}': line {line}, column '{column}': expected a number, found {text!r}") from None
 
 
+@contextmanager
+def _opened(path: Path) -> Iterator[TextIO]:
+    """``path`` open for reading as UTF-8 text; a file that cannot be read raises DataError naming it."""
+    try:
+        with path.open(newline="", encoding="utf-8") as fh:
+            yield fh
+    except OSError as err:
+        raise DataError(f"CSV '{path}': cannot be read ({err.strerror or err})") from None
+    except UnicodeDecodeError as err:
+        raise DataError(f"CSV '{path}': not UTF-8 text ({err.reason} at byte {err.start})") from None
+
+
 def csv_columns(path: str | os.PathLike) -> list[str]:
     """The column names in the header row of ``path``."""
     path = Path(path)
     if not path.is_file():
         raise DataError(f"CSV '{path}': no such file")
-    with path.open(newline="", encoding="utf-8") as fh:
+    with _opened(path) as fh:
         header = next(csv.reader(fh), None)
     if not header:
         raise DataError(f"CSV '{path}': the file is empty (expected a header row of column names)")
@@ -66,7 +79,7 @@ def read_csv(
         )
     index = {c: header.index(c) for c in wanted}
     rows: list[list[float]] = []
-    with path.open(newline="", encoding="utf-8") as fh:
+    with _opened(path) as fh:
         reader = csv.reader(fh)
         next(reader)
         for line, row in enumerate(reader, start=2):

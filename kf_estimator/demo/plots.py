@@ -20,16 +20,16 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from ..identification.metrics import fit_percent  # noqa: E402
 from ..identification.report import save_figure as _save  # noqa: E402
+from .uav_kalman import velocity  # noqa: E402
 
 
 def plot_filter(label: str, recorded: Mapping[int, Any], path: Path) -> Path:
     """Measured vs predicted motor speed per correction rate, then the 1-step innovations +-3 sigma.
 
-    ``recorded``: correction_every -> :class:`kf_estimator.demo.main.Recorded`.
+    ``recorded``: correction_every -> :class:`kf_estimator.demo.fits.Recorded`.
     """
-    from ..identification.metrics import fit_percent
-
     rates = sorted(recorded)
     fig, axes = plt.subplots(len(rates) + 1, 1, figsize=(9, 2.6 * (len(rates) + 1)), sharex=True, squeeze=False)
     for ax, every in zip(axes[:, 0], rates):
@@ -103,8 +103,6 @@ def plot_uav_outputs(s: Any, path: Path) -> Path:
         ax.legend(loc="upper right", fontsize=8)
         ax.grid(alpha=0.3)
     if s.true_velocity is not None:
-        from .uav_kalman import velocity
-
         ax = axes[2]
         ax.plot(s.t[:-1], s.true_velocity, color="0.2", lw=0.8, label="true velocity (simulator)")
         ax.plot(s.t[:-1], velocity(run.trace.y_corr[:, 0], s.Ts), lw=0.8, ls="--",

@@ -1,6 +1,6 @@
 """The main job's printed report and its one-page markdown summary (``<results>/summary.md``).
 
-Both are built from what the steps left in the :class:`kf_estimator.demo.main.Job`: the
+Both are built from what the steps left in the :class:`kf_estimator.demo.job.Job`: the
 identification summaries (``identify --report``'s summary.json), the seed-000 fit table of
 the node replays, the seed-001 Kalman study and the figures.
 """
@@ -13,6 +13,9 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
+
+from .fits import seed000_table
+from .uav_kalman import report_tables
 
 _FIGURES = ("compare_validation.png", "bode.png", "pole_zero.png", "coherence.png", "order_sweep.png")
 
@@ -60,9 +63,6 @@ def identify_printout(job: Any, name: str) -> str:
 
 def printed_report(job: Any) -> str:
     """What the demo prints on stdout at the end: the seed-000 table and the seed-001 results."""
-    from .main import seed000_table
-    from .uav_kalman import report_tables
-
     parts = []
     if job.identification:
         parts += ["Identification (models in " + str(job.results / "models") + "):", "",
@@ -117,9 +117,6 @@ def _image(path: Path, base: Path, text: str) -> str:
 
 def write_summary(job: Any) -> Path:
     """Write ``<results>/summary.md`` (one page: tables, figures, links) and return its path."""
-    from .main import seed000_table
-    from .uav_kalman import report_tables
-
     base = job.results
     lines = ["# kf_estimator main job", "",
              f"{'Quick run (the first seconds of each bag). ' if job.quick else ''}"

@@ -216,11 +216,6 @@ class UavStudy:
     true_velocity: np.ndarray | None = None
 
 
-def _mean_fits(rows: Sequence[Fits]) -> Fits:
-    keys = Fits.__dataclass_fields__
-    return Fits(**{k: float(np.mean([getattr(r, k) for r in rows])) for k in keys})
-
-
 def averaged_run(model: StateSpaceModel, data: IOData, W: np.ndarray, V: np.ndarray,
                  rand: np.ndarray) -> Trace:
     """The average of the time-varying KF runs from the initial states of ``rand`` (count, n):

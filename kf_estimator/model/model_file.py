@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from ..errors import KfEstimatorError
 from .statespace import FORMAT, Parameter, Signal, StateSpaceModel
 
 REQUIRED = ("format", "name", "domain", "inputs", "outputs", "A", "B", "C", "D", "provenance")
@@ -43,7 +44,7 @@ ALLOWED = frozenset(REQUIRED + OPTIONAL)
 PARAMETER_KEYS = frozenset(("name", "value", "std", "min", "max", "fixed"))
 
 
-class ModelFileError(ValueError):
+class ModelFileError(KfEstimatorError):
     """A model file (or model) that breaks the v1 contract; the message names the key."""
 
 

@@ -43,7 +43,7 @@ NODES = {
 }
 
 
-class ReplayError(RuntimeError):
+class ReplayError(KfEstimatorError):
     """The bag does not fit the node (no input topic in it, a topic of another type)."""
 
 

@@ -13,6 +13,7 @@ import inspect
 from typing import Any
 
 from ..errors import IdentificationError
+from ..grey_structure import GreyStructure
 
 REGISTRY: dict[str, str] = {
     "robot_arm_flexible": "kf_estimator.identification.structures.robot_arm_flexible:structure",
@@ -21,10 +22,8 @@ REGISTRY: dict[str, str] = {
 }
 
 
-def get_structure(spec: str, data: Any = None, **options: Any) -> Any:
+def get_structure(spec: str, data: Any = None, **options: Any) -> GreyStructure:
     """The GreyStructure named ``spec`` (registered name or ``"package.module:function"``)."""
-    from ..greybox import GreyStructure
-
     target = REGISTRY.get(spec, spec)
     if ":" not in target:
         raise IdentificationError(

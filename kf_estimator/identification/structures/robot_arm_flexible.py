@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from ...model.statespace import Parameter, Signal
-from ..greybox import GreyStructure
+from ..grey_structure import GreyStructure
 
 #: the seed's physical parameters (SI units)
 PHYSICAL = {"Fv": 0.00986347, "J": 0.032917, "a_m": 0.17911, "a_g": 0.612062, "k_g": 20.5927,

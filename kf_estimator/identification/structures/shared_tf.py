@@ -19,7 +19,7 @@ from scipy.signal import lfilter
 from ...data.dataset import IOData
 from ...model.statespace import Parameter, Signal
 from ..errors import IdentificationError
-from ..greybox import GreyStructure
+from ..grey_structure import GreyStructure
 
 
 def parameter_names(den_order: int, num_orders: Sequence[int]) -> list[str]:
@@ -134,11 +134,18 @@ def structure(den_order: int, num_orders: Sequence[int], Ts: float,
     Initial values: ``initial`` if given, else the least-squares :func:`prefit` on ``data``,
     else 1e-6 for every parameter (the seed's choice).
     """
-    num_orders = [int(m) for m in num_orders]
+    try:
+        den_order, num_orders, Ts = int(den_order), [int(m) for m in num_orders], float(Ts)
+    except (TypeError, ValueError):
+        raise IdentificationError(f"shared-denominator TF: expected an integer den_order, a list of integer "
+                                  f"num_orders and a number Ts (s); found {den_order!r}, {num_orders!r}, "
+                                  f"{Ts!r}") from None
     if den_order < 1 or any(m < 0 for m in num_orders):
-        raise IdentificationError(f"shared-denominator TF: orders must be den >= 1, num >= 0; found {den_order}, {num_orders}")
+        raise IdentificationError(f"shared-denominator TF: orders must be den >= 1, num >= 0; "
+                                  f"found {den_order}, {num_orders}")
     if any(m > den_order for m in num_orders):
-        raise IdentificationError(f"shared-denominator TF: numerator orders {num_orders} exceed the denominator order {den_order}")
+        raise IdentificationError(f"shared-denominator TF: numerator orders {num_orders} exceed the "
+                                  f"denominator order {den_order}")
     default = parameter_names(den_order, num_orders)
     names = list(names) if names is not None else default
     if len(names) != len(default):

@@ -20,7 +20,7 @@ import numpy as np
 
 from ...data.dataset import IOData
 from ...model.statespace import Signal
-from ..greybox import GreyStructure
+from ..grey_structure import GreyStructure
 from . import shared_tf
 
 TS = 0.01
