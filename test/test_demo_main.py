@@ -87,6 +87,13 @@ def test_failed_step_is_named_and_exit_nonzero(tmp_path: Path) -> None:
     assert "FAILED step 'models'" in proc.stderr and "seed000_armax" in proc.stderr
 
 
+def test_summary_does_not_import_the_runner() -> None:
+    """The printed report and summary.md stand without the job's command line (no import cycle)."""
+    code = "import sys\nimport kf_estimator.demo.summary\nprint('kf_estimator.demo.main' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "False", out.stderr
+
+
 def test_results_over_shipped_models_refused() -> None:
     proc = _demo("--results", str(REPO / "config" / "models"), timeout=60)
     assert proc.returncode == 2 and "shipped config" in proc.stderr

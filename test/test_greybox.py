@@ -1,6 +1,8 @@
 """Grey-box identification: structures of seeds 000 / 001, bounded PEM, covariance calibration, sweep."""
 from __future__ import annotations
 
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -240,3 +242,12 @@ def test_order_sweep_flags_a_finite_but_divergent_simulation(monkeypatch):
     monkeypatch.setattr(sweep, "greyest", unstable)
     rows = order_sweep(data, den_orders=[1], num_orders=[[0]])
     assert rows[0]["status"].startswith("failed") and "unstable" in rows[0]["status"]
+
+
+def test_structures_do_not_import_the_estimator():
+    """The structure registry and GreyStructure stand without greybox (no import cycle)."""
+    code = ("import sys\nimport kf_estimator.identification.structures as s\n"
+            "s.get_structure('uav_lateral')\n"
+            "print('kf_estimator.identification.greybox' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "False", out.stderr

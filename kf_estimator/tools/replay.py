@@ -25,10 +25,14 @@ import argparse
 import importlib
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, Iterator, Sequence
 
+from ..data.bag_reader import _BAG_ERRORS
+from ..data.errors import DataError
+from ..errors import KfEstimatorError
 from .ros_env import init_ros, split_ros_args, stop_event
 
 PROG = "replay"
@@ -138,6 +142,44 @@ def _callbacks(node: Any) -> dict[str, tuple[Callable[[Any], None], type, str]]:
     return {sub.topic_name: (sub.callback, sub.msg_type, by_cls[sub.msg_type]) for sub in node.input_subscriptions}
 
 
+@contextmanager
+def _open_bag(bag: Path | str) -> Iterator[Any]:
+    """The open rosbags (rosbag2) Reader of ``bag``; one that cannot be opened raises DataError naming it."""
+    from rosbags.rosbag2 import Reader
+
+    try:
+        reader = Reader(Path(bag))
+        reader.open()
+    except (*_BAG_ERRORS, OSError) as err:
+        raise DataError(f"bag '{bag}': cannot be opened ({_first_line(err)})") from None
+    try:
+        yield reader
+    finally:
+        reader.close()
+
+
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip() or type(err).__name__
+    return text.splitlines()[0]
+
+
+def _messages(reader: Any, bag: Path | str, conns: list[Any], start: int) -> Iterator[tuple[Any, int, bytes]]:
+    """The reader's messages on ``conns`` from log time ``start`` (ns); a damaged bag raises DataError.
+
+    Only the reading is guarded: an error of the node's callback, run by the caller between two
+    messages, is not one of the bag's and keeps its traceback.
+    """
+    messages = reader.messages(connections=conns, start=start)
+    while True:
+        try:
+            item = next(messages)
+        except StopIteration:
+            return
+        except _BAG_ERRORS as err:
+            raise DataError(f"bag '{bag}': damaged or truncated ({_first_line(err)})") from None
+        yield item
+
+
 def feed_bag(node: Any, bag: Path | str, *, remap: dict[str, str] | None = None, start_offset: float = 0.0,
              spin: Callable[[], None] | None = None, spin_period: float = 0.05,
              stop: Any = None) -> ReplayStats:
@@ -146,13 +188,12 @@ def feed_bag(node: Any, bag: Path | str, *, remap: dict[str, str] | None = None,
     ``start_offset`` s; ``spin()`` (e.g. an executor's zero-timeout spin_once) runs every
     ``spin_period`` s of wall time; ``stop`` (an Event) ends the loop early. Flushes the node's
     reorder buffer at the end. Raises :class:`ReplayError` when the bag has none of the node's
-    input topics, or one of them with another message type."""
-    from rosbags.rosbag2 import Reader
-
+    input topics, or one of them with another message type, and DataError when the bag cannot
+    be read."""
     remap = remap or {}
     wanted = _callbacks(node)
     stats = ReplayStats()
-    with Reader(Path(bag)) as reader:
+    with _open_bag(bag) as reader:
         conns, plan = [], {}
         for c in reader.connections:
             topic = remap.get(c.topic, c.topic)
@@ -174,7 +215,7 @@ def feed_bag(node: Any, bag: Path | str, *, remap: dict[str, str] | None = None,
         fed = stats.fed
         clock = time.perf_counter
         t0 = next_spin = clock()
-        for conn, stamp, raw in reader.messages(connections=conns, start=start):
+        for conn, stamp, raw in _messages(reader, bag, conns, start):
             topic, callback = plan[conn.id]
             callback(bytes(raw))
             fed[topic] += 1
@@ -253,11 +294,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             stats = feed_bag(node, args.bag, remap=dict(r.split(":=", 1) for r in args.remap),
                              start_offset=args.start_offset, spin=lambda: executor.spin_once(timeout_sec=0.0),
                              spin_period=args.spin_period, stop=stop)
-        except ReplayError as exc:
+        except KfEstimatorError as exc:   # the bag does not fit the node, or cannot be read
             print(f"{PROG}: error: {exc}", file=sys.stderr)
-            return 2
-        except Exception as exc:   # an unreadable bag
-            print(f"{PROG}: error: cannot read bag {args.bag}: {exc}", file=sys.stderr)
             return 2
         node.publish_diagnostics()
         for _ in range(5):

@@ -1,0 +1,191 @@
+"""One error root: a user error is one line and exit code 2, a bug keeps its traceback.
+
+``identify``, ``demo`` and ``replay`` catch only :class:`kf_estimator.errors.KfEstimatorError`;
+an unreadable user file becomes a DataError where it is opened. The oracle of "a bug keeps its
+traceback" is an exception planted deep inside the run (monkeypatched): it must reach the
+caller unchanged, and a process must show Python's traceback and exit with status 1.
+"""
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from conftest import write_arm_bag
+
+from kf_estimator.data.channels import ChannelError
+from kf_estimator.data.csv_reader import read_csv
+from kf_estimator.data.errors import DataError
+from kf_estimator.demo import main as demo_main
+from kf_estimator.demo.job import StepFailed
+from kf_estimator.errors import KfEstimatorError
+from kf_estimator.identification import identify_run, identify_validate
+from kf_estimator.identification.cli import main as identify
+from kf_estimator.identification.errors import IdentificationError
+from kf_estimator.model.model_file import ModelFileError
+from kf_estimator.tools.replay import ReplayError, feed_bag
+
+
+@pytest.fixture(scope="module")
+def csv_record(tmp_path_factory) -> Path:
+    """A first-order ARX record u -> y (300 samples)."""
+    rng = np.random.default_rng(4)
+    u = np.sign(rng.standard_normal(300))
+    y = np.zeros(300)
+    for t in range(1, 300):
+        y[t] = 0.8 * y[t - 1] + 0.5 * u[t - 1] + 0.01 * rng.standard_normal()
+    path = tmp_path_factory.mktemp("csv") / "arx.csv"
+    np.savetxt(path, np.column_stack([u, y]), delimiter=",", header="u,y", comments="")
+    return path
+
+
+def _arx(path: Path, *extra: str) -> list[str]:
+    return ["--data", str(path), "--ts", "1", "--input", "u", "--output", "y", "--method", "arx",
+            "--orders", "1", "1", "1", "--quiet", *extra]
+
+
+def _one_error_line(capsys) -> str:
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("identify: error: ") and "Traceback" not in err, err
+    return lines[0]
+
+
+@pytest.mark.parametrize("cls", [DataError, IdentificationError, ModelFileError, ChannelError, ReplayError])
+def test_user_error_classes_share_the_root(cls):
+    assert issubclass(cls, KfEstimatorError) and issubclass(cls, ValueError)
+
+
+def test_demo_step_failure_is_a_user_error():
+    err = StepFailed("identify", "seed000_bj exited with status 2")
+    assert isinstance(err, KfEstimatorError) and err.step == "identify"
+
+
+def test_csv_not_utf8_is_a_data_error_naming_the_file(tmp_path, capsys):
+    path = tmp_path / "latin1.csv"
+    path.write_bytes(b"u,y\n1,2\n\xe9,3\n")
+    with pytest.raises(DataError, match=r"latin1\.csv'.*not UTF-8 text"):
+        read_csv(path, ["u"], ["y"], ts=1.0)
+    assert identify(_arx(path)) == 2
+    assert "not UTF-8 text" in _one_error_line(capsys)
+
+
+def test_report_folder_that_cannot_be_made_is_one_line(csv_record, tmp_path, capsys):
+    blocker = tmp_path / "a_file"
+    blocker.write_text("not a folder")
+    assert identify(_arx(csv_record, "--report", str(blocker / "report"))) == 2
+    line = _one_error_line(capsys)
+    assert "--report" in line and "cannot create the folder" in line and str(blocker) in line
+
+
+def test_model_file_that_cannot_be_written_is_one_line(csv_record, tmp_path, capsys):
+    folder = tmp_path / "model_dir"
+    folder.mkdir()
+    assert identify(_arx(csv_record, "--out", str(folder))) == 2   # a folder, not a file
+    line = _one_error_line(capsys)
+    assert "--out" in line and "cannot write the model file" in line
+
+
+@pytest.mark.parametrize("exc", [ZeroDivisionError("division by zero"), ValueError("deep inside")])
+def test_internal_error_keeps_its_exception(csv_record, monkeypatch, capsys, exc):
+    """A bug inside the run (even a plain ValueError) is not reported as the user's error."""
+    def broken(*_args, **_kw):
+        raise exc
+
+    monkeypatch.setattr(identify_validate, "stability", broken)
+    with pytest.raises(type(exc), match=str(exc)):
+        identify(_arx(csv_record))
+    assert "identify: error" not in capsys.readouterr().err
+
+
+def test_internal_error_shows_a_traceback_and_no_exit_2(csv_record):
+    code = textwrap.dedent(f"""
+        import sys
+        from kf_estimator.identification import identify_run
+        from kf_estimator.identification.cli import main
+
+        def broken(*args, **kw):
+            return 1 / 0
+
+        identify_run.build_summary = broken
+        sys.exit(main({_arx(csv_record)!r}))
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 1, proc.stderr
+    assert "Traceback (most recent call last)" in proc.stderr and "ZeroDivisionError" in proc.stderr
+    assert "identify: error" not in proc.stderr
+
+
+def test_user_error_from_inside_the_run_is_one_line(csv_record, monkeypatch, capsys):
+    def refuse(*_args, **_kw):
+        raise IdentificationError("the identification result has no residuals")
+
+    monkeypatch.setattr(identify_run, "validate", refuse)
+    assert identify(_arx(csv_record)) == 2
+    assert _one_error_line(capsys) == "identify: error: the identification result has no residuals"
+
+
+# -- demo ----------------------------------------------------------------------------------------
+def test_demo_step_failure_is_named_and_exits_1(tmp_path, monkeypatch, capsys):
+    def fail(job):
+        raise StepFailed("bags", "no bag robot_arm_estimation")
+
+    monkeypatch.setattr(demo_main, "step_bags", fail)
+    assert demo_main.main(["--results", str(tmp_path / "results"), "--skip-nodes"]) == 1
+    assert "FAILED step 'bags': no bag robot_arm_estimation" in capsys.readouterr().err
+
+
+def test_demo_bug_keeps_its_traceback(tmp_path, monkeypatch):
+    def bug(job):
+        raise ZeroDivisionError("planted")
+
+    monkeypatch.setattr(demo_main, "step_bags", bug)
+    with pytest.raises(ZeroDivisionError, match="planted"):
+        demo_main.main(["--results", str(tmp_path / "results"), "--skip-nodes"])
+
+
+# -- replay --------------------------------------------------------------------------------------
+def _fake_node(callback) -> SimpleNamespace:
+    """What feed_bag uses of a node: its input subscriptions and message groups, flush, name."""
+    cls = type("WrenchStamped", (), {})
+    sub = SimpleNamespace(topic_name="/robot_arm/motor_torque", callback=callback, msg_type=cls)
+    group = SimpleNamespace(cls=cls, type_name="geometry_msgs/msg/WrenchStamped")
+    return SimpleNamespace(groups={"torque": group}, input_subscriptions=[sub], flush=lambda: None,
+                           get_name=lambda: "fake")
+
+
+def _arm_bag(folder: Path) -> Path:
+    path = folder / "arm"
+    write_arm_bag(path, np.ones((20, 1)), np.zeros((20, 1)), 0.005)
+    return path
+
+
+def test_replay_unreadable_bag_is_a_data_error(tmp_path):
+    bag = _arm_bag(tmp_path)
+    db = next(bag.glob("*.db3"))
+    db.write_bytes(b"not an sqlite file" * 10)
+    with pytest.raises(DataError, match=r"bag '.*arm'"):
+        feed_bag(_fake_node(lambda raw: None), bag)
+
+
+def test_replay_callback_bug_is_not_a_bag_error(tmp_path):
+    """A KeyError raised by the node's callback (a bug) is not taken for a damaged bag."""
+    bag = _arm_bag(tmp_path)
+
+    def callback(raw: bytes) -> None:
+        raise KeyError("planted")
+
+    with pytest.raises(KeyError, match="planted"):
+        feed_bag(_fake_node(callback), bag)
+
+
+def test_replay_feeds_every_message_of_the_topic(tmp_path):
+    bag = _arm_bag(tmp_path)
+    got: list[bytes] = []
+    stats = feed_bag(_fake_node(got.append), bag)
+    assert len(got) == 20 and stats.fed == {"/robot_arm/motor_torque": 20}
+    assert stats.ignored == ["/robot_arm/joint_states"]
