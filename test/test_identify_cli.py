@@ -133,7 +133,8 @@ def test_daisy_robot_arm_ss_order_selection(tmp_path, capsys):
         assert np.isfinite(row["aic"]) and row["fpe"] > 0 and row["loss"] > 0
     assert summary["data"]["N_estimation"] == 512 and summary["data"]["N_validation"] == 512
     val = summary["fit"]["validation"]
-    assert val["simulation"][0] >= 97.5, f"validation simulation fit {val['simulation'][0]:.2f} % (order {summary['order']})"
+    assert val["simulation"][0] >= 97.5, \
+        f"validation simulation fit {val['simulation'][0]:.2f} % (order {summary['order']})"
     assert "acceleration" in out and f"{val['simulation'][0]:.2f}" in out
     model = load_model(model_path)
     assert model.inputs[0].name == "torque" and model.outputs[0].name == "acceleration"
@@ -162,7 +163,8 @@ def test_synthetic_csv_recovers_poles_and_offsets(siso_csv, tmp_path, capsys):
     np.testing.assert_allclose(poles, truth, atol=0.02)
     fit = summary["fit"]["validation"]
     assert fit["prediction_1"][0] > fit["prediction_5"][0] > fit["simulation"][0] > 90.0
-    assert summary["stable"] is True and summary["residuals"]["validation"]["auto_outside"][0] <= 2, summary["residuals"]
+    assert summary["stable"] is True
+    assert summary["residuals"]["validation"]["auto_outside"][0] <= 2, summary["residuals"]
     model = load_model(model_path)
     assert model.extra["input_offset"][0] == pytest.approx(3.0, abs=0.1)
     assert model.extra["output_offset"][0] == pytest.approx(5.0 + 0.0, abs=0.5)
@@ -265,7 +267,8 @@ def test_bad_csv_missing_column(siso_csv, capsys):
 def test_bad_csv_mismatched_lengths(tmp_path, capsys):
     path = tmp_path / "ragged.csv"
     path.write_text("u,y\n1,2\n3,4\n5\n")
-    _bad(["--data", path, "--ts", "1", "--input", "u", "--output", "y"], capsys, "line 4 has 1 fields, the header has 2")
+    _bad(["--data", path, "--ts", "1", "--input", "u", "--output", "y"], capsys,
+         "line 4 has 1 fields, the header has 2")
 
 
 def test_bad_validation_sample_time(siso_csv, tmp_path, capsys):

@@ -67,7 +67,8 @@ def write_bag(path: str | Path, topics: Sequence[Topic], *, compress: bool = Fal
         if not overwrite:
             raise FileExistsError(f"bag '{path}': already exists (pass overwrite=True to replace it)")
         if not (path.is_dir() and (path / "metadata.yaml").is_file()):
-            raise FileExistsError(f"bag '{path}': exists and is not a rosbag2 folder (no metadata.yaml); not replacing it")
+            raise FileExistsError(f"bag '{path}': exists and is not a rosbag2 folder (no metadata.yaml); "
+                                  "not replacing it")
         shutil.rmtree(path)
     order = sorted(
         ((int(stamp), ti, mi) for ti, topic in enumerate(topics) for mi, (stamp, _msg) in enumerate(topic.messages)),

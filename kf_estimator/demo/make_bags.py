@@ -124,7 +124,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Console entry point: ``make_demo_bags [--out DIR] [NAME ...]``."""
     parser = argparse.ArgumentParser(prog="make_demo_bags", description=__doc__.splitlines()[0])
     parser.add_argument("names", nargs="*", metavar="NAME", help=f"bags to make (default: all of {', '.join(BAGS)})")
-    parser.add_argument("--out", type=Path, default=None, help="output folder (default: bags/ of the source tree, else ./bags)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help="output folder (default: bags/ of the source tree, else ./bags)")
     args = parser.parse_args(argv)
     unknown = [n for n in args.names if n not in BAGS]
     if unknown:

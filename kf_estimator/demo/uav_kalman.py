@@ -322,13 +322,13 @@ def report_tables(s: UavStudy) -> str:
     """The study as plain-text / markdown tables (what the demo prints and the summary embeds)."""
     lines = [
         f"Seed 001 - Kalman filter on model '{s.model_name}', bag {s.bag} ({len(s.t) * s.Ts:.1f} s at {1 / s.Ts:g} Hz)",
-        f"V from the quiet segment (first {s.quiet_seconds:.2f} s): diag({s.V[0, 0]:.4g} m^2, {s.V[1, 1]:.4g} (m/s^2)^2)"
-        f"   [seed: diag(1.83e-07, 6.83e-03)]",
+        f"V from the quiet segment (first {s.quiet_seconds:.2f} s): "
+        f"diag({s.V[0, 0]:.4g} m^2, {s.V[1, 1]:.4g} (m/s^2)^2)   [seed: diag(1.83e-07, 6.83e-03)]",
         f"observability rank of (A, C): {s.observability_rank}/{s.n};  reachability rank of (A, W^1/2): "
         f"{s.reachability_rank}/{s.n}",
         "",
-        f"Q sweep (W = B Q B', time-varying KF averaged over {s.initial_count} random initial states per Q; FIT % of the "
-        f"filtered output C x(N|N); log-likelihood of the innovations after the quiet segment):",
+        f"Q sweep (W = B Q B', time-varying KF averaged over {s.initial_count} random initial states per Q; "
+        "FIT % of the filtered output C x(N|N); log-likelihood of the innovations after the quiet segment):",
         "",
         "| Q | FIT position % | FIT acceleration % | FIT velocity % | 1-step pred. acc. % | log-likelihood |",
         "|---:|---:|---:|---:|---:|---:|",
@@ -357,7 +357,8 @@ def report_tables(s: UavStudy) -> str:
     lines += ["", f"time-varying diag P(N|N) reaches the steady-state (DARE) value within 0.1 % after {conv}"]
     if s.other_bags:
         lines += ["", "Same filters on the other bags (time-varying KF, filtered output):", "",
-                  "| bag | Q choice | FIT position % | FIT acceleration % | FIT velocity % |", "|---|---|---:|---:|---:|"]
+                  "| bag | Q choice | FIT position % | FIT acceleration % | FIT velocity % |",
+                  "|---|---|---:|---:|---:|"]
         for name, rows in s.other_bags.items():
             for label, f in rows.items():
                 lines.append(f"| {name} | {label} | {_fmt(f.position, 4)} | {_fmt(f.acceleration)} | "

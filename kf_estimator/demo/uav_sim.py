@@ -12,9 +12,9 @@ The truth is the seed's identified discrete model (Ts = 10 ms) made physically c
 * acceleration = second difference of position: rho6 z^2 + rho7 z + rho8 = rho5 (z - 1)^2 / Ts^2,
   i.e. a[k] = (p[k+2] - 2 p[k+1] + p[k]) / Ts^2 exactly: the central second difference
   about k+1 (the seed's numerator degrees, 0 for position and 2 for acceleration over the
-  same 4th-order denominator, leave no other exact choice). This gives rho6 = rho8 = 0.01332, rho7 = -0.02664. The printed values
-  (-0.01397, 0.02786, -0.01389) are the same polynomial times -1.046: a double zero at
-  z = 1 and a gain 4.6 % (about 4 std) larger with the opposite sign, i.e. the seed's
+  same 4th-order denominator, leave no other exact choice). This gives rho6 = rho8 = 0.01332,
+  rho7 = -0.02664. The printed values (-0.01397, 0.02786, -0.01389) are the same polynomial
+  times -1.046: a double zero at z = 1 and a gain 4.6 % (about 4 std) larger with the opposite sign, i.e. the seed's
   acceleration channel had the opposite axis sign. Here the sign follows physics:
   rotating the IMU's specific force to NED gives +y acceleration for +y motion.
 

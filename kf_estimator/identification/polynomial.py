@@ -218,7 +218,8 @@ def _experiments(data: IOData | Sequence[IOData]) -> tuple[list[IOData], float]:
                 "ARX/ARMAX/OE/BJ here are single-input single-output (select one input and one output)"
             )
         if not np.isclose(d.Ts, Ts):
-            raise IdentificationError(f"polynomial estimation: data '{d.name}' has Ts = {d.Ts} s, the first record {Ts} s")
+            raise IdentificationError(f"polynomial estimation: data '{d.name}' has Ts = {d.Ts} s, "
+                                      f"the first record {Ts} s")
         if not (np.all(np.isfinite(d.u)) and np.all(np.isfinite(d.y))):
             raise IdentificationError(f"polynomial estimation: data '{d.name}' contains NaN/Inf samples")
     return exps, Ts

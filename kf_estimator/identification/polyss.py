@@ -27,12 +27,14 @@ from scipy.linalg import block_diag
 from scipy.signal import BadCoefficients, tf2ss
 
 from ..model.statespace import StateSpaceModel
+from .errors import IdentificationError
 
 
 def _monic(name: str, p: np.ndarray) -> np.ndarray:
     p = np.atleast_1d(np.asarray(p, dtype=float))
     if p.size == 0 or p[0] != 1.0:
-        raise ValueError(f"polynomial {name}: expected a monic coefficient list [1, ...] in q^-1, found {p.tolist()}")
+        raise IdentificationError(f"polynomial {name}: expected a monic coefficient list [1, ...] in q^-1, "
+                                  f"found {p.tolist()}")
     return p
 
 

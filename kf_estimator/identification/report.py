@@ -203,7 +203,8 @@ def plot_pole_zero(poles: np.ndarray, zeros: Sequence[np.ndarray], discrete: boo
                 pts = pts[np.abs(pts) < 2.0]
             if pts.size:
                 span = max(float(np.ptp(pts.real)), float(np.ptp(pts.imag)), 1e-3)
-                cx, cy = float(np.mean([pts.real.min(), pts.real.max()])), float(np.mean([pts.imag.min(), pts.imag.max()]))
+                cx = float(np.mean([pts.real.min(), pts.real.max()]))
+                cy = float(np.mean([pts.imag.min(), pts.imag.max()]))
                 half = 0.6 * span
                 ax.set_xlim(cx - half, cx + half)
                 ax.set_ylim(cy - half, cy + half)
