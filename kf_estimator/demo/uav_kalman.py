@@ -41,6 +41,7 @@ from scipy.optimize import minimize_scalar
 
 from ..data.bag_reader import read_bag
 from ..data.dataset import IOData
+from ..data.errors import DataError
 from ..estimators.kalman import KalmanFilter
 from ..estimators.multirate import Trace, run
 from ..identification.metrics import fit_energy_percent, fit_percent
@@ -75,13 +76,13 @@ def read_uav(path: str | Path, seconds: float | None = None) -> IOData:
 
 def quiet_segment(data: IOData, margin: float = QUIET_MARGIN) -> slice:
     """Samples before the excitation: from the start until ``margin`` s before the set point first
-    changes. Raises ValueError when that leaves fewer than 10 samples."""
+    changes. Raises DataError when that leaves fewer than 10 samples."""
     u = data.u[:, 0]
     moved = np.flatnonzero(np.abs(u - u[0]) > 0.0)
     first = int(moved[0]) if moved.size else data.N
     stop = first - int(round(margin / data.Ts))
     if stop < 10:
-        raise ValueError(
+        raise DataError(
             f"data '{data.name}': the set point changes after {first * data.Ts:.3g} s; a quiet segment of at "
             f"least 10 samples (+{margin} s margin) is needed to measure V"
         )
