@@ -13,7 +13,8 @@ stamp="$venv/.kf_estimator-setup"
 
 ros_wheels=(
   "ros-rclpy[fastrtps]" ros-std-msgs ros-sensor-msgs ros-geometry-msgs
-  ros-diagnostic-msgs ros-std-srvs ros-rosgraph-msgs
+  ros-diagnostic-msgs ros-std-srvs ros-rosgraph-msgs ros-nav-msgs
+  ros-lifecycle-msgs ros-rcl-interfaces
 )
 test_tools=(pytest pytest-timeout hypothesis pykalman filterpy colcon-common-extensions colcon-ros)
 

@@ -241,7 +241,7 @@ def test_bag_missing_metadata(tmp_path):
     (folder / "metadata.yaml").unlink()
     with pytest.raises(DataError, match=r"missing metadata.yaml.*found: m.db3"):
         list_topics(folder)
-    with pytest.raises(DataError, match="no such folder"):
+    with pytest.raises(DataError, match="no such file or folder"):
         list_topics(tmp_path / "nowhere")
 
 

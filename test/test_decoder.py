@@ -12,7 +12,7 @@ import pytest
 from rclpy.serialization import deserialize_message, serialize_message
 
 from kf_estimator.data.channels import parse_channel, read_channel
-from kf_estimator.nodes.messages import SUPPORTED, Decoder, import_type, typestore
+from kf_estimator.nodes.messages import Decoder, import_type, typestore
 
 
 def _populated(type_name: str):
@@ -39,6 +39,15 @@ def _populated(type_name: str):
         m.vector.y = 1e-300
     elif type_name.endswith("Float64"):
         m.data = math.pi
+    elif type_name.endswith("msg/Twist"):
+        m.linear.x, m.angular.z = 0.5, -0.25
+    elif type_name.endswith("Odometry"):
+        m.child_frame_id = "base_link"
+        m.pose.pose.orientation.z, m.pose.pose.orientation.w = math.sin(0.3), math.cos(0.3)
+        m.twist.twist.linear.x, m.twist.twist.linear.y = 1.25, -0.5
+        m.twist.covariance[35] = 0.04
+    elif type_name.endswith("Float64MultiArray"):
+        m.data = [1.5, -2.5, 3.5]
     return m
 
 
@@ -51,11 +60,14 @@ CHANNELS = {
     "geometry_msgs/msg/TwistStamped": ["/t:twist.linear.y"],
     "geometry_msgs/msg/Vector3Stamped": ["/t:vector.y"],
     "std_msgs/msg/Float64": ["/t:data"],
+    "geometry_msgs/msg/Twist": ["/t:linear.x", "/t:angular.z"],
+    "nav_msgs/msg/Odometry": ["/t:twist.twist.linear.x", "/t:twist.covariance[35]", "/t:twist.twist.linear.y@world"],
+    "std_msgs/msg/Float64MultiArray": ["/t:data[1]", "/t:data[2]"],
 }
 
 
-@pytest.mark.parametrize("type_name", SUPPORTED)
-def test_every_supported_type_is_read_by_rosbags_with_rclpys_values(type_name):
+@pytest.mark.parametrize("type_name", sorted(CHANNELS))
+def test_every_type_is_read_by_rosbags_with_rclpys_values(type_name):
     """rclpy's bytes (with the bytes its serialize_message may append) read by rosbags give the
     values, stamp and frame rclpy's own deserialisation gives."""
     d = Decoder(type_name, import_type(type_name))

@@ -1,9 +1,11 @@
-"""Read input/output channels out of a rosbag2 recording (sqlite3 or mcap) onto one grid.
+"""Read input/output channels out of a recording onto one grid.
 
-Channels use the :mod:`kf_estimator.data.channels` syntax ``TOPIC:FIELD[@world]``. Every
-message is time-stamped by its ``header.stamp`` (the time the data refers to); messages
-without a header (e.g. std_msgs/Float64), or topics whose header stamps are all zero, use
-the bag's receive time instead.
+Recordings: rosbag2 folders (sqlite3 or mcap), ROS 1 bags and mcap files, told apart by their
+content (:func:`kf_estimator.data.sources.detect`). Channels use the
+:mod:`kf_estimator.data.channels` syntax ``TOPIC:FIELD[@world]``, any numeric field of any
+message type the recording defines. Every message is time-stamped by its ``header.stamp``
+(the time the data refers to); messages without a header (e.g. geometry_msgs/Twist,
+std_msgs/Float64), or topics whose header stamps are all zero, use the bag's receive time.
 
 Alignment on the uniform grid ``t0 + k Ts`` (the span where every channel has data):
 
@@ -30,12 +32,16 @@ from typing import Iterator, Sequence
 
 import numpy as np
 from rosbags.highlevel import AnyReader, AnyReaderError
+from rosbags.rosbag1 import ReaderError as Ros1ReaderError
 from rosbags.rosbag2.errors import ReaderError
-from rosbags.typesys import Stores, get_typestore
+from rosbags.serde import SerdeError
+from rosbags.typesys import TypesysError
 
 from .channels import Channel, field_names, parse_channel, read_channel
 from .dataset import IOData
 from .errors import DataError
+from .msgtypes import TypeCatalog
+from .sources import detect, is_recording, open_reader
 
 #: an output gap (between consecutive stamps) longer than this many sample periods is refused
 MAX_GAP = 3.0
@@ -52,12 +58,15 @@ UNITS: dict[str, dict[str, str]] = {
     "geometry_msgs/msg/PoseStamped": {"pose.position": "m", "pose.orientation": ""},
     "geometry_msgs/msg/TwistStamped": {"twist.linear": "m/s", "twist.angular": "rad/s"},
     "geometry_msgs/msg/Twist": {"linear": "m/s", "angular": "rad/s"},
+    "geometry_msgs/msg/TwistWithCovarianceStamped": {"twist.twist.linear": "m/s", "twist.twist.angular": "rad/s"},
+    "nav_msgs/msg/Odometry": {"twist.twist.linear": "m/s", "twist.twist.angular": "rad/s",
+                              "pose.pose.position": "m", "pose.pose.orientation": ""},
     "geometry_msgs/msg/AccelStamped": {"accel.linear": "m/s^2", "accel.angular": "rad/s^2"},
 }
 
 # What a damaged bag raises inside rosbags / its storage back-ends.
-_BAG_ERRORS = (AnyReaderError, ReaderError, sqlite3.DatabaseError, struct.error, EOFError, KeyError,
-               IndexError, UnicodeDecodeError, AssertionError)
+_BAG_ERRORS = (AnyReaderError, ReaderError, Ros1ReaderError, SerdeError, TypesysError, sqlite3.DatabaseError,
+               struct.error, EOFError, KeyError, IndexError, UnicodeDecodeError, AssertionError, OSError)
 
 
 @dataclass
@@ -81,30 +90,25 @@ class Series:
 
 
 def _bag_folder(path: str | os.PathLike) -> Path:
-    """The rosbag2 folder of ``path`` (the folder itself, or the folder of a .db3/.mcap file)."""
+    """The recording at ``path`` as named in messages: a rosbag2 folder (also for a .db3 / .mcap
+    inside one), a ROS 1 bag or an mcap file; DataError when ``path`` is no recording."""
     path = Path(path)
-    if path.is_file() and path.suffix in (".db3", ".mcap"):
-        path = path.parent
-    if not path.exists():
-        raise DataError(f"bag '{path}': no such folder")
-    if not path.is_dir():
-        raise DataError(f"bag '{path}': expected a rosbag2 folder (with metadata.yaml), found a file")
-    if not (path / "metadata.yaml").is_file():
-        found = ", ".join(sorted(p.name for p in path.iterdir())) or "nothing"
-        raise DataError(f"bag '{path}': missing metadata.yaml (a rosbag2 folder needs it; found: {found})")
-    return path
+    kind = detect(path)
+    if kind == "csv":
+        raise DataError(f"bag '{path}': a CSV text file, not a recording (rosbag2 folder, ROS 1 bag or mcap file)")
+    return path.parent if kind == "rosbag2" and path.is_file() else path
 
 
 @contextmanager
 def open_bag(path: str | os.PathLike) -> Iterator[AnyReader]:
-    """An open rosbags AnyReader on the bag at ``path``; damaged bags raise DataError.
+    """An open rosbags AnyReader on the recording at ``path``; damaged bags raise DataError.
 
     Types come from the bag's own message definitions, else from the latest ROS 2 typestore.
     """
     folder = _bag_folder(path)
     try:
-        reader = AnyReader([folder], default_typestore=get_typestore(Stores.LATEST))
-        reader.open()
+        opened = open_reader(folder)
+        reader = opened.__enter__()
     except (*_BAG_ERRORS, FileNotFoundError) as err:
         raise DataError(f"bag '{folder}': cannot be opened ({_reason(err)})") from None
     try:
@@ -113,7 +117,7 @@ def open_bag(path: str | os.PathLike) -> Iterator[AnyReader]:
         raise DataError(f"bag '{folder}': damaged or truncated ({_reason(err)})") from None
     finally:
         try:
-            reader.close()
+            opened.__exit__(None, None, None)
         except Exception:  # closing a half-broken bag must not hide the first error
             pass
 
@@ -159,6 +163,9 @@ def read_series(path: str | os.PathLike, channels: Sequence[Channel | str]) -> l
                 raise DataError(
                     f"bag '{_bag_folder(path)}': topic '{ch.topic}' has no messages (topics: {_topic_list(topics)})"
                 )
+        catalog = TypeCatalog(reader.typestore, installed=False)
+        for ch in chans:
+            catalog.check_path(by_name[ch.topic].msgtype, ch)
         wanted = {ch.topic for ch in chans}
         connections = [c for c in reader.connections if c.topic in wanted]
         stamps: dict[str, list[int]] = {t: [] for t in wanted}
@@ -275,5 +282,5 @@ def read_bag(path: str | os.PathLike, inputs: Sequence[str], outputs: Sequence[s
     )
 
 
-__all__ = ["MAX_GAP", "Series", "TopicSummary", "align", "list_topics", "median_spacing", "open_bag",
+__all__ = ["MAX_GAP", "Series", "TopicSummary", "align", "is_recording", "list_topics", "median_spacing", "open_bag",
            "read_bag", "read_series", "unit_of"]

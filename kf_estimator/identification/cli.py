@@ -23,7 +23,7 @@ from typing import Any, Callable, Sequence
 import numpy as np
 
 from .. import __version__
-from ..data.bag_reader import list_topics, read_bag
+from ..data.bag_reader import is_recording, list_topics, read_bag
 from ..data.channels import ChannelError, parse_channel
 from ..data.csv_reader import read_csv
 from ..data.dataset import IOData
@@ -275,7 +275,7 @@ class Records:
 
 
 def _is_bag(path: Path) -> bool:
-    return path.is_dir() or path.suffix in (".db3", ".mcap")
+    return is_recording(path)
 
 
 def read_record(path: str, inputs: Sequence[str], outputs: Sequence[str], ts: float | None,

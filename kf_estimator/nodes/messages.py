@@ -1,23 +1,18 @@
-"""Supported message types, topic-type resolution, stamps and building output messages.
+"""Any message type in the nodes: topic types, CDR decoding, field readers, stamps, output messages.
 
-A channel's topic type is taken from ``topic_types`` (``TOPIC:pkg/msg/Type``) when given,
-otherwise from the first field of its path, which is distinct for every supported type:
+Every installed ROS message type and every numeric field path of it is a channel
+(``TOPIC:FIELD[@world]``, :mod:`kf_estimator.data.channels`). Definitions come from rosbags'
+type store, extended with the installed ROS interface packages' own definitions
+(:class:`kf_estimator.data.msgtypes.TypeCatalog`); Python message classes are imported only for
+types the ament index lists (:func:`import_type`), never for an arbitrary name.
 
-    =====================  =============================  =================================
-    first field            type                           example channel
-    =====================  =============================  =================================
-    name/position/velocity sensor_msgs/msg/JointState     /arm/joint_states:velocity[0]
-    /effort
-    orientation,           sensor_msgs/msg/Imu            /uav/imu:linear_acceleration.y@world
-    angular_velocity,
-    linear_acceleration
-    wrench                 geometry_msgs/msg/WrenchStamped /arm/motor_torque:wrench.torque.z
-    point                  geometry_msgs/msg/PointStamped  /uav/position:point.y
-    pose                   geometry_msgs/msg/PoseStamped   /uav/pose:pose.position.y
-    twist                  geometry_msgs/msg/TwistStamped  /uav/twist:twist.linear.y
-    vector                 geometry_msgs/msg/Vector3Stamped /uav/setpoint:vector.y
-    data                   std_msgs/msg/Float64 (unstamped: the receive time is its stamp)
-    =====================  =============================  =================================
+A topic's type is, in this order (:func:`resolve_types`): its ``topic_types`` entry
+(``TOPIC:pkg/msg/Type``), the type found for it (in the recording, or advertised on the ROS graph:
+:func:`graph_types`), and last the demo types' distinct first fields (:data:`FIRST_FIELD`), taken
+only when the whole path is a field of that type.
+
+Stamps (:func:`stamp_source`): ``header.stamp`` where the type has a std_msgs/Header, else the
+time of arrival (in a replay: the recording's receive time).
 
 Predicted / innovation / forecast messages are built in the measurement's own type with
 only the measured field (and the header) filled, via
@@ -32,19 +27,11 @@ from typing import Any, Sequence
 
 from rclpy.serialization import deserialize_message
 
-from ..data.channels import Channel, ChannelError, field_names, read_channel, write_channel
+from ..data.channels import (Channel, ChannelError, field_names, orientation_path, read_channel, rotate_to_world,
+                             write_channel)
+from ..data.msgtypes import MessageTypeError, default_catalog, is_installed_interface, normalise_type
 
-SUPPORTED = (
-    "sensor_msgs/msg/JointState",
-    "sensor_msgs/msg/Imu",
-    "geometry_msgs/msg/WrenchStamped",
-    "geometry_msgs/msg/PointStamped",
-    "geometry_msgs/msg/PoseStamped",
-    "geometry_msgs/msg/TwistStamped",
-    "geometry_msgs/msg/Vector3Stamped",
-    "std_msgs/msg/Float64",
-)
-
+#: the demo types' distinct first fields: the last resort of :func:`resolve_types`
 FIRST_FIELD = {
     "name": "sensor_msgs/msg/JointState",
     "position": "sensor_msgs/msg/JointState",
@@ -62,58 +49,43 @@ FIRST_FIELD = {
 }
 
 
-class MessageTypeError(ValueError):
-    """An unsupported or inconsistent topic type; the message names topic and type."""
-
-
-def normalise_type(name: str) -> str:
-    """``pkg/Type`` or ``pkg/msg/Type`` -> ``pkg/msg/Type`` (must be supported)."""
-    parts = name.strip().split("/")
-    if len(parts) == 2:
-        parts = [parts[0], "msg", parts[1]]
-    full = "/".join(parts)
-    if full not in SUPPORTED:
-        raise MessageTypeError(f"message type {name!r} is not supported (supported: {', '.join(SUPPORTED)})")
-    return full
-
-
 def import_type(type_name: str) -> type:
-    """The rclpy class of any installed ``pkg/msg/Type`` (or ``pkg/Type``); MessageTypeError if absent."""
-    parts = type_name.strip().split("/")
-    if len(parts) == 2:
-        parts = [parts[0], "msg", parts[1]]
-    if len(parts) != 3 or not all(parts):
-        raise MessageTypeError(f"message type {type_name!r}: expected 'pkg/msg/Type'")
+    """The rclpy class of an installed ``pkg/msg/Type`` (or ``pkg/Type``).
+
+    Only a message the ament index lists under an installed ROS interface package is imported
+    (a name read from a bag must not run the code of a Python module that happens to share it);
+    raises MessageTypeError otherwise."""
+    full = normalise_type(type_name)
+    pkg, sub, name = full.split("/")
+    if not is_installed_interface(full):
+        raise MessageTypeError(f"message type {type_name!r} is not installed (no ROS interface package {pkg} "
+                               f"with msg/{name} in the ament index)")
     try:
-        return getattr(importlib.import_module(f"{parts[0]}.{parts[1]}"), parts[2])
+        return getattr(importlib.import_module(f"{pkg}.{sub}"), name)
     except (ImportError, AttributeError):
-        raise MessageTypeError(f"message type {type_name!r} is not installed (no Python module "
-                               f"{parts[0]}.{parts[1]} with {parts[2]})") from None
+        raise MessageTypeError(f"message type {type_name!r}: the ament index lists it but its Python module "
+                               f"{pkg}.{sub} has no {name}") from None
 
 
 def message_class(type_name: str) -> type:
-    """The rclpy message class of a supported ``pkg/msg/Type`` name."""
-    return import_type(normalise_type(type_name))
+    """The rclpy message class of ``pkg/msg/Type`` (see :func:`import_type`)."""
+    return import_type(type_name)
 
 
 _BASES = {"double": "float64", "float": "float32", "boolean": "bool", "octet": "uint8", "byte": "uint8"}
-_TYPESTORE: list[Any] = []   # rosbags' type store, made on first use
 
 
 def typestore() -> Any:
-    """rosbags' type store of the latest ROS 2 distribution (one per process)."""
-    if not _TYPESTORE:
-        from rosbags.typesys import Stores, get_typestore
-
-        _TYPESTORE.append(get_typestore(Stores.LATEST))
-    return _TYPESTORE[0]
+    """rosbags' type store of the process-wide catalog (latest ROS 2 distribution + installed definitions)."""
+    return default_catalog().store
 
 
 def rosbags_reader(type_name: str) -> Any:
     """``read(raw) -> message``: rosbags' CDR reader of ``type_name`` (little or big endian)
     that, unlike ``Typestore.deserialize_cdr``, accepts the up to 8 bytes rclpy's
     ``serialize_message`` may append (bags written with it carry them). Raises ValueError for
-    bytes that are not plain CDR (e.g. XCDR2), KeyError for a type rosbags does not know."""
+    bytes that are not plain CDR (e.g. XCDR2), MessageTypeError for a type without a definition."""
+    default_catalog().ensure(type_name)
     store = typestore()
     msgdef = store.get_msgdef(type_name)
     le, be, cls = msgdef.deserialize_cdr_le, msgdef.deserialize_cdr_be, msgdef.cls
@@ -185,6 +157,7 @@ class Decoder:
             try:
                 from rosbags.interfaces import Nodetype
 
+                default_catalog().ensure(type_name)
                 same = _rosbags_layout(typestore(), (Nodetype.NAME, type_name)) == _class_layout(cls)
                 if same:
                     self._rosbags = rosbags_reader(type_name)
@@ -212,50 +185,94 @@ def parse_topic_types(entries: Sequence[str]) -> dict[str, str]:
     return out
 
 
+def guess_type(channel: Channel) -> str | None:
+    """The demo type :data:`FIRST_FIELD` names for the channel's first field when the channel's whole
+    path is a numeric field of it, else None."""
+    type_name = FIRST_FIELD.get(str(channel.path[0]))
+    if type_name is None:
+        return None
+    try:
+        default_catalog().check_path(type_name, channel)
+    except (ChannelError, MessageTypeError):
+        return None
+    return type_name
+
+
 def infer_type(channel: Channel) -> str:
-    """The message type a channel's first field implies (see module table)."""
-    first = channel.path[0]
-    if first not in FIRST_FIELD:
+    """:func:`guess_type`, or MessageTypeError asking for the type in topic_types."""
+    type_name = guess_type(channel)
+    if type_name is None:
         raise MessageTypeError(
-            f"channel {channel.text!r}: cannot tell the message type from field '{first}' "
-            f"(known first fields: {', '.join(sorted(FIRST_FIELD))}); give it in topic_types")
-    return FIRST_FIELD[first]
+            f"channel {channel.text!r}: no type known for topic {channel.topic} (not in topic_types, not found "
+            f"for it, and '{channel.field}' is not a field of a demo type); give it in topic_types "
+            f"as '{channel.topic}:pkg/msg/Type'")
+    return type_name
 
 
-def check_field(cls: type, channel: Channel) -> None:
-    """Raise ChannelError unless every named part of the channel's path exists in ``cls``."""
-    obj: Any = cls()
-    for i, part in enumerate(channel.path):
-        if isinstance(part, int):
-            if i != len(channel.path) - 1:
-                return  # element of a sequence: cannot be checked on an empty default message
-            continue
-        if part not in field_names(obj):
-            where = ".".join(map(str, channel.path[:i])) or cls.__name__
-            raise ChannelError(f"channel {channel.text!r}: {where} has no field '{part}' "
-                               f"(fields: {', '.join(field_names(obj))})")
-        obj = getattr(obj, part)
-    if channel.frame == "world" and "orientation" not in field_names(cls()):
-        raise ChannelError(f"channel {channel.text!r}: '@world' needs a message with an orientation "
-                           f"(sensor_msgs/msg/Imu), not {cls.__module__.split('.')[0]}/{cls.__name__}")
+def check_field(type_name: str | type, channel: Channel) -> None:
+    """Raise ChannelError unless the channel's path is a numeric field of the type (a ``pkg/msg/Type``
+    name or an rclpy class), with an orientation next to it for ``@world``."""
+    cls = type_name if isinstance(type_name, type) else None
+    name = class_type_name(cls) if cls is not None else normalise_type(str(type_name))
+    default_catalog().check_path(name, channel)
+    if channel.frame == "world":
+        orientation_path((cls or import_type(name))(), channel)
 
 
-def resolve_types(channels: Sequence[Channel], overrides: dict[str, str]) -> dict[str, str]:
-    """{topic: type} for all channels; every field is checked against its type."""
+def class_type_name(cls: type) -> str:
+    """``pkg/msg/Type`` of an rclpy message class (its module is ``pkg.msg._type``)."""
+    return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
+
+
+def resolve_types(channels: Sequence[Channel], overrides: dict[str, str],
+                  found: dict[str, str] | None = None) -> dict[str, str]:
+    """{topic: type} for all channels, each from ``overrides`` (topic_types), else ``found`` (the
+    recording's or the ROS graph's type of the topic), else :func:`infer_type`; every field is
+    checked against its type (raises MessageTypeError / ChannelError)."""
+    found = found or {}
     out: dict[str, str] = {}
     for ch in channels:
-        type_name = overrides.get(ch.topic) or infer_type(ch)
+        type_name = overrides.get(ch.topic) or found.get(ch.topic) or out.get(ch.topic) or infer_type(ch)
+        type_name = normalise_type(type_name)
         if ch.topic in out and out[ch.topic] != type_name:
             raise MessageTypeError(f"topic {ch.topic}: channels imply two types, {out[ch.topic]} and {type_name}; "
                                    "give the type in topic_types")
-        check_field(message_class(type_name), ch)
+        check_field(import_type(type_name), ch)
         out[ch.topic] = type_name
+    return out
+
+
+def graph_types(node: Any, topics: Sequence[str]) -> dict[str, str]:
+    """{topic: type} of the ``topics`` that publishers advertise on the ROS graph (rclpy ``node``);
+    a topic advertised with several types raises MessageTypeError naming them, one not (yet)
+    advertised is left out."""
+    wanted = set(topics)
+    out: dict[str, str] = {}
+    for topic, types in node.get_topic_names_and_types():
+        if topic in wanted and types:
+            if len(set(types)) > 1:
+                raise MessageTypeError(f"topic {topic}: publishers advertise several types ({', '.join(types)}); "
+                                       "give the one to read in topic_types")
+            out[topic] = normalise_type(types[0])
     return out
 
 
 def has_header(cls: type) -> bool:
     """True when messages of ``cls`` carry a std_msgs/Header."""
     return "header" in field_names(cls())
+
+
+def has_header_stamp(type_name: str) -> bool:
+    """True when ``pkg/msg/Type`` has a top-level std_msgs/Header (its ``header.stamp`` stamps a message)."""
+    return default_catalog().has_header_stamp(type_name)
+
+
+def stamp_source(topic: str, type_name: str, replay: bool = False) -> str:
+    """One line for the start-up log: what stamps the messages of ``topic``."""
+    if has_header_stamp(type_name):
+        return f"{topic} ({type_name}): stamped by header.stamp"
+    when = "the recording's receive time" if replay else "the node clock's time of arrival"
+    return f"{topic} ({type_name}): no header, stamped by {when}"
 
 
 JOINT_ARRAYS = ("name", "position", "velocity", "effort")
@@ -284,41 +301,59 @@ def length_mismatch(msg: Any) -> str | None:
     return f"JointState arrays disagree in length ({shown}; empty = not present)"
 
 
+def _getters(path: Sequence[str | int]) -> tuple[Any, ...]:
+    """operator getters walking ``path``: one attrgetter per run of names, one itemgetter per index."""
+    getters, names = [], []
+    for part in path:
+        if isinstance(part, int):
+            if names:
+                getters.append(operator.attrgetter(".".join(names)))
+                names = []
+            getters.append(operator.itemgetter(part))
+        else:
+            names.append(part)
+    if names:
+        getters.append(operator.attrgetter(".".join(names)))
+    return tuple(getters)
+
+
 class ChannelReader:
-    """Reads ``channel`` from messages of a type whose field names were checked at start-up
-    (:func:`check_field`) by plain attribute / index access; whatever fails there (an index out
-    of range, a value that is no number) and ``@world`` channels go through
+    """Reads ``channel`` from messages of a type whose field path was checked at start-up
+    (:func:`check_field`) by plain attribute / index access; ``@world`` rotates the vector by the
+    orientation :func:`~kf_estimator.data.channels.orientation_path` finds in the first message's
+    type. Whatever fails there (an index out of range, a value that is no number) goes through
     :func:`~kf_estimator.data.channels.read_channel`, which raises the ChannelError naming it."""
 
-    __slots__ = ("channel", "_getters")
+    __slots__ = ("channel", "_getters", "_vector", "_quaternion", "_component", "_cls")
 
     def __init__(self, channel: Channel) -> None:
         self.channel = channel
-        self._getters: tuple[Any, ...] | None = None
-        if channel.frame != "world":
-            getters, names = [], []
-            for part in channel.path:
-                if isinstance(part, int):
-                    if names:
-                        getters.append(operator.attrgetter(".".join(names)))
-                        names = []
-                    getters.append(operator.itemgetter(part))
-                else:
-                    names.append(part)
-            if names:
-                getters.append(operator.attrgetter(".".join(names)))
-            self._getters = tuple(getters)
+        world = channel.frame == "world"
+        self._getters: tuple[Any, ...] | None = None if world else _getters(channel.path)
+        self._vector = _getters(channel.path[:-1]) if world else ()
+        self._quaternion: tuple[Any, ...] = ()
+        self._component = "xyz".find(str(channel.path[-1])) if world else -1
+        self._cls: type | None = None   # the class whose orientation path _quaternion walks
 
     def read(self, msg: Any) -> float:
         """The float value of the channel in ``msg``; raises ChannelError when absent."""
-        if self._getters is not None:
-            obj = msg
-            try:
+        try:
+            if self._getters is not None:
+                obj = msg
                 for get in self._getters:
                     obj = get(obj)
                 return float(obj)
-            except (AttributeError, IndexError, KeyError, TypeError, ValueError):
-                pass
+            if self._component >= 0:
+                if type(msg) is not self._cls:
+                    self._quaternion, self._cls = _getters(orientation_path(msg, self.channel)), type(msg)
+                vec = quat = msg
+                for get in self._vector:
+                    vec = get(vec)
+                for get in self._quaternion:
+                    quat = get(quat)
+                return rotate_to_world(quat, (float(vec.x), float(vec.y), float(vec.z)))[self._component]
+        except (AttributeError, IndexError, KeyError, TypeError, ValueError):
+            pass
         return read_channel(msg, self.channel)
 
 
