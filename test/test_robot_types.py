@@ -6,6 +6,7 @@ exp(-Ts / tau)), scipy's Rotation for ``@world``, rclpy's own (de)serialisation 
 from __future__ import annotations
 
 import math
+import re
 import shutil
 import subprocess
 import sys
@@ -13,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _robot_bags import TS, TAU, TYPES, simulate, write_ros1, write_rosbag2
+from _robot_bags import TAU, TS, TYPES, simulate, write_ros1, write_rosbag2
 from scipy.spatial.transform import Rotation
 
 from kf_estimator.data.bag_reader import list_topics, read_series
@@ -265,7 +266,8 @@ def test_types_come_from_topic_types_then_found_then_only_a_fitting_demo_guess()
     assert messages.resolve_types([cmd], messages.parse_topic_types(["/cmd_vel:geometry_msgs/Twist"])) == {
         "/cmd_vel": "geometry_msgs/msg/Twist"}
     assert messages.resolve_types([cmd], {"/cmd_vel": "geometry_msgs/msg/Twist"},
-                                  found={"/cmd_vel": "nav_msgs/msg/Odometry"}) == {"/cmd_vel": "geometry_msgs/msg/Twist"}
+                                  found={"/cmd_vel": "nav_msgs/msg/Odometry"}) == {
+        "/cmd_vel": "geometry_msgs/msg/Twist"}
     assert messages.resolve_types([parse_channel("/j:velocity[0]")], {}) == {"/j": "sensor_msgs/msg/JointState"}
     with pytest.raises(ChannelError, match="has no field 'linear'"):
         messages.resolve_types([cmd], {}, found={"/cmd_vel": "nav_msgs/msg/Odometry"})
@@ -301,7 +303,8 @@ def test_a_type_named_this_does_not_import_the_module_this(tmp_path):
         cmd = w.add_connection("/cmd_vel", "geometry_msgs/msg/Twist", typestore=store)
         V3 = store.types["geometry_msgs/msg/Vector3"]
         for k in range(5):
-            w.write(foo, 10**9 + k * 10**7, store.serialize_cdr(store.types["this/msg/Foo"](x=float(k)), "this/msg/Foo"))
+            foo_msg = store.types["this/msg/Foo"](x=float(k))
+            w.write(foo, 10**9 + k * 10**7, store.serialize_cdr(foo_msg, "this/msg/Foo"))
             twist = store.types["geometry_msgs/msg/Twist"](linear=V3(x=float(k), y=0.0, z=0.0),
                                                            angular=V3(x=0.0, y=0.0, z=0.0))
             w.write(cmd, 10**9 + k * 10**7, store.serialize_cdr(twist, "geometry_msgs/msg/Twist"))
@@ -318,3 +321,52 @@ def test_a_type_named_this_does_not_import_the_module_this(tmp_path):
     assert "Beautiful is better than ugly" not in text
     assert proc.stderr.count("topic /foo skipped") == 1, text
     assert "bag_player:   /cmd_vel: 5" in proc.stdout and "/foo:" not in proc.stdout, text
+
+
+# -- bag_player on a ROS 1 bag -------------------------------------------------------------------
+def _subscribe_all(ctx: object, executor: object):
+    """A node with reliable keep-all subscriptions of the robot topics; returns (node, received lists)."""
+    import rclpy
+    from geometry_msgs.msg import Twist
+    from nav_msgs.msg import Odometry
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64MultiArray
+
+    node = rclpy.create_node("robot_listener", context=ctx)
+    qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
+    got: dict[str, list] = {t: [] for t in TYPES}
+    for topic, cls in (("/cmd_vel", Twist), ("/odom", Odometry), ("/wheels", Float64MultiArray)):
+        node.create_subscription(cls, topic, got[topic].append, qos)
+    executor.add_node(node)
+    return node, got
+
+
+@pytest.mark.parametrize("rate", ["0", "20"])
+def test_player_plays_a_ros1_bag_as_ros2_messages(robot, ros_context, executor, rate):
+    """Every message of the ROS 1 bag arrives as its ROS 2 type with the recorded values and stamps:
+    at rate 0 (lossless, -w 1) and at rate 20 with the default wait for subscribers."""
+    from conftest import spin_until, to_ns
+
+    folder, truth = robot
+    node, got = _subscribe_all(ros_context, executor)
+    extra = ["-w", "1"] if rate == "0" else []
+    proc = subprocess.Popen([PY, "-m", "kf_estimator.tools.bag_player", str(folder / "robot.bag"), "--rate", rate,
+                             *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        K = len(truth.u)
+        spin_until(executor, lambda: all(len(v) == K for v in got.values()) or proc.poll() is not None, 60)
+        spin_until(executor, lambda: all(len(v) == K for v in got.values()), 5)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        node.destroy_node()
+    assert proc.returncode == 0, out + err
+    assert re.search(r"subscribers when playback starts: /cmd_vel: 1, /odom: 1, /wheels: 1", out), out + err
+    assert {t: len(v) for t, v in got.items()} == {t: K for t in TYPES}, out + err
+    np.testing.assert_array_equal([m.linear.x for m in got["/cmd_vel"]], truth.u)
+    np.testing.assert_array_equal([m.twist.twist.linear.x for m in got["/odom"]], truth.v)
+    np.testing.assert_array_equal([to_ns(m.header.stamp) for m in got["/odom"]], truth.t_ns)
+    np.testing.assert_allclose([m.twist.covariance[35] for m in got["/odom"]], 0.01 * np.arange(1, K + 1))
+    assert got["/odom"][0].header.frame_id == "odom" and got["/odom"][0].child_frame_id == "base_link"
+    np.testing.assert_array_equal([list(m.data) for m in got["/wheels"]], np.c_[truth.u, truth.v, -truth.v])

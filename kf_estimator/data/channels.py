@@ -67,13 +67,15 @@ class Channel:
 def parse_channel(text: str, *, need_topic: bool = True) -> Channel:
     """Parse ``TOPIC:FIELD[@frame]``; raises ChannelError naming what is wrong."""
     if not isinstance(text, str) or not text.strip():
-        raise ChannelError(f"channel: expected 'TOPIC:FIELD' (e.g. /robot_arm/joint_states:velocity[0]), found {text!r}")
+        raise ChannelError(f"channel: expected 'TOPIC:FIELD' (e.g. /robot_arm/joint_states:velocity[0]), "
+                           f"found {text!r}")
     raw = text.strip()
     frame = None
     if "@" in raw:
         raw, frame = raw.rsplit("@", 1)
         if frame not in FRAMES:
-            raise ChannelError(f"channel {text!r}: unknown frame '@{frame}' (supported: {', '.join('@' + f for f in FRAMES)})")
+            raise ChannelError(f"channel {text!r}: unknown frame '@{frame}' "
+                               f"(supported: {', '.join('@' + f for f in FRAMES)})")
     if ":" in raw:
         topic, fieldpath = raw.rsplit(":", 1)
     elif need_topic:

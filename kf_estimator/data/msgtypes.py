@@ -161,7 +161,8 @@ class TypeCatalog:
                     raise ChannelError(f"channel {channel.text!r}: {where} is not an array; [{part}] cannot index it")
                 sub, size = node[1]
                 if kind == "ARRAY" and part >= size:
-                    raise ChannelError(f"channel {channel.text!r}: {where} has {size} elements, [{part}] is past its end")
+                    raise ChannelError(f"channel {channel.text!r}: {where} has {size} elements, "
+                                       f"[{part}] is past its end")
                 node, where = sub, f"{where}[{part}]"
                 continue
             if kind != "NAME":

@@ -20,7 +20,7 @@ import shutil
 import tempfile
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 from .errors import DataError
 
@@ -133,4 +133,22 @@ def open_reader(path: str | os.PathLike, default_typestore: Any = None) -> Itera
             reader.close()
 
 
-__all__ = ["KINDS", "detect", "is_recording", "open_reader", "reader_path"]
+def ros2_cdr(reader: Any, msgtype: str) -> Callable[[Any], bytes]:
+    """raw message of ``reader``'s recording (an open AnyReader) -> ROS 2 CDR bytes of ``msgtype``: the
+    bytes themselves for a ROS 2 recording; for a ROS 1 bag rosbags' byte-level ROS 1 -> CDR
+    conversion, or its migration where the ROS 2 definition differs (e.g. Header without seq).
+    The ROS 2 definitions are the process-wide catalog's (installed packages included)."""
+    if reader.is2:
+        return bytes
+    from rosbags.convert.converter import generate_message_converter
+
+    from .msgtypes import default_catalog
+
+    catalog = default_catalog()
+    catalog.ensure(msgtype)
+    convert = generate_message_converter(reader.typestore, catalog.store, msgtype, msgtype, {},
+                                         src_is2=False, dst_is2=True)
+    return lambda raw: bytes(convert(raw))
+
+
+__all__ = ["KINDS", "detect", "is_recording", "open_reader", "reader_path", "ros2_cdr"]

@@ -27,8 +27,15 @@ from typing import Any, Sequence
 
 from rclpy.serialization import deserialize_message
 
-from ..data.channels import (Channel, ChannelError, field_names, orientation_path, read_channel, rotate_to_world,
-                             write_channel)
+from ..data.channels import (
+    Channel,
+    ChannelError,
+    field_names,
+    orientation_path,
+    read_channel,
+    rotate_to_world,
+    write_channel,
+)
 from ..data.msgtypes import MessageTypeError, default_catalog, is_installed_interface, normalise_type
 
 #: the demo types' distinct first fields: the last resort of :func:`resolve_types`

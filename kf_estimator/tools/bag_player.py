@@ -95,25 +95,9 @@ class Plan:
     counts: dict[str, int] = field(default_factory=dict)   # published topic -> messages sent
 
 
-def ros2_bytes(reader: Any, msgtype: str) -> Callable[[Any], Any]:
-    """raw message of ``reader``'s recording -> ROS 2 CDR bytes of ``msgtype``: the bytes themselves
-    for a ROS 2 recording; rosbags' ROS 1 -> CDR conversion (a migration where the installed
-    ROS 2 definition differs, e.g. Header without seq) for a ROS 1 bag."""
-    if reader.is2:
-        return bytes
-    from rosbags.convert.converter import generate_message_converter
-
-    from ..data.msgtypes import default_catalog
-
-    catalog = default_catalog()
-    catalog.ensure(msgtype)
-    convert = generate_message_converter(reader.typestore, catalog.store, msgtype, msgtype, {},
-                                         src_is2=False, dst_is2=True)
-    return lambda raw: bytes(convert(raw))
-
-
 def make_publishers(node: Any, reader: Any, conns: Sequence[Any], remap: dict[str, str], lossless: bool) -> Plan:
     """One publisher per (remapped) topic whose type is installed; other topics are skipped with a warning."""
+    from ..data.sources import ros2_cdr
     from ..nodes.messages import MessageTypeError, import_type
 
     plan = Plan()
@@ -134,7 +118,7 @@ def make_publishers(node: Any, reader: Any, conns: Sequence[Any], remap: dict[st
             qos = qos_from_rosbags(profiles[0] if profiles else None, lossless=lossless)
             plan.topics[topic] = node.create_publisher(cls, topic, qos)
             plan.counts[topic] = 0
-        plan.by_id[c.id] = (topic, plan.topics[topic], ros2_bytes(reader, c.msgtype))
+        plan.by_id[c.id] = (topic, plan.topics[topic], ros2_cdr(reader, c.msgtype))
     return plan
 
 
