@@ -370,3 +370,34 @@ def test_player_plays_a_ros1_bag_as_ros2_messages(robot, ros_context, executor, 
     np.testing.assert_allclose([m.twist.covariance[35] for m in got["/odom"]], 0.01 * np.arange(1, K + 1))
     assert got["/odom"][0].header.frame_id == "odom" and got["/odom"][0].child_frame_id == "base_link"
     np.testing.assert_array_equal([list(m.data) for m in got["/wheels"]], np.c_[truth.u, truth.v, -truth.v])
+
+
+def test_player_started_before_its_subscriber_waits_for_it(robot, ros_context, executor):
+    """A player started 1.5 s before the subscriber exists loses nothing: by default it waits (up to
+    --subscriber-wait s) for a matched subscriber and says how many each topic had at the start."""
+    import rclpy
+    from conftest import spin_for, spin_until
+    from geometry_msgs.msg import Twist
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    folder, truth = robot
+    proc = subprocess.Popen([PY, "-m", "kf_estimator.tools.bag_player", str(folder / "r2"), "--rate", "10",
+                             "--topics", "/cmd_vel"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    node = None
+    try:
+        spin_for(executor, 1.5)
+        node = rclpy.create_node("late_listener", context=ros_context)
+        got: list = []
+        node.create_subscription(Twist, "/cmd_vel", got.append,
+                                 QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE))
+        executor.add_node(node)
+        spin_until(executor, lambda: len(got) == len(truth.u) or proc.poll() is not None, 60)
+        spin_until(executor, lambda: len(got) == len(truth.u), 5)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        if node is not None:
+            node.destroy_node()
+    assert proc.returncode == 0 and "subscribers when playback starts: /cmd_vel: 1" in out, out + err
+    np.testing.assert_array_equal([m.linear.x for m in got], truth.u)
