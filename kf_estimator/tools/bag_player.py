@@ -12,9 +12,12 @@ index): a type named in a file never imports a Python module of that name. A top
 that is not installed is skipped with a one-line warning naming it.
 
 Before playing, the player waits for matched subscribers: by default at most
-``--subscriber-wait`` seconds for one per topic (then it plays anyway and says which topics
-have none); ``-w N`` waits for N per topic and fails after ``--wait-timeout``; ``--no-wait``
-starts at once. It prints each topic's subscriber count when playback starts.
+``--subscriber-wait`` seconds (default 10) for one per topic (then it plays anyway and says
+which topics have none); ``-w N`` waits for N per topic and fails after ``--wait-timeout``; ``--no-wait``
+starts at once. Once matched it waits ``--settle`` s more (default 0.5): a publisher sees its
+subscription before the subscription has matched the publisher, and what is sent in between is
+lost (best effort) or arrives late in one burst (reliable). It prints each topic's subscriber
+count when playback starts.
 
 ``--rate 0`` plays as fast as possible without losing a message: it requires matched
 subscribers (``-w``, at least 1) and uses reliable delivery with keep-all history, then waits
@@ -36,6 +39,10 @@ PROG = "bag_player"
 
 #: at --rate 0, messages published before waiting for every subscriber's acknowledgements
 LOSSLESS_LEAD = 100
+#: s waited once the publishers see their subscribers: a publisher matches a subscription before
+#: that subscription has matched the publisher, and what it sends meanwhile is dropped (best effort)
+#: or delivered late in one burst (reliable)
+SETTLE_S = 0.5
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
@@ -52,9 +59,11 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     p.add_argument("-d", "--delay", type=float, default=0.0, metavar="S", help="sleep S seconds before playing")
     p.add_argument("-w", "--wait-for-subscribers", type=int, default=None, metavar="N",
                    help="require N subscribers per topic before playing (fails after --wait-timeout)")
-    p.add_argument("--subscriber-wait", type=float, default=3.0, metavar="S",
+    p.add_argument("--subscriber-wait", type=float, default=10.0, metavar="S",
                    help="without -w: wait at most S seconds for one subscriber per topic, then play anyway")
     p.add_argument("--no-wait", action="store_true", help="play at once, without waiting for subscribers")
+    p.add_argument("--settle", type=float, default=SETTLE_S, metavar="S",
+                   help=f"after the subscribers matched, wait S seconds more before playing. Default: {SETTLE_S:g}")
     p.add_argument("--wait-timeout", type=float, default=30.0, metavar="S",
                    help="give up waiting for required subscribers / acknowledgements after S seconds")
     args = p.parse_args(list(argv))
@@ -62,8 +71,8 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         p.error(f"--rate must be >= 0, found {args.rate}")
     if args.clock is not None and args.clock <= 0:
         p.error(f"--clock must be > 0 Hz, found {args.clock}")
-    if args.subscriber_wait < 0:
-        p.error(f"--subscriber-wait must be >= 0 s, found {args.subscriber_wait}")
+    if args.subscriber_wait < 0 or args.settle < 0:
+        p.error(f"--subscriber-wait and --settle must be >= 0 s, found {args.subscriber_wait}, {args.settle}")
     if args.no_wait and args.rate == 0:
         p.error("--no-wait cannot be used with --rate 0 (lossless playback needs its subscribers)")
     for rule in args.remap:
@@ -137,6 +146,8 @@ def wait_for_subscribers(plan: Plan, args: argparse.Namespace, stop: Any) -> boo
         if not short or time.monotonic() > deadline:
             break
         time.sleep(0.01)
+    if wanted and not short and args.settle > 0:
+        _sleep_until(time.monotonic() + args.settle, stop, lambda: None)
     counts = ", ".join(f"{t}: {p.get_subscription_count()}" for t, p in sorted(plan.topics.items()))
     print(f"{PROG}: subscribers when playback starts: {counts}", flush=True)
     if short and required:
