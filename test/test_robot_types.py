@@ -401,3 +401,40 @@ def test_player_started_before_its_subscriber_waits_for_it(robot, ros_context, e
             node.destroy_node()
     assert proc.returncode == 0 and "subscribers when playback starts: /cmd_vel: 1" in out, out + err
     np.testing.assert_array_equal([m.linear.x for m in got], truth.u)
+
+
+def test_graph_types_are_the_publishers_advertised_types(ros_context, executor):
+    import rclpy
+    from conftest import spin_until
+    from geometry_msgs.msg import Twist
+    from nav_msgs.msg import Odometry
+    from rclpy.context import Context
+    from std_msgs.msg import Float64
+
+    from kf_estimator.nodes import messages
+
+    talker = rclpy.create_node("graph_talker", context=ros_context)
+    looker = rclpy.create_node("graph_looker", context=ros_context)
+    try:
+        talker.create_publisher(Odometry, "/odom", 10)
+        talker.create_publisher(Twist, "/cmd_vel", 10)
+        talker.create_subscription(Float64, "/sub_only", lambda _m: None, 10)   # a subscription names no type
+        topics = ["/odom", "/cmd_vel", "/sub_only", "/absent"]
+        executor.add_node(looker)
+        assert spin_until(executor, lambda: len(messages.graph_types(looker, topics)) == 2, 10)
+        assert messages.graph_types(looker, topics) == {"/odom": "nav_msgs/msg/Odometry",
+                                                        "/cmd_vel": "geometry_msgs/msg/Twist"}
+        other = Context()   # a second participant: one refuses a second type on a topic it has
+        rclpy.init(context=other)
+        try:
+            third = rclpy.create_node("graph_other", context=other)
+            third.create_publisher(Float64, "/odom", 10)
+            assert spin_until(executor, lambda: len(looker.get_publishers_info_by_topic("/odom")) == 2, 10)
+            with pytest.raises(MessageTypeError, match=r"topic /odom: publishers advertise several types "
+                                                       r"\(nav_msgs/msg/Odometry, std_msgs/msg/Float64\)"):
+                messages.graph_types(looker, topics)
+        finally:
+            rclpy.shutdown(context=other)
+    finally:
+        talker.destroy_node()
+        looker.destroy_node()

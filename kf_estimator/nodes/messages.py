@@ -239,7 +239,7 @@ def resolve_types(channels: Sequence[Channel], overrides: dict[str, str],
     found = found or {}
     out: dict[str, str] = {}
     for ch in channels:
-        type_name = overrides.get(ch.topic) or found.get(ch.topic) or out.get(ch.topic) or infer_type(ch)
+        type_name = overrides.get(ch.topic) or found.get(ch.topic) or infer_type(ch)
         type_name = normalise_type(type_name)
         if ch.topic in out and out[ch.topic] != type_name:
             raise MessageTypeError(f"topic {ch.topic}: channels imply two types, {out[ch.topic]} and {type_name}; "
@@ -250,16 +250,16 @@ def resolve_types(channels: Sequence[Channel], overrides: dict[str, str],
 
 
 def graph_types(node: Any, topics: Sequence[str]) -> dict[str, str]:
-    """{topic: type} of the ``topics`` that publishers advertise on the ROS graph (rclpy ``node``);
-    a topic advertised with several types raises MessageTypeError naming them, one not (yet)
-    advertised is left out."""
-    wanted = set(topics)
+    """{topic: type} of the ``topics`` whose publishers are on the ROS graph (rclpy ``node``; their
+    advertised type, subscriptions not counted); a topic published with several types raises
+    MessageTypeError naming them, one without a publisher (yet) is left out."""
     out: dict[str, str] = {}
-    for topic, types in node.get_topic_names_and_types():
-        if topic in wanted and types:
-            if len(set(types)) > 1:
-                raise MessageTypeError(f"topic {topic}: publishers advertise several types ({', '.join(types)}); "
-                                       "give the one to read in topic_types")
+    for topic in topics:
+        types = sorted({info.topic_type for info in node.get_publishers_info_by_topic(topic)})
+        if len(types) > 1:
+            raise MessageTypeError(f"topic {topic}: publishers advertise several types ({', '.join(types)}); "
+                                   "give the one to read in topic_types")
+        if types:
             out[topic] = normalise_type(types[0])
     return out
 
