@@ -13,6 +13,7 @@ from ..data.csv_reader import read_csv
 from ..data.dataset import IOData
 from ..data.errors import DataError
 from ..data.preprocess import check_finite, decimate, detrend
+from ..data.sources import is_recording
 from .identify_options import IdentifyOptions, Progress
 
 
@@ -47,8 +48,8 @@ class Records:
 
 
 def is_bag(path: Path) -> bool:
-    """True when ``path`` names a rosbag2 folder or a storage file inside one (else a CSV file)."""
-    return path.is_dir() or path.suffix in (".db3", ".mcap")
+    """True when ``path`` holds a recording (rosbag2 folder, mcap, ROS 1 bag; told by content), False for CSV."""
+    return is_recording(path)
 
 
 def read_record(path: str, inputs: Sequence[str], outputs: Sequence[str], ts: float | None,
@@ -56,7 +57,8 @@ def read_record(path: str, inputs: Sequence[str], outputs: Sequence[str], ts: fl
     """One record from a bag folder or a CSV file (DataError when neither)."""
     p = Path(path)
     if not p.exists():
-        raise DataError(f"data '{p}': no such file or folder (expected a rosbag2 folder or a .csv file)")
+        raise DataError(f"data '{p}': no such file or folder "
+                        "(expected a rosbag2 folder, a ROS 1 bag, an mcap file or a .csv file)")
     if is_bag(p):
         if time_column:
             raise DataError(f"data '{p}': --time-column is for CSV files; a bag is stamped by its headers")
