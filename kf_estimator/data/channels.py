@@ -6,7 +6,14 @@ A channel names one scalar signal carried by a topic::
     /robot_arm/motor_torque:wrench.torque.z    geometry_msgs/WrenchStamped
     /uav/position:point.y                      geometry_msgs/PointStamped
     /uav/imu:linear_acceleration.y@world       sensor_msgs/Imu, rotated body -> world
-    /cmd:data                                  std_msgs/Float64 (unstamped)
+    /cmd_vel:linear.x                          geometry_msgs/Twist (unstamped)
+    /odom:twist.twist.linear.x@world           nav_msgs/Odometry, child frame -> header frame
+    /odom:twist.covariance[35]                 fixed array element
+    /cmd:data[1]                               std_msgs/Float64MultiArray, sequence element
+
+``@world`` rotates the vector holding the component by the orientation quaternion nearest to
+it in the message (:func:`orientation_path`): Imu's ``orientation``, Odometry's
+``pose.pose.orientation`` for ``twist.twist.*``.
 
 The same code reads rosbags' deserialised messages and rclpy messages (both expose
 attributes by field name and sequences by index), and writes rclpy messages for the
@@ -20,7 +27,6 @@ from dataclasses import dataclass
 from typing import Any
 
 from .errors import DataError
-
 
 _PART = re.compile(r"^([A-Za-z_][A-Za-z0-9_]*)((?:\[\d+\])*)$")
 _INDEX = re.compile(r"\[(\d+)\]")
@@ -61,13 +67,15 @@ class Channel:
 def parse_channel(text: str, *, need_topic: bool = True) -> Channel:
     """Parse ``TOPIC:FIELD[@frame]``; raises ChannelError naming what is wrong."""
     if not isinstance(text, str) or not text.strip():
-        raise ChannelError(f"channel: expected 'TOPIC:FIELD' (e.g. /robot_arm/joint_states:velocity[0]), found {text!r}")
+        raise ChannelError(f"channel: expected 'TOPIC:FIELD' (e.g. /robot_arm/joint_states:velocity[0]), "
+                           f"found {text!r}")
     raw = text.strip()
     frame = None
     if "@" in raw:
         raw, frame = raw.rsplit("@", 1)
         if frame not in FRAMES:
-            raise ChannelError(f"channel {text!r}: unknown frame '@{frame}' (supported: {', '.join('@' + f for f in FRAMES)})")
+            raise ChannelError(f"channel {text!r}: unknown frame '@{frame}' "
+                               f"(supported: {', '.join('@' + f for f in FRAMES)})")
     if ":" in raw:
         topic, fieldpath = raw.rsplit(":", 1)
     elif need_topic:
@@ -109,6 +117,11 @@ def field_names(msg: Any) -> tuple[str, ...]:
     return names
 
 
+def is_message(obj: Any) -> bool:
+    """True for an rclpy or a rosbags message object (not a number, string or array)."""
+    return hasattr(obj, "get_fields_and_field_types") or hasattr(obj, "__dataclass_fields__")
+
+
 def _walk(msg: Any, path: tuple[str | int, ...], channel: Channel) -> Any:
     obj = msg
     for i, part in enumerate(path):
@@ -143,20 +156,75 @@ def rotate_to_world(orientation: Any, v: tuple[float, float, float]) -> tuple[fl
     return (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx))
 
 
+_QUATERNION = ("x", "y", "z", "w")
+_ORIENTATION: dict[tuple[type, tuple[str | int, ...]], tuple[str, ...]] = {}   # (class, vector path) -> path
+
+
+def _quaternions(obj: Any, prefix: tuple[str, ...], skip: str | None) -> list[tuple[str, ...]]:
+    """Paths (below ``obj``, through nested messages, not into sequences) of the quaternions nearest
+    to ``obj``: breadth first, so only the shallowest ones are returned."""
+    level = [(obj, prefix)]
+    while level:
+        found, deeper = [], []
+        for node, path in level:
+            for name in field_names(node):
+                if path == prefix and name == skip:
+                    continue
+                child = getattr(node, name)
+                if not is_message(child):
+                    continue
+                if field_names(child) == _QUATERNION:
+                    found.append(path + (name,))
+                else:
+                    deeper.append((child, path + (name,)))
+        if found:
+            return found
+        level = deeper
+    return []
+
+
+def orientation_path(msg: Any, channel: Channel) -> tuple[str, ...]:
+    """The field path of the orientation quaternion ``@world`` rotates ``channel``'s vector by.
+
+    Searched from the vector's parent outwards (each ancestor's other fields, nearest first); the
+    first level holding a quaternion must hold exactly one. Looked up once per message class;
+    raises ChannelError when there is none or the nearest are several (no guess between them)."""
+    key = (type(msg), channel.path)
+    path = _ORIENTATION.get(key)
+    if path is not None:
+        return path
+    vector = channel.path[:-1]
+    for depth in range(len(vector) - 1, -1, -1):
+        if any(isinstance(p, int) for p in vector[:depth]):
+            continue   # inside a sequence element: no fixed ancestor to search from
+        parent = msg
+        for part in vector[:depth]:
+            parent = getattr(parent, part)
+        found = _quaternions(parent, tuple(vector[:depth]), str(vector[depth]))   # type: ignore[arg-type]
+        if len(found) > 1:
+            raise ChannelError(f"channel {channel.text!r}: '@world' finds several orientations at the same distance "
+                               f"({', '.join('.'.join(f) for f in found)}); none is taken")
+        if found:
+            path = _ORIENTATION[key] = found[0]
+            return path
+    raise ChannelError(f"channel {channel.text!r}: '@world' needs an orientation quaternion in the message "
+                       f"(e.g. sensor_msgs/Imu orientation, nav_msgs/Odometry pose.pose.orientation); "
+                       f"{type(msg).__name__} has none")
+
+
 def read_channel(msg: Any, channel: Channel) -> float:
     """The float value of ``channel`` in ``msg``; raises ChannelError when absent.
 
-    With ``@world`` the vector at ``path[:-1]`` is rotated by ``msg.orientation`` (body ->
-    world) and the component ``path[-1]`` (x, y or z) of the rotated vector is returned.
+    With ``@world`` the vector at ``path[:-1]`` is rotated body -> world by the orientation
+    :func:`orientation_path` finds, and the component ``path[-1]`` (x, y or z) is returned.
     """
     if channel.frame == "world":
         vec = _walk(msg, channel.path[:-1], channel)
         comp = channel.path[-1]
         if comp not in ("x", "y", "z"):
             raise ChannelError(f"channel {channel.text!r}: '@world' needs a component x, y or z, found '{comp}'")
-        if "orientation" not in field_names(msg):
-            raise ChannelError(f"channel {channel.text!r}: '@world' needs a message with an 'orientation' quaternion")
-        world = rotate_to_world(msg.orientation, (float(vec.x), float(vec.y), float(vec.z)))
+        quat = _walk(msg, orientation_path(msg, channel), channel)
+        world = rotate_to_world(quat, (float(vec.x), float(vec.y), float(vec.z)))
         return world["xyz".index(comp)]
     value = _walk(msg, channel.path, channel)
     try:
