@@ -76,6 +76,9 @@ def detect(path: str | os.PathLike) -> str:
         raise DataError(f"data '{p}': an empty file (expected a CSV file, a rosbag2 folder, a ROS 1 bag or mcap)")
     if _is_text(head):
         return "csv"
+    if b"\x00" not in head:
+        raise DataError(f"data '{p}': not UTF-8 text, and no rosbag2 folder, ROS 1 bag or mcap file either "
+                        f"(a CSV file must be UTF-8; it starts with {head[:16]!r})")
     raise DataError(f"data '{p}': not a CSV file, rosbag2 folder, ROS 1 bag or mcap file (it starts with "
                     f"{head[:16]!r})")
 
