@@ -66,12 +66,15 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from ..linalg import sym
+from .base import EstimatorConfigError
+
 DEFAULT_FORGETTING = 0.99
 DEFAULT_COVARIANCE = 1.0e4      # MATLAB's InitialParameterCovariance default
 DEFAULT_C_RADIUS = 0.99
 
 
-class ArmaxConfigError(ValueError):
+class ArmaxConfigError(EstimatorConfigError):
     """A bad recursive-ARMAX setting; the message names the key, what was expected and found."""
 
 
@@ -189,9 +192,9 @@ def _covariance(key: str, value: Any, d: int) -> np.ndarray:
     if arr.shape != (d, d) or not np.all(np.isfinite(arr)):
         raise ArmaxConfigError(
             f"'{key}': expected a positive number, {d} variances or a {d} x {d} matrix, found shape {arr.shape}")
-    if not np.allclose(arr, arr.T) or np.min(np.linalg.eigvalsh(0.5 * (arr + arr.T))) <= 0:
+    if not np.allclose(arr, arr.T) or np.min(np.linalg.eigvalsh(sym(arr))) <= 0:
         raise ArmaxConfigError(f"'{key}': expected a symmetric positive definite matrix")
-    return 0.5 * (arr + arr.T)
+    return sym(arr)
 
 
 class RecursiveArmax:
@@ -296,7 +299,7 @@ class RecursiveArmax:
         except np.linalg.LinAlgError:
             Hinv = np.linalg.pinv(self._H)
         cov = self.noise_variance() * (Hinv @ self._M @ Hinv.T)
-        return 0.5 * (cov + cov.T)
+        return sym(cov)
 
     def parameter_std(self) -> np.ndarray:
         """Standard deviation of each theta entry (d,)."""

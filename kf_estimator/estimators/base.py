@@ -25,6 +25,14 @@ from typing import Protocol
 
 import numpy as np
 
+from ..errors import KfEstimatorError
+from ..linalg import readonly_view
+
+
+class EstimatorConfigError(KfEstimatorError):
+    """An estimator option, argument or model it cannot run on; the message names the key, what
+    was expected and what was found."""
+
 
 @dataclass
 class StepResult:
@@ -95,12 +103,6 @@ class HealthCounters:
 
 
 
-def _readonly_view(a: np.ndarray) -> np.ndarray:
-    """A view of ``a`` that cannot be written (``a`` itself stays writeable)."""
-    v = a.view()
-    v.flags.writeable = False
-    return v
-
 class Estimator(ABC):
     """Common interface of the online estimators (see module docstring)."""
 
@@ -145,12 +147,12 @@ class Estimator(ABC):
     def x(self) -> np.ndarray:
         """Current state estimate (n,), a read-only view (the filters keep values derived from it
         between steps: copy it to work on it; start from another state with ``reset``)."""
-        return _readonly_view(self._x)
+        return readonly_view(self._x)
 
     @property
     def P(self) -> np.ndarray:
         """Current state covariance (n, n), a read-only view (as :attr:`x`)."""
-        return _readonly_view(self._P)
+        return readonly_view(self._P)
 
     # -- shared ------------------------------------------------------------------------
     def reset_diverged(self) -> None:

@@ -21,8 +21,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..linalg import sym
 from ..model.discretise import discretise
 from ..model.statespace import StateSpaceModel, SystemSizes
+from .base import EstimatorConfigError
 
 
 @dataclass(frozen=True)
@@ -66,16 +68,16 @@ def as_matrix(key: str, value: object, rows: int, cols: int) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
-        raise ValueError(f"option '{key}': expected a {rows} x {cols} matrix of numbers, found {value!r:.80}") from None
+        raise EstimatorConfigError(f"option '{key}': expected a {rows} x {cols} matrix of numbers, found {value!r:.80}") from None
     if a.ndim == 0 and rows == cols == 1:
         a = a.reshape(1, 1)
     elif a.ndim == 1 and rows == cols and a.size == rows:
         a = np.diag(a)
     if a.shape != (rows, cols):
         extra = f" (or a list of {rows} diagonal entries)" if rows == cols else ""
-        raise ValueError(f"option '{key}': expected a {rows} x {cols} matrix{extra}, found shape {a.shape}")
+        raise EstimatorConfigError(f"option '{key}': expected a {rows} x {cols} matrix{extra}, found shape {a.shape}")
     if not np.all(np.isfinite(a)):
-        raise ValueError(f"option '{key}': entries must be finite, found {a.tolist()}")
+        raise EstimatorConfigError(f"option '{key}': entries must be finite, found {a.tolist()}")
     return a
 
 
@@ -84,11 +86,11 @@ def as_vector(key: str, value: object, length: int) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=float).reshape(-1)
     except (TypeError, ValueError):
-        raise ValueError(f"option '{key}': expected {length} numbers, found {value!r:.80}") from None
+        raise EstimatorConfigError(f"option '{key}': expected {length} numbers, found {value!r:.80}") from None
     if a.size != length:
-        raise ValueError(f"option '{key}': expected {length} numbers, found {a.size}")
+        raise EstimatorConfigError(f"option '{key}': expected {length} numbers, found {a.size}")
     if not np.all(np.isfinite(a)):
-        raise ValueError(f"option '{key}': entries must be finite, found {a.tolist()}")
+        raise EstimatorConfigError(f"option '{key}': entries must be finite, found {a.tolist()}")
     return a
 
 
@@ -97,12 +99,12 @@ def check_psd(key: str, M: np.ndarray, tol: float = 1e-9) -> np.ndarray:
     scale = max(1.0, float(np.max(np.abs(M)))) if M.size else 1.0
     asym = float(np.max(np.abs(M - M.T))) if M.size else 0.0
     if asym > tol * scale:
-        raise ValueError(f"option '{key}': expected a symmetric matrix, found asymmetry {asym:.3g}")
-    S = 0.5 * (M + M.T)
+        raise EstimatorConfigError(f"option '{key}': expected a symmetric matrix, found asymmetry {asym:.3g}")
+    S = sym(M)
     if S.size:
         low = float(np.min(np.linalg.eigvalsh(S)))
         if low < -tol * scale:
-            raise ValueError(
+            raise EstimatorConfigError(
                 f"option '{key}': expected a positive semi-definite covariance, found smallest eigenvalue {low:.6g}"
             )
     return S
@@ -126,7 +128,7 @@ def with_overrides(model: StateSpaceModel, Q: object = None, R: object = None, N
             except ValueError:
                 if Qa.shape in ((g, g), (g,)) or Qa.ndim == 0:
                     raise
-                raise ValueError(
+                raise EstimatorConfigError(
                     f"option 'Q': expected {g} x {g} (the model's noise input G is {model.n} x {g}), "
                     f"{model.n} x {model.n} (then G = I), or a list of diagonal entries; found shape {Qa.shape}"
                 ) from None
@@ -159,7 +161,7 @@ def discrete_system(model: StateSpaceModel, prediction_period: float | None = No
     """
     if prediction_period is None:
         if not model.is_discrete:
-            raise ValueError(
+            raise EstimatorConfigError(
                 f"model '{model.name}' is continuous: give prediction_period (seconds) to sample it"
             )
         prediction_period = model.Ts
@@ -193,12 +195,12 @@ def stationary_prior(A: np.ndarray, C: np.ndarray, G: np.ndarray, Q: np.ndarray,
 def forecast_inputs(u: np.ndarray, horizon: int, m: int) -> np.ndarray:
     """Inputs (horizon, m) for a forecast: ``u`` (m,) held, or given per step (horizon, m)."""
     if horizon < 0:
-        raise ValueError(f"forecast horizon must be >= 0 steps, found {horizon}")
+        raise EstimatorConfigError(f"forecast horizon must be >= 0 steps, found {horizon}")
     U = np.asarray(u, dtype=float)
     if U.ndim <= 1:
         U = np.broadcast_to(U.reshape(m), (max(horizon, 1), m))
     if U.shape != (max(horizon, 1), m) and U.shape != (horizon, m):
-        raise ValueError(f"forecast inputs: expected shape ({m},) or ({horizon}, {m}), found {U.shape}")
+        raise EstimatorConfigError(f"forecast inputs: expected shape ({m},) or ({horizon}, {m}), found {U.shape}")
     return U
 
 

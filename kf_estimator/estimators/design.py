@@ -20,15 +20,18 @@ reported as numbers (ranks out of n), together with the predictor's closed-loop 
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import control
 import numpy as np
-from scipy.linalg import lapack
 
+from ..linalg import psd_sqrt, robust_sqrt, sym
 from ..model.statespace import StateSpaceModel
+from .base import EstimatorConfigError
 from .common import DiscreteSystem
+
+__all__ = ["SteadyStateDesign", "care_design", "dare_design", "model_design", "psd_sqrt", "rank_checks",
+           "robust_sqrt", "system_design"]
 
 
 @dataclass(frozen=True)
@@ -62,46 +65,11 @@ class SteadyStateDesign:
         return self.reachability_rank == self.n
 
 
-def psd_sqrt(M: np.ndarray) -> np.ndarray:
-    """A square root L (k, k) with L L' = M for a symmetric PSD ``M``; negative eigenvalues clipped to 0."""
-    lam, V = np.linalg.eigh(0.5 * (M + M.T))
-    return V * np.sqrt(np.clip(lam, 0.0, None))
-
-
-_LOWER: dict[int, np.ndarray] = {}   # k -> np.tri(k): lower-triangle masks
-
-
-def robust_sqrt(P: np.ndarray) -> np.ndarray:
-    """A factor L (k, k) with L L' = P of a symmetric PSD ``P`` (k, k) (its lower triangle is read);
-    never raises. Cholesky (LAPACK dpotrf, L lower triangular), else - P singular, or indefinite by
-    rounding - the pivoted Cholesky (dpstrf): L = Pi [L11 0; L21 0] with the rank r it reveals,
-    stopping once no pivot above k eps max(diag P) is left (exact to rounding for a PSD P; of an
-    indefinite P the rest is dropped). A non-finite ``P`` gives a non-finite factor (for the caller's
-    non-finite guard)."""
-    L, info = lapack.dpotrf(P, lower=1)
-    if info == 0:
-        return L
-    if not math.isfinite(float(P.sum())):
-        return np.full(P.shape, np.nan)
-    F, piv, rank, _ = lapack.dpstrf(P, lower=1)
-    k = P.shape[0]
-    lower = _LOWER.get(k)
-    if lower is None:
-        lower = _LOWER[k] = np.tri(k)
-    F *= lower             # its lower triangle (np.tril: 5x slower on small matrices)
-    F[:, rank:] = 0.0
-    return F.take(piv.argsort(), axis=0)   # rows back in P's order
-
-
 def rank_checks(A: np.ndarray, C: np.ndarray, G: np.ndarray, Q: np.ndarray) -> tuple[int, int]:
     """(rank of obsv(A, C), rank of ctrb(A, G Q^1/2)), each out of n."""
     obs = int(np.linalg.matrix_rank(control.obsv(A, C)))
     reach = int(np.linalg.matrix_rank(control.ctrb(A, G @ psd_sqrt(Q))))
     return obs, reach
-
-
-def _sym(M: np.ndarray) -> np.ndarray:
-    return 0.5 * (M + M.T)
 
 
 def dare_design(A: np.ndarray, C: np.ndarray, G: np.ndarray, Q: np.ndarray, R: np.ndarray,
@@ -112,18 +80,18 @@ def dare_design(A: np.ndarray, C: np.ndarray, G: np.ndarray, Q: np.ndarray, R: n
     N = np.zeros((G.shape[1], p)) if N is None else N
     obs, reach = rank_checks(A, C, G, Q)
     try:
-        P, _, _ = control.dare(A.T, C.T, _sym(G @ Q @ G.T), _sym(R), S=G @ N)
+        P, _, _ = control.dare(A.T, C.T, sym(G @ Q @ G.T), sym(R), S=G @ N)
     except Exception as exc:  # python-control raises several types (ControlArgument, ValueError, LinAlgError)
-        raise ValueError(
+        raise EstimatorConfigError(
             f"steady-state design failed: the DARE has no stabilising solution ({exc}); "
             f"observability rank {obs}/{n}, reachability rank of (A, G Q^1/2) {reach}/{n}"
         ) from None
-    P = _sym(np.asarray(P))
-    S = _sym(C @ P @ C.T + R)
+    P = sym(np.asarray(P))
+    S = sym(C @ P @ C.T + R)
     Kp = np.linalg.solve(S, (A @ P @ C.T + G @ N).T).T
     M = np.linalg.solve(S, (P @ C.T).T).T
     Mw = np.linalg.solve(S, N.T).T
-    P_filt = _sym(P - M @ S @ M.T)
+    P_filt = sym(P - M @ S @ M.T)
     return SteadyStateDesign(
         domain="discrete", P=P, S=S, predictor_gain=Kp, filter_gain=M, noise_gain=Mw,
         P_filtered=P_filt, closed_loop_poles=np.linalg.eigvals(A - Kp @ C),
@@ -138,16 +106,16 @@ def care_design(A: np.ndarray, C: np.ndarray, G: np.ndarray, Q: np.ndarray, R: n
     N = np.zeros((G.shape[1], p)) if N is None else N
     obs, reach = rank_checks(A, C, G, Q)
     try:
-        P, _, _ = control.care(A.T, C.T, _sym(G @ Q @ G.T), _sym(R), S=G @ N)
+        P, _, _ = control.care(A.T, C.T, sym(G @ Q @ G.T), sym(R), S=G @ N)
     except Exception as exc:  # see dare_design
-        raise ValueError(
+        raise EstimatorConfigError(
             f"steady-state design failed: the CARE has no stabilising solution ({exc}); "
             f"observability rank {obs}/{n}, reachability rank of (A, G Q^1/2) {reach}/{n}"
         ) from None
-    P = _sym(np.asarray(P))
+    P = sym(np.asarray(P))
     L = np.linalg.solve(R, (P @ C.T + G @ N).T).T
     return SteadyStateDesign(
-        domain="continuous", P=P, S=_sym(np.asarray(R, dtype=float)), predictor_gain=L, filter_gain=None,
+        domain="continuous", P=P, S=sym(np.asarray(R, dtype=float)), predictor_gain=L, filter_gain=None,
         noise_gain=None, P_filtered=None, closed_loop_poles=np.linalg.eigvals(A - L @ C),
         observability_rank=obs, reachability_rank=reach, n=n,
     )

@@ -17,10 +17,11 @@ from typing import Callable
 
 import numpy as np
 
+from ..linalg import inverse_spd, sym
 from ..model.statespace import StateSpaceModel
 from .base import Estimator, StepResult
 from .common import discrete_system, forecast_inputs
-from .gaussian import JosephCovariance, JosephStep, inverse_spd, joseph_correct, predict_covariance, step_is_finite
+from .gaussian import JosephCovariance, JosephStep, joseph_correct, predict_covariance, step_is_finite
 
 Function = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -70,7 +71,7 @@ class ExtendedKalmanFilter(Estimator):
         self.H_jacobian: Function = H_jacobian or (self._matrix_C if h is None else self._numerical_H)
         self._G, self._Q, self._R, self._N = sys.G, sys.Q, sys.R, sys.N
         GQG = sys.G @ sys.Q @ sys.G.T
-        self._GQG = 0.5 * (GQG + GQG.T)
+        self._GQG = sym(GQG)
         self._eye = np.eye(self.n)
         self.reset()
 
@@ -104,7 +105,7 @@ class ExtendedKalmanFilter(Estimator):
     def output(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         H = self.H_jacobian(self._x, u)
         S = H @ self._P @ H.T + self._R
-        return self._h(self._x, u), 0.5 * (S + S.T)
+        return self._h(self._x, u), sym(S)
 
     def correct(self, y: np.ndarray, u: np.ndarray) -> StepResult:
         y = np.asarray(y, dtype=float).reshape(self.p)
@@ -121,7 +122,7 @@ class ExtendedKalmanFilter(Estimator):
             q = int(mask.sum())
             self.health.nonfinite_measurements += self.p - q
             S_full = H @ self._P @ H.T + self._R
-            S_full = 0.5 * (S_full + S_full.T)
+            S_full = sym(S_full)
             if q == 0:
                 return StepResult(y_pred=y_pred, innovation=np.full(self.p, np.nan), S=S_full, nis=float("nan"),
                                   n_measured=0, y_corr=y_pred, x=self._x, P=self._P, corrected=False)
@@ -188,7 +189,7 @@ class ExtendedKalmanFilter(Estimator):
             nis = e0 * e0 * Si
             np.multiply(b, Si, out=K2[:n])
         else:
-            S = 0.5 * (S + S.T)
+            S = sym(S)
             Si = inverse_spd(S)
             nis = float(e.dot(Si.dot(e)))
             np.dot(b, Si, out=K2[:n])

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from typing import Any, Callable
 
 from ..model.statespace import StateSpaceModel
-from .base import Estimator
+from .base import Estimator, EstimatorConfigError
 from .ekf import ExtendedKalmanFilter
 from .kalman import KalmanFilter
 from .particle import ParticleFilter
@@ -45,7 +45,7 @@ def register_estimator(kind: str, build: Callable[..., Estimator], options: tupl
                        description: str = "", replace: bool = False) -> None:
     """Add an estimator kind to :data:`ESTIMATORS` (ValueError if the name is taken and not ``replace``)."""
     if not replace and kind in ESTIMATORS:
-        raise ValueError(f"estimator kind '{kind}' is already registered")
+        raise EstimatorConfigError(f"estimator kind '{kind}' is already registered")
     ESTIMATORS[kind] = EstimatorKind(build, tuple(options), description)
 
 
@@ -56,11 +56,11 @@ def build_estimator(kind: str, model: StateSpaceModel, prediction_period: float 
     Unknown kinds or options raise ValueError naming them and the allowed ones.
     """
     if kind not in ESTIMATORS:
-        raise ValueError(f"estimator kind '{kind}': unknown (allowed: {sorted(ESTIMATORS)})")
+        raise EstimatorConfigError(f"estimator kind '{kind}': unknown (allowed: {sorted(ESTIMATORS)})")
     entry = ESTIMATORS[kind]
     unknown = sorted(set(options) - set(entry.options))
     if unknown:
-        raise ValueError(
+        raise EstimatorConfigError(
             f"estimator '{kind}': unknown option{'s' if len(unknown) > 1 else ''} {unknown} "
             f"(allowed: {sorted(entry.options)})"
         )

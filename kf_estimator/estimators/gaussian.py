@@ -24,8 +24,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import lapack
 
+from ..linalg import inverse_spd, sym
 from .base import StepResult
 
 
@@ -44,32 +44,6 @@ class Correction:
     Qw: np.ndarray | None = None
 
 
-_EYES: dict[int, np.ndarray] = {}
-
-
-def inverse_spd(S: np.ndarray) -> np.ndarray:
-    """Inverse of a small symmetric positive-definite matrix, exactly symmetric: scalar fast path,
-    else LAPACK Cholesky (dpotrf/dpotrs, reads the lower triangle); not positive definite: LU
-    inverse, pinv if singular."""
-    if S.shape == (1, 1):
-        s = S[0, 0]
-        return np.array([[1.0 / s]]) if s > 0.0 else np.zeros((1, 1))
-    p = S.shape[0]
-    eye = _EYES.get(p)
-    if eye is None:
-        eye = _EYES[p] = np.eye(p)
-    c, info = lapack.dpotrf(S, lower=1)
-    if info == 0:
-        Si, info = lapack.dpotrs(c, eye, lower=1)
-        if info == 0:
-            return 0.5 * (Si + Si.T)
-    try:
-        Si = np.linalg.inv(S)
-    except np.linalg.LinAlgError:
-        Si = np.linalg.pinv(S)
-    return 0.5 * (Si + Si.T)
-
-
 def joseph_correct(x: np.ndarray, P: np.ndarray, e: np.ndarray, Cs: np.ndarray, Rs: np.ndarray,
                    Ns: np.ndarray | None, Q: np.ndarray | None, eye: np.ndarray) -> Correction:
     """One Joseph-form correction (module docstring); ``Ns``/``Q`` None when uncorrelated."""
@@ -78,12 +52,12 @@ def joseph_correct(x: np.ndarray, P: np.ndarray, e: np.ndarray, Cs: np.ndarray, 
     if S.shape == (1, 1):
         Si = 1.0 / S if S[0, 0] > 0.0 else np.zeros((1, 1))
     else:
-        S = 0.5 * (S + S.T)
+        S = sym(S)
         Si = inverse_spd(S)
     M = PCt.dot(Si)
     IMC = eye - M.dot(Cs)
     Pc = IMC.dot(P).dot(IMC.T) + M.dot(Rs).dot(M.T)
-    Pc = 0.5 * (Pc + Pc.T)
+    Pc = sym(Pc)
     Sie = Si.dot(e)
     out = Correction(x=x + M.dot(e), P=Pc, S=S, S_inv=Si, M=M, nis=float(e.dot(Sie)))
     if Ns is not None:
@@ -91,7 +65,7 @@ def joseph_correct(x: np.ndarray, P: np.ndarray, e: np.ndarray, Cs: np.ndarray, 
         out.w_hat = Ns.dot(Sie)
         out.X = -M.dot(Ns.T)
         Qw = Q - Mw.dot(Ns.T)
-        out.Qw = 0.5 * (Qw + Qw.T)
+        out.Qw = sym(Qw)
     return out
 
 
@@ -104,7 +78,7 @@ def predict_covariance(F: np.ndarray, Pc: np.ndarray, G: np.ndarray, GQG: np.nda
     else:
         FXG = F.dot(X).dot(G.T)
         Pn += G.dot(Qw).dot(G.T) + FXG + FXG.T
-    return 0.5 * (Pn + Pn.T)
+    return sym(Pn)
 
 
 class ViewsOfBuffers:
@@ -286,7 +260,7 @@ class JosephStep(ViewsOfBuffers):
             CP = self._C.dot(P)
             S = CP.dot(self._Ct) + self._R
             if p > 1:
-                S = 0.5 * (S + S.T)
+                S = sym(S)
         y_pred = self._cx if x is self._x_last else self._C.dot(x)
         if self._has_D:
             y_pred = y_pred + self._D.dot(u)

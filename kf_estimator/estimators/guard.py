@@ -29,7 +29,7 @@ from collections import deque
 import numpy as np
 from scipy.stats import chi2
 
-from .base import Estimator, StepResult
+from .base import Estimator, EstimatorConfigError, StepResult
 
 
 class NISGuard:
@@ -38,9 +38,9 @@ class NISGuard:
     def __init__(self, window: int = 50, false_alarm: float = 1e-9, factor: float = 100.0,
                  warmup: int | None = None) -> None:
         if window < 1:
-            raise ValueError(f"NIS guard window: expected an integer >= 1, found {window}")
+            raise EstimatorConfigError(f"NIS guard window: expected an integer >= 1, found {window}")
         if not 0.0 < false_alarm < 1.0:
-            raise ValueError(f"NIS guard false_alarm: expected a probability in (0, 1), found {false_alarm}")
+            raise EstimatorConfigError(f"NIS guard false_alarm: expected a probability in (0, 1), found {false_alarm}")
         self.window = int(window)
         self.false_alarm = float(false_alarm)
         self.factor = float(factor)
@@ -112,10 +112,10 @@ class MahalanobisGate:
 
     def __init__(self, threshold: float = 25.0, max_consecutive: int = 50) -> None:
         if not (isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold > 0):
-            raise ValueError(f"Mahalanobis gate threshold: expected a finite number > 0 (squared sigmas), "
+            raise EstimatorConfigError(f"Mahalanobis gate threshold: expected a finite number > 0 (squared sigmas), "
                              f"found {threshold!r}")
         if max_consecutive < 1:
-            raise ValueError(f"Mahalanobis gate max_consecutive: expected an integer >= 1, found {max_consecutive!r}")
+            raise EstimatorConfigError(f"Mahalanobis gate max_consecutive: expected an integer >= 1, found {max_consecutive!r}")
         self.threshold = float(threshold)
         self.max_consecutive = int(max_consecutive)
         self._streak = 0

@@ -34,21 +34,16 @@ import math
 import numpy as np
 from scipy.linalg import solve_discrete_lyapunov
 
+from ..linalg import inverse_spd, readonly, sym
 from ..model.statespace import StateSpaceModel
-from .base import Estimator, StepResult
+from .base import Estimator, EstimatorConfigError, StepResult
 from .common import DiscreteSystem, discrete_system, forecast_inputs, linear_forecast
 from .design import SteadyStateDesign, dare_design
-from .gaussian import JosephStep, inverse_spd, joseph_correct, predict_covariance
+from .gaussian import JosephStep, joseph_correct, predict_covariance
 
 
 #: consecutive converged steps before the time-varying gains are frozen
 FREEZE_STEPS = 20
-
-
-def _readonly(a: np.ndarray) -> np.ndarray:
-    a = np.array(a, dtype=float)
-    a.flags.writeable = False
-    return a
 
 
 class _Constants:
@@ -77,8 +72,8 @@ class _Constants:
         self.WH = np.ascontiguousarray(np.hstack([W, np.vstack([M, Kp, CM, np.eye(q), np.zeros((p, q))])]))
         self.z = np.zeros(self.WH.shape[1])
         self.cuts = (n, 2 * n, 2 * n + p, 2 * n + p + q)
-        self.S, self.S_inv = _readonly(S), S_inv
-        self.P_post, self.P_prior = _readonly(P_post), _readonly(P_prior)
+        self.S, self.S_inv = readonly(S), S_inv
+        self.P_post, self.P_prior = readonly(P_post), readonly(P_prior)
         self.sinv11 = float(S_inv[0, 0]) if S_inv.shape == (1, 1) else None
 
 
@@ -97,7 +92,7 @@ class KalmanFilter(Estimator):
         super().__init__()
         sys = discrete_system(model, prediction_period, Q=Q, R=R, N=N, x0=x0, P0=P0)
         if use_model_gain and sys.K is None:
-            raise ValueError(
+            raise EstimatorConfigError(
                 f"option 'use_model_gain': model '{model.name}' has no discrete innovations gain K "
                 f"(it is {'continuous' if not model.is_discrete else 'given in Q/R form'}); "
                 "use the Riccati gain instead (steady_state=True or the time-varying filter)"
@@ -112,7 +107,7 @@ class KalmanFilter(Estimator):
         self._has_D = bool(np.any(sys.D != 0.0))
         self._corr = sys.correlated
         GQG = sys.G @ sys.Q @ sys.G.T
-        self._GQG = 0.5 * (GQG + GQG.T)
+        self._GQG = sym(GQG)
         self._noise_scale = float(np.max(np.abs(self._GQG))) if self._GQG.size else 0.0
         self._eye = np.eye(self.n)
         self._all = np.ones(self.p, dtype=bool)
@@ -139,12 +134,12 @@ class KalmanFilter(Estimator):
         """Steady covariance of the fixed-gain predictor (discrete Lyapunov, scipy)."""
         F, Qp = self._fixed_gain_terms(self._all)
         if np.max(np.abs(np.linalg.eigvals(F))) >= 1.0:
-            raise ValueError(
+            raise EstimatorConfigError(
                 f"option 'use_model_gain': the model's predictor A - K C is unstable "
                 f"(spectral radius {np.max(np.abs(np.linalg.eigvals(F))):.4g}); no steady covariance exists"
             )
         P = solve_discrete_lyapunov(F, Qp)
-        return 0.5 * (P + P.T)
+        return sym(P)
 
     def _fixed_gain_terms(self, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(F = A - K_s C_s, Qp = GQG' - G N_s K_s' - K_s N_s' G' + K_s R_s K_s') for the measured rows."""
@@ -152,7 +147,7 @@ class KalmanFilter(Estimator):
         Cs, Rs, Ns = self._C[mask], self._R[np.ix_(mask, mask)], self._N[:, mask]
         GNK = self._G @ Ns @ K.T
         Qp = self._GQG - GNK - GNK.T + K @ Rs @ K.T
-        return self._A - K @ Cs, 0.5 * (Qp + Qp.T)
+        return self._A - K @ Cs, sym(Qp)
 
     def _constants(self, mask: np.ndarray, P: np.ndarray) -> _Constants:
         """Gains of a correction of the rows ``mask`` from the prior covariance P."""
@@ -164,7 +159,7 @@ class KalmanFilter(Estimator):
         if self.use_model_gain:
             K = self.system.K[:, mask]
             S = Cs @ P @ Cs.T + Rs
-            S = 0.5 * (S + S.T)
+            S = sym(S)
             M = np.zeros((self.n, int(mask.sum())))
             return _Constants(idx, self._A, self._B, self._C, self._D, M, K, S, inverse_spd(S), P, P)
         Ns = self._N[:, mask] if self._corr else None
@@ -208,7 +203,7 @@ class KalmanFilter(Estimator):
 
     def output(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         S = self._C.dot(self._P).dot(self._C.T) + self._R
-        return self._y(self._x, u), 0.5 * (S + S.T)
+        return self._y(self._x, u), sym(S)
 
     def _measure(self, y: np.ndarray) -> tuple[np.ndarray, bytes | None]:
         """(finite mask (p,), cache key or None for all measured); counts non-finite entries."""
@@ -248,7 +243,7 @@ class KalmanFilter(Estimator):
             Cs = self._C if key is None else self._C[mask]
             Rs = self._R if key is None else self._R[np.ix_(mask, mask)]
             S = Cs.dot(self._P).dot(Cs.T) + Rs
-            Si = inverse_spd(0.5 * (S + S.T))
+            Si = inverse_spd(sym(S))
             x_c, P_c = self._x, self._P
             nis = float(e.dot(Si.dot(e)))
             K = self.system.K if key is None else self.system.K[:, mask]
@@ -297,7 +292,7 @@ class KalmanFilter(Estimator):
                     terms = self._gain_terms[gkey] = self._fixed_gain_terms(pend[2])
                 F, Qp = terms
                 P_next = F.dot(self._P).dot(F.T) + Qp
-                P_next = 0.5 * (P_next + P_next.T)
+                P_next = sym(P_next)
                 full_correction = bool(pend[2].all())
             else:
                 P_next = None

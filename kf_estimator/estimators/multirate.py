@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .base import Estimator
+from .base import Estimator, EstimatorConfigError
 from .guard import MahalanobisGate, NISGuard, guarded_step
 
 
@@ -25,7 +25,7 @@ def is_correction_step(k: int, correction_every: int = 1) -> bool:
 def check_correction_every(correction_every: object) -> int:
     """``correction_every`` as an int >= 1, else ValueError naming it."""
     if isinstance(correction_every, bool) or not isinstance(correction_every, (int, np.integer)) or correction_every < 1:
-        raise ValueError(f"option 'correction_every': expected an integer >= 1 (steps), found {correction_every!r}")
+        raise EstimatorConfigError(f"option 'correction_every': expected an integer >= 1 (steps), found {correction_every!r}")
     return int(correction_every)
 
 
@@ -64,7 +64,7 @@ def _record(a: np.ndarray, cols: int, key: str) -> np.ndarray:
     if a.ndim == 1 and cols == 0:
         a = a.reshape(-1, 0)
     if a.ndim != 2 or a.shape[1] != cols:
-        raise ValueError(f"argument '{key}': expected an array of shape (T, {cols}), found shape {a.shape}")
+        raise EstimatorConfigError(f"argument '{key}': expected an array of shape (T, {cols}), found shape {a.shape}")
     return a
 
 
@@ -82,17 +82,17 @@ def run(estimator: Estimator, u: np.ndarray, y: np.ndarray, correction_every: in
     with the measurement ``gate`` if given (it needs a guard; see :class:`MahalanobisGate`).
     """
     if gate is not None and guard is None:
-        raise ValueError("argument 'gate': a Mahalanobis gate runs inside guarded_step; give a 'guard' too")
+        raise EstimatorConfigError("argument 'gate': a Mahalanobis gate runs inside guarded_step; give a 'guard' too")
     N = check_correction_every(correction_every)
     if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 0:
-        raise ValueError(f"argument 'horizon': expected an integer >= 0 (steps), found {horizon!r}")
+        raise EstimatorConfigError(f"argument 'horizon': expected an integer >= 0 (steps), found {horizon!r}")
     if forecast_input not in ("hold", "record"):
-        raise ValueError(f"argument 'forecast_input': expected 'hold' or 'record', found {forecast_input!r}")
+        raise EstimatorConfigError(f"argument 'forecast_input': expected 'hold' or 'record', found {forecast_input!r}")
     n, m, p = estimator.n, estimator.m, estimator.p
     u = _record(u, m, "u")
     y = _record(y, p, "y")
     if u.shape[0] != y.shape[0]:
-        raise ValueError(f"arguments 'u'/'y': expected the same number of steps, found {u.shape[0]} and {y.shape[0]}")
+        raise EstimatorConfigError(f"arguments 'u'/'y': expected the same number of steps, found {u.shape[0]} and {y.shape[0]}")
     T = y.shape[0]
     tr = Trace(
         y_pred=np.empty((T, p)), innovation=np.empty((T, p)), S=np.empty((T, p, p)), nis=np.empty(T),

@@ -77,11 +77,10 @@ from typing import Callable
 
 import numpy as np
 
+from ..linalg import inverse_spd, psd_sqrt, readonly_view, reduced_factor, robust_sqrt, sym
 from ..model.statespace import StateSpaceModel
-from .base import DeferredCovarianceResult, Estimator, StepResult, _readonly_view
+from .base import DeferredCovarianceResult, Estimator, EstimatorConfigError, StepResult
 from .common import discrete_system, forecast_inputs, linear_forecast
-from .design import psd_sqrt, robust_sqrt
-from .gaussian import inverse_spd
 
 Function = Callable[[np.ndarray, np.ndarray], np.ndarray]
 PROPOSALS = ("optimal", "bootstrap")
@@ -91,16 +90,6 @@ MAX_OPEN_LOOP = 64
 #: exponentials falls below this: above it the largest weight is >= 1e-103, so only weights below
 #: 1e-205 of it (nothing in any sum) leave the normal double range
 MIN_WEIGHT_SUM = 1e-100
-
-
-def reduced_factor(M: np.ndarray, scale: float | None = None, tol: float = 1e-12) -> np.ndarray:
-    """Factor L (k, r) with L L' ~ M keeping only the r eigen-directions above ``tol * scale``
-    (``scale`` defaults to M's largest eigenvalue; pass the unconditioned noise's to drop rounding residue)."""
-    lam, V = np.linalg.eigh(0.5 * (M + M.T))
-    top = float(lam.max()) if lam.size else 0.0
-    ref = top if scale is None else scale
-    keep = lam > tol * ref if ref > 0 else np.zeros(lam.shape, dtype=bool)
-    return np.ascontiguousarray(V[:, keep] * np.sqrt(lam[keep]))
 
 
 def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -149,7 +138,7 @@ class CloudMoments:
             P = (dX * w).dot(dX.T)   # (a Gram product dX dX' would be symmetric but is 3x slower here)
             if extra is not None:
                 P += extra
-            self._P, self._parts = 0.5 * (P + P.T), None   # the means stay: formed above
+            self._P, self._parts = sym(P), None   # the means stay: formed above
         return self._P
 
 
@@ -164,17 +153,17 @@ class ParticleFilter(Estimator):
                  Q: object = None, R: object = None, N: object = None, x0: object = None, P0: object = None) -> None:
         super().__init__()
         if isinstance(particles, bool) or not isinstance(particles, (int, np.integer)) or particles < 2:
-            raise ValueError(f"option 'particles': expected an integer >= 2, found {particles!r}")
+            raise EstimatorConfigError(f"option 'particles': expected an integer >= 2, found {particles!r}")
         if not (isinstance(resample_threshold, (int, float)) and 0.0 <= resample_threshold <= 1.0):
-            raise ValueError(f"option 'resample_threshold': expected a fraction in [0, 1], found {resample_threshold!r}")
+            raise EstimatorConfigError(f"option 'resample_threshold': expected a fraction in [0, 1], found {resample_threshold!r}")
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
-            raise ValueError(f"option 'seed': expected an integer or None, found {seed!r}")
+            raise EstimatorConfigError(f"option 'seed': expected an integer or None, found {seed!r}")
         if proposal is None:
             proposal = "optimal" if h is None else "bootstrap"
         if proposal not in PROPOSALS:
-            raise ValueError(f"option 'proposal': expected one of {list(PROPOSALS)}, found {proposal!r}")
+            raise EstimatorConfigError(f"option 'proposal': expected one of {list(PROPOSALS)}, found {proposal!r}")
         if proposal == "optimal" and h is not None:
-            raise ValueError("option 'proposal': 'optimal' needs the model's linear measurement "
+            raise EstimatorConfigError("option 'proposal': 'optimal' needs the model's linear measurement "
                              "(found a user h); use 'bootstrap'")
         self.proposal = proposal
         self._optimal = proposal == "optimal"
@@ -182,12 +171,12 @@ class ParticleFilter(Estimator):
         h_opt = (4.0 / (int(particles) * (model.n + 2))) ** (1.0 / (model.n + 4))
         if isinstance(regularisation, bool) or not isinstance(regularisation, (int, float)) \
                 or not 0.0 <= regularisation < 1.0 / h_opt:
-            raise ValueError(f"option 'regularisation': expected a bandwidth factor in [0, {1.0 / h_opt:.3g}) "
+            raise EstimatorConfigError(f"option 'regularisation': expected a bandwidth factor in [0, {1.0 / h_opt:.3g}) "
                              f"(h = factor x h_opt = {h_opt:.3g} must stay < 1), found {regularisation!r}")
         self.bandwidth = float(regularisation) * h_opt
         sys = discrete_system(model, prediction_period, Q=Q, R=R, N=N, x0=x0, P0=P0)
         if np.min(np.linalg.eigvalsh(sys.R)) <= 0.0:
-            raise ValueError(f"option 'R': the particle filter needs a positive definite measurement noise "
+            raise EstimatorConfigError(f"option 'R': the particle filter needs a positive definite measurement noise "
                              f"covariance, found eigenvalues {np.linalg.eigvalsh(sys.R).tolist()}")
         self.system = sys
         self.n, self.m, self.p, self.Ts = sys.n, sys.m, sys.p, sys.Ts
@@ -203,7 +192,7 @@ class ParticleFilter(Estimator):
         self._G, self._Q, self._R, self._N = sys.G, sys.Q, sys.R, sys.N
         self._corr = sys.correlated
         GQG = sys.G @ sys.Q @ sys.G.T
-        self._GQG = 0.5 * (GQG + GQG.T)
+        self._GQG = sym(GQG)
         self._noise_scale = float(np.max(np.linalg.eigvalsh(self._GQG))) if GQG.size else 0.0
         w0 = np.full(self.particles, 1.0 / self.particles)
         logw0 = np.full(self.particles, -math.log(self.particles))
@@ -292,7 +281,7 @@ class ParticleFilter(Estimator):
                 S = self._G @ (self._Q - Ns @ self._mask_terms(mask)[0] @ Ns.T) @ self._G.T
             else:
                 S = self._GQG
-            S = 0.5 * (S + S.T)
+            S = sym(S)
             t = self._sigma_cache[key] = (S, reduced_factor(S, self._noise_scale))
         return t
 
@@ -307,16 +296,16 @@ class ParticleFilter(Estimator):
             Sig = self._sigma(key)[0]
             Cs = self._C[mask]
             S = Cs @ Sig @ Cs.T + self._R[np.ix_(mask, mask)]
-            Si = inverse_spd(0.5 * (S + S.T))
+            Si = inverse_spd(sym(S))
             L = Sig @ Cs.T @ Si
             IL = np.eye(self.n) - L @ Cs
             post = IL @ Sig @ IL.T + L @ self._R[np.ix_(mask, mask)] @ L.T
-            post = 0.5 * (post + post.T)
+            post = sym(post)
             CSC = self._C @ Sig @ self._C.T + self._R
             F = reduced_factor(post, self._noise_scale)
             LF = np.hstack([L, F])
             fused = np.hstack([self._A, np.zeros((self.n, 1)), self._A @ LF])
-            t = self._gain_cache[gk] = (Si, L, F, 0.5 * (CSC + CSC.T), post, LF, fused)
+            t = self._gain_cache[gk] = (Si, L, F, sym(CSC), post, LF, fused)
         return t
 
     # -- interface ---------------------------------------------------------------------
@@ -363,11 +352,11 @@ class ParticleFilter(Estimator):
 
     @property
     def x(self) -> np.ndarray:
-        return _readonly_view(self._moments().x)
+        return readonly_view(self._moments().x)
 
     @property
     def P(self) -> np.ndarray:
-        return _readonly_view(self._moments().P)
+        return readonly_view(self._moments().P)
 
     def _result(self, moments: CloudMoments, **fields: object) -> DeferredCovarianceResult:
         """The step's result with x = the moments' mean and P read from them when first used."""
@@ -388,7 +377,7 @@ class ParticleFilter(Estimator):
             dY = Y - y[:, None]
             S = (dY * w).dot(dY.T)
         S += self._R if self._sig is None else self._gain(self._sig, self._all)[3]
-        return y, (S if self.p == 1 else 0.5 * (S + S.T))
+        return y, (S if self.p == 1 else sym(S))
 
     def output(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self._output_stats(self._hx(self._X, np.asarray(u, dtype=float).reshape(self.m))[0])

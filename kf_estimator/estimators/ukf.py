@@ -29,11 +29,10 @@ from typing import Callable
 
 import numpy as np
 
+from ..linalg import inverse_spd, robust_sqrt, sym, sym_inplace
 from ..model.statespace import StateSpaceModel
-from .base import Estimator, StepResult
+from .base import Estimator, EstimatorConfigError, StepResult
 from .common import discrete_system, forecast_inputs
-from .design import robust_sqrt
-from .gaussian import inverse_spd
 
 Function = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -43,7 +42,7 @@ def sigma_weights(L: int, alpha: float, beta: float, kappa: float) -> tuple[np.n
     lam = alpha * alpha * (L + kappa) - L
     c = L + lam
     if not c > 0:
-        raise ValueError(f"option 'alpha'/'kappa': need alpha^2 (L + kappa) > 0 for L = {L}, found {c:.3g}")
+        raise EstimatorConfigError(f"option 'alpha'/'kappa': need alpha^2 (L + kappa) > 0 for L = {L}, found {c:.3g}")
     Wm = np.full(2 * L + 1, 0.5 / c)
     Wc = Wm.copy()
     Wm[0] = lam / c
@@ -85,9 +84,9 @@ class UnscentedKalmanFilter(Estimator):
         self.n, self.m, self.p, self.Ts = sys.n, sys.m, sys.p, sys.Ts
         for key, value in (("alpha", alpha), ("beta", beta), ("kappa", kappa)):
             if not np.isfinite(value):
-                raise ValueError(f"option '{key}': expected a finite number, found {value!r}")
+                raise EstimatorConfigError(f"option '{key}': expected a finite number, found {value!r}")
         if not alpha > 0:
-            raise ValueError(f"option 'alpha': expected a number > 0, found {alpha!r}")
+            raise EstimatorConfigError(f"option 'alpha': expected a number > 0, found {alpha!r}")
         self.alpha, self.beta, self.kappa = float(alpha), float(beta), float(kappa)
         n, A, B, C, D, G = self.n, sys.A, sys.B, sys.C, sys.D, sys.G
         # _f / _h: points (k, n) -> (k, n) / (k, p); _fz: points of z = [x; w] (k, n + g) -> f(x, u) + G w.
@@ -103,7 +102,7 @@ class UnscentedKalmanFilter(Estimator):
         self._G, self._Q, self._R, self._N = G, sys.Q, sys.R, sys.N
         self._corr = sys.correlated
         GQG = G @ sys.Q @ G.T
-        self._GQG = 0.5 * (GQG + GQG.T)
+        self._GQG = sym(GQG)
         self._w_n = sigma_weights(n, self.alpha, self.beta, self.kappa)
         self._Wc_col = self._w_n[1][:, None]                 # (2n+1, 1)
         self._X = np.empty((2 * n + 1, n))                   # sigma points of x, reused every call
@@ -112,7 +111,7 @@ class UnscentedKalmanFilter(Estimator):
             self._w_aug = sigma_weights(L, self.alpha, self.beta, self.kappa)
             self._Z = np.empty((2 * L + 1, L))               # sigma points of z
             self._z_prior, self._Pz_prior = np.zeros(L), np.zeros((L, L))   # [x; 0], [[P, 0], [0, Q]]
-            self._Pz_prior[n:, n:] = 0.5 * (sys.Q + sys.Q.T)
+            self._Pz_prior[n:, n:] = sym(sys.Q)
         self.reset()
 
     def _linear_f(self, X: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -136,7 +135,7 @@ class UnscentedKalmanFilter(Estimator):
     def reset(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
         self._x = (self.system.x0 if x0 is None else np.asarray(x0, dtype=float).reshape(self.n)).copy()
         P = self.system.P0 if P0 is None else np.asarray(P0, dtype=float).reshape(self.n, self.n)
-        self._P = 0.5 * (P + P.T)    # exactly symmetric from here on (every update keeps it so)
+        self._P = sym(P)    # exactly symmetric from here on (every update keeps it so)
         # set by correct() until the next predict(): (z(k|k) (n + g,), its covariance) with correlated
         # noise, else (None, None)
         self._pending: tuple | None = None
@@ -152,8 +151,7 @@ class UnscentedKalmanFilter(Estimator):
         S = dY.T.dot(WdY)
         S += self._R
         if self.p > 1:
-            S += S.T
-            S *= 0.5
+            sym_inplace(S)
         return y, S, (X - self._x).T.dot(WdY), X
 
     def output(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -189,16 +187,14 @@ class UnscentedKalmanFilter(Estimator):
             Kz = Pzy.dot(Si)
             z_c = z + Kz.dot(e)
             Pz_c = Pz - Kz.dot(Pzy.T)
-            Pz_c += Pz_c.T
-            Pz_c *= 0.5
+            sym_inplace(Pz_c)
             self._pending = (z_c, Pz_c)
             x_c, P_c = z_c[:n], Pz_c[:n, :n]
         else:
             M = Pxy.dot(Si)
             x_c = self._x + M.dot(e)
             P_c = self._P - M.dot(Pxy.T)
-            P_c += P_c.T
-            P_c *= 0.5
+            sym_inplace(P_c)
             self._pending = (None, None)
         self._x, self._P = x_c, P_c
         return StepResult(y_pred=y_pred, innovation=innovation, S=S_full, nis=float(e.dot(Si).dot(e)), n_measured=q,
@@ -220,8 +216,7 @@ class UnscentedKalmanFilter(Estimator):
             x_next = Wm.dot(X)
             dX = X - x_next
             P_next = (dX.T * Wc).dot(dX)
-        P_next += P_next.T
-        P_next *= 0.5
+        sym_inplace(P_next)
         self._accept_prediction(x_next, P_next)
 
     def forecast(self, u: np.ndarray, horizon: int) -> np.ndarray:

@@ -15,6 +15,7 @@ import numpy as np
 from scipy.linalg import expm
 from scipy.signal import cont2discrete
 
+from ..linalg import sym
 from .statespace import StateSpaceModel
 
 
@@ -31,7 +32,7 @@ def van_loan(A: np.ndarray, Qc: np.ndarray, Ts: float) -> tuple[np.ndarray, np.n
     E = expm(M * Ts)
     Phi = E[n:, n:].T
     Qd = Phi @ E[:n, n:]
-    return Phi, 0.5 * (Qd + Qd.T)
+    return Phi, sym(Qd)
 
 
 def _integral_expm(A: np.ndarray, Ts: float) -> np.ndarray:
@@ -61,7 +62,7 @@ def discretise(model: StateSpaceModel, Ts: float) -> StateSpaceModel:
     Ad, Bd, Cd, Dd, _ = cont2discrete((model.A, model.B, model.C, model.D), Ts, method="zoh")
     noise = model.noise()
     GQG = noise.G @ noise.Q @ noise.G.T
-    _, Qd = van_loan(model.A, 0.5 * (GQG + GQG.T), Ts)
+    _, Qd = van_loan(model.A, sym(GQG), Ts)
     Rd = noise.R / Ts
     Nd = _integral_expm(model.A, Ts) @ noise.G @ noise.N / Ts
     P0 = model.P0

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from ..linalg import sym
 from .statespace import FORMAT, Parameter, Signal, StateSpaceModel
 
 REQUIRED = ("format", "name", "domain", "inputs", "outputs", "A", "B", "C", "D", "provenance")
@@ -107,7 +108,7 @@ def check_covariance(where: str, key: str, M: np.ndarray) -> None:
     if asym > 1e-9 * scale:
         raise ModelFileError(f"{where}: key '{key}': expected a symmetric matrix, found asymmetry {asym:.3g}")
     if M.size:
-        low = float(np.min(np.linalg.eigvalsh(0.5 * (M + M.T))))
+        low = float(np.min(np.linalg.eigvalsh(sym(M))))
         if low < -1e-9 * scale:
             raise ModelFileError(
                 f"{where}: key '{key}': expected a positive semi-definite covariance, "
