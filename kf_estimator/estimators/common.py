@@ -24,7 +24,7 @@ import numpy as np
 from ..linalg import sym
 from ..model.discretise import discretise
 from ..model.statespace import StateSpaceModel, SystemSizes
-from .base import EstimatorConfigError
+from .base import Estimator, EstimatorConfigError
 
 
 @dataclass(frozen=True)
@@ -213,3 +213,33 @@ def linear_forecast(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, 
         out[i] = C @ x + D @ U[i]
         x = A @ x + B @ U[i]
     return out
+
+
+class ModelBasedEstimator(Estimator):
+    """An estimator running on the :class:`DiscreteSystem` of a state-space model (KF, EKF, UKF, PF).
+
+    Holds the sampled system (``system``; shapes n, m, p; prediction period ``Ts`` in seconds),
+    its matrices as ``_A, _B, _C, _D, _G, _Q, _R, _N``, ``_corr`` (N != 0), ``_has_D`` (D != 0)
+    and ``_GQG`` = G Q G' (n, n), exactly symmetric.
+    """
+
+    system: DiscreteSystem
+
+    def __init__(self, model: StateSpaceModel, prediction_period: float | None = None,
+                 Q: object = None, R: object = None, N: object = None, x0: object = None,
+                 P0: object = None) -> None:
+        super().__init__()
+        sys = discrete_system(model, prediction_period, Q=Q, R=R, N=N, x0=x0, P0=P0)
+        self.system = sys
+        self.n, self.m, self.p, self.Ts = sys.n, sys.m, sys.p, sys.Ts
+        self._A, self._B, self._C, self._D, self._G = sys.A, sys.B, sys.C, sys.D, sys.G
+        self._Q, self._R, self._N = sys.Q, sys.R, sys.N
+        self._corr = sys.correlated
+        self._has_D = bool(np.any(sys.D != 0.0))
+        self._GQG = sym(sys.G @ sys.Q @ sys.G.T)
+
+    def _initial_state(self, x0: np.ndarray | None, P0: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """(x0 (n,), P0 (n, n)): copies of the given prior, or of the system's where not given."""
+        x = self.system.x0 if x0 is None else np.asarray(x0, dtype=float).reshape(self.n)
+        P = self.system.P0 if P0 is None else np.asarray(P0, dtype=float).reshape(self.n, self.n)
+        return x.copy(), P.copy()

@@ -19,8 +19,8 @@ import numpy as np
 
 from ..linalg import inverse_spd, sym
 from ..model.statespace import StateSpaceModel
-from .base import Estimator, StepResult
-from .common import discrete_system, forecast_inputs
+from .base import StepResult
+from .common import ModelBasedEstimator, forecast_inputs
 from .gaussian import JosephCovariance, JosephStep, joseph_correct, predict_covariance, step_is_finite
 
 Function = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -40,7 +40,7 @@ def numerical_jacobian(fun: Function, x: np.ndarray, u: np.ndarray, rows: int) -
     return J
 
 
-class ExtendedKalmanFilter(Estimator):
+class ExtendedKalmanFilter(ModelBasedEstimator):
     """EKF (module docstring). ``f``, ``h`` default to the sampled linear model; ``F_jacobian(x, u)``
     (n, n) and ``H_jacobian(x, u)`` (p, n) default to the exact A, C for the default functions and
     to central differences otherwise. Q, R, N, x0, P0 override the model's."""
@@ -49,12 +49,9 @@ class ExtendedKalmanFilter(Estimator):
                  f: Function | None = None, h: Function | None = None,
                  F_jacobian: Function | None = None, H_jacobian: Function | None = None,
                  Q: object = None, R: object = None, N: object = None, x0: object = None, P0: object = None) -> None:
-        super().__init__()
-        sys = discrete_system(model, prediction_period, Q=Q, R=R, N=N, x0=x0, P0=P0)
-        self.system = sys
-        self.n, self.m, self.p, self.Ts = sys.n, sys.m, sys.p, sys.Ts
+        super().__init__(model, prediction_period, Q=Q, R=R, N=N, x0=x0, P0=P0)
+        sys = self.system
         A, B, C, D = sys.A, sys.B, sys.C, sys.D
-        self._corr = sys.correlated
         # the default model is linear with exact Jacobians: a full-measurement step is the KF's fused one
         linear = f is None and h is None and F_jacobian is None and H_jacobian is None
         self._joseph = JosephStep(A, B, C, D, sys.G, sys.Q, sys.R, sys.N, self._corr) if linear else None
@@ -64,14 +61,10 @@ class ExtendedKalmanFilter(Estimator):
         self._GN = sys.G @ sys.N if self._corr else None
         # defaults are bound methods (as cheap to call as closures, and they pickle and deep-copy with
         # the filter: an EKF pickles whenever the user's functions do)
-        self._A, self._B, self._C, self._D = A, B, C, D
         self.f: Function = self._linear_f if f is None else f
         self.F_jacobian: Function = F_jacobian or (self._matrix_A if f is None else self._numerical_F)
         self.h: Function = self._linear_h if h is None else h
         self.H_jacobian: Function = H_jacobian or (self._matrix_C if h is None else self._numerical_H)
-        self._G, self._Q, self._R, self._N = sys.G, sys.Q, sys.R, sys.N
-        GQG = sys.G @ sys.Q @ sys.G.T
-        self._GQG = sym(GQG)
         self._eye = np.eye(self.n)
         self.reset()
 
@@ -95,8 +88,7 @@ class ExtendedKalmanFilter(Estimator):
         return numerical_jacobian(self.h, x, u, self.p)
 
     def reset(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
-        self._x = (self.system.x0 if x0 is None else np.asarray(x0, dtype=float).reshape(self.n)).copy()
-        self._P = (self.system.P0 if P0 is None else np.asarray(P0, dtype=float).reshape(self.n, self.n)).copy()
+        self._x, self._P = self._initial_state(x0, P0)
         self._pending = None
 
     def _h(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:

@@ -36,8 +36,8 @@ from scipy.linalg import solve_discrete_lyapunov
 
 from ..linalg import inverse_spd, readonly, sym
 from ..model.statespace import StateSpaceModel
-from .base import Estimator, EstimatorConfigError, StepResult
-from .common import DiscreteSystem, discrete_system, forecast_inputs, linear_forecast
+from .base import EstimatorConfigError, StepResult
+from .common import ModelBasedEstimator, forecast_inputs, linear_forecast
 from .design import SteadyStateDesign, dare_design
 from .gaussian import JosephStep, joseph_correct, predict_covariance
 
@@ -77,7 +77,7 @@ class _Constants:
         self.sinv11 = float(S_inv[0, 0]) if S_inv.shape == (1, 1) else None
 
 
-class KalmanFilter(Estimator):
+class KalmanFilter(ModelBasedEstimator):
     """Discrete Kalman filter (module docstring). Shapes: n states, m inputs, p outputs.
 
     ``prediction_period`` in seconds (default: the model's Ts; required for continuous
@@ -89,25 +89,17 @@ class KalmanFilter(Estimator):
                  steady_state: bool = False, use_model_gain: bool = False,
                  Q: object = None, R: object = None, N: object = None, x0: object = None, P0: object = None,
                  freeze_tol: float = 1e-11) -> None:
-        super().__init__()
-        sys = discrete_system(model, prediction_period, Q=Q, R=R, N=N, x0=x0, P0=P0)
+        super().__init__(model, prediction_period, Q=Q, R=R, N=N, x0=x0, P0=P0)
+        sys = self.system
         if use_model_gain and sys.K is None:
             raise EstimatorConfigError(
                 f"option 'use_model_gain': model '{model.name}' has no discrete innovations gain K "
                 f"(it is {'continuous' if not model.is_discrete else 'given in Q/R form'}); "
                 "use the Riccati gain instead (steady_state=True or the time-varying filter)"
             )
-        self.system: DiscreteSystem = sys
-        self.n, self.m, self.p, self.Ts = sys.n, sys.m, sys.p, sys.Ts
         self.steady_state = bool(steady_state)
         self.use_model_gain = bool(use_model_gain)
         self.freeze_tol = float(freeze_tol)
-        self._A, self._B, self._C, self._D, self._G = sys.A, sys.B, sys.C, sys.D, sys.G
-        self._Q, self._R, self._N = sys.Q, sys.R, sys.N
-        self._has_D = bool(np.any(sys.D != 0.0))
-        self._corr = sys.correlated
-        GQG = sys.G @ sys.Q @ sys.G.T
-        self._GQG = sym(GQG)
         self._noise_scale = float(np.max(np.abs(self._GQG))) if self._GQG.size else 0.0
         self._eye = np.eye(self.n)
         self._all = np.ones(self.p, dtype=bool)
@@ -184,11 +176,9 @@ class KalmanFilter(Estimator):
     # -- interface -----------------------------------------------------------------------
     def reset(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
         """Back to x(0|-1) = x0, P(0|-1) = P0 (the model's unless given); counts nothing."""
-        self._x = (self.system.x0 if x0 is None else np.asarray(x0, dtype=float).reshape(self.n)).copy()
-        if self._P_fixed is not None:
-            self._P = self._P_fixed
-        else:
-            self._P = (self.system.P0 if P0 is None else np.asarray(P0, dtype=float).reshape(self.n, self.n)).copy()
+        fixed = self._P_fixed is not None   # a steady filter keeps its design's covariance
+        self._x, P = self._initial_state(x0, None if fixed else P0)
+        self._P = self._P_fixed if fixed else P
         self._pending: tuple | None = None
         # steady mode: the full-measurement constants are "frozen" from the start (hot path of step)
         self._frozen: _Constants | None = None if self._P_fixed is None else self._fast_constants(None, self._all)

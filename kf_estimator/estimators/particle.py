@@ -19,7 +19,7 @@ Gaussian noise), otherwise ``w_i ~ N(0, Q)``. So each particle's transition is G
   then draws it from its posterior ``N(m_i + L e_i, (I - L C_s) Sigma (I - L C_s)' + L R_s L')``,
   ``L = Sigma C_s' S^-1`` (a Kalman correction per particle). The weights do not depend on the
   drawn noise, so the cloud follows models whose decorrelated dynamics A - G N R^-1 C are unstable
-  (issue 8: spectral radius 7.3 on seed000_linsys1 at 5 ms, where the bootstrap cloud diverges).
+  (such as seed000_linsys1 sampled at 5 ms, where the bootstrap cloud diverges).
   The estimate x(k|k), P(k|k) is the moment of that Gaussian mixture (Rao-Blackwellised).
 * ``"bootstrap"``: the particles are drawn from the transition at the prediction and weighted by
   ``log w_i += -1/2 v_i' Rs^-1 v_i`` (required with a user ``h``; the default then).
@@ -42,11 +42,10 @@ means and is drawn together with their posterior noise (one draw of covariance a
 A cloud that has collapsed to one point (the exact posterior of an innovations-form model in
 steady state, P = 0) is not spread.
 
-Start-up: from a prior much broader than the posterior (bench data: P0 = I, posterior trace
-~1e-4, 7 states, 1 output) every particle filter's cloud collapses within a few steps; the
-bootstrap cloud then locks on within ~300 steps, the optimal one in ~1000 (its collapsed
-particles follow y with the small gain L). With the default stationary prior P0 both are
-consistent from the first step.
+Start-up: from a prior much broader than the posterior every particle filter's cloud collapses
+within a few steps and then takes many steps to lock on (the optimal proposal's collapsed
+particles follow y only with the small gain L). The default P0, the stationary prior, avoids
+that: both proposals are consistent from the first step.
 
 Divergence guard: a non-finite likelihood (no particle explains y) or a non-finite predicted
 cloud redraws the particles from N(x0, P0) and counts ``health.resets``; the fresh cloud is the
@@ -54,20 +53,21 @@ prior of the next step (a reset inside ``correct`` skips that step's prediction)
 last reset the filter equals a fresh one started on the next step.
 
 Cost: the weighted cloud covariance P(k|k) is computed only when it is read (``StepResult.P``,
-``.P``; a resampling with regularisation needs it): the nodes never read it, and it is about a
-fifth of the step. So are the optimal proposal's posterior means X + L V (a resampling reads
+``.P``; a resampling with regularisation needs it), since the nodes never read it and it costs a
+large part of the step. So are the optimal proposal's posterior means X + L V (a resampling reads
 them): a step without resampling draws the particles from them in one product, X + [L F] [V; xi].
 With the model's linear f and independent noise (N = 0) that draw is left to the prediction, which
 propagates it in the same product: A (X + [L F] [V; xi]) + B u = [A | B u | A L F] [X; 1; V; xi]
 (the rows after X are reserved when the particles are predicted; the drawn particles are formed
-only if read in between). With the model's linear f and h, ``forecast`` propagates the weighted
+only if read in between). Everything deferred this way is held in one
+:class:`~kf_estimator.estimators.particle_cloud.CloudState`. With the model's linear f and h, ``forecast`` propagates the weighted
 mean (the same numbers as propagating every particle). The log-weights are kept unnormalised
 (<= 0; shifted to a maximum of 0 only when their exponentials underflow, ``MIN_WEIGHT_SUM``);
 ``log_weights`` subtracts the normaliser when read.
 
 Reproducible: every random number comes from ``numpy.random.Generator(numpy.random.SFC64(seed))``
-(SFC64: its normals cost about a fifth less than those of the default PCG64 here); ``reset``
-re-seeds. ``f``/``h`` (vectorised: X (Np, n), u (m,) -> (Np, n) / (Np, p)) default to the
+(SFC64: its normal draws are cheaper than those of the default PCG64, and the draws are a large
+part of the step); ``reset`` re-seeds. ``f``/``h`` (vectorised: X (Np, n), u (m,) -> (Np, n) / (Np, p)) default to the
 sampled linear model. Rs must be positive definite.
 """
 from __future__ import annotations
@@ -79,8 +79,12 @@ import numpy as np
 
 from ..linalg import inverse_spd, psd_sqrt, readonly_view, reduced_factor, robust_sqrt, sym
 from ..model.statespace import StateSpaceModel
-from .base import DeferredCovarianceResult, Estimator, EstimatorConfigError, StepResult
-from .common import discrete_system, forecast_inputs, linear_forecast
+from .base import DeferredCovarianceResult, EstimatorConfigError, StepResult
+from .common import ModelBasedEstimator, forecast_inputs, linear_forecast
+from .particle_cloud import CloudMoments, CloudState, MaskTerms, OptimalGain, TransitionNoise, systematic_resample
+
+__all__ = ["MAX_OPEN_LOOP", "MIN_WEIGHT_SUM", "PROPOSALS", "CloudMoments", "ParticleFilter", "reduced_factor",
+           "systematic_resample"]
 
 Function = Callable[[np.ndarray, np.ndarray], np.ndarray]
 PROPOSALS = ("optimal", "bootstrap")
@@ -92,57 +96,7 @@ MAX_OPEN_LOOP = 64
 MIN_WEIGHT_SUM = 1e-100
 
 
-def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Indices (Np,) of a systematic resample of normalised ``weights`` (Np,): positions
-    (U + j) / Np, U ~ U[0, 1); particle i gets ceil(Np c_i - U) - ceil(Np c_(i-1) - U) copies
-    (c = cumulative weights), i.e. floor(Np w_i) or ceil(Np w_i) (O(Np), no search)."""
-    Np = weights.size
-    edges = np.cumsum(weights)
-    edges *= Np
-    edges -= rng.random()
-    np.ceil(edges, out=edges)
-    np.minimum(edges, Np, out=edges)   # a cumulative sum rounded above 1
-    counts = edges.astype(np.intp)
-    counts[-1] = Np
-    counts[1:] -= counts[:-1].copy()
-    return np.repeat(np.arange(Np), counts)
-
-
-class CloudMoments:
-    """Weighted mean ``x`` (n,) of the mixture sum_i w_i N(M_i, extra) of the means ``M = X + L V``
-    (``X`` (n, Np), ``w`` (Np,), ``extra`` (n, n) or None, ``shift`` = (L (n, q), V (q, Np)) or None:
-    M = X), and, formed on their first read, ``means`` M (n, Np) and the covariance ``P`` (n, n).
-    ``X``, ``L`` and ``V`` are kept until then: they must not be changed in place."""
-
-    def __init__(self, X: np.ndarray, w: np.ndarray, extra: np.ndarray | None,
-                 shift: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-        self.x = X.dot(w)
-        if shift is not None:
-            self.x += shift[0].dot(shift[1].dot(w))
-        self._parts: tuple | None = (X, w, extra, shift)
-        self._means: np.ndarray | None = X if shift is None else None
-        self._P: np.ndarray | None = None
-
-    @property
-    def means(self) -> np.ndarray:
-        if self._means is None:
-            X, _, _, (L, V) = self._parts
-            self._means = X + L.dot(V)
-        return self._means
-
-    @property
-    def P(self) -> np.ndarray:
-        if self._P is None:
-            dX = self.means - self.x[:, None]
-            _, w, extra, _ = self._parts
-            P = (dX * w).dot(dX.T)   # (a Gram product dX dX' would be symmetric but is 3x slower here)
-            if extra is not None:
-                P += extra
-            self._P, self._parts = sym(P), None   # the means stay: formed above
-        return self._P
-
-
-class ParticleFilter(Estimator):
+class ParticleFilter(ModelBasedEstimator):
     """Particle filter (module docstring); ``particles`` >= 2, ``seed`` int or None,
     ``proposal`` "optimal" | "bootstrap" | None (optimal unless ``h`` is given)."""
 
@@ -151,11 +105,11 @@ class ParticleFilter(Estimator):
                  regularisation: float = 1.0, proposal: str | None = None,
                  f: Function | None = None, h: Function | None = None,
                  Q: object = None, R: object = None, N: object = None, x0: object = None, P0: object = None) -> None:
-        super().__init__()
         if isinstance(particles, bool) or not isinstance(particles, (int, np.integer)) or particles < 2:
             raise EstimatorConfigError(f"option 'particles': expected an integer >= 2, found {particles!r}")
         if not (isinstance(resample_threshold, (int, float)) and 0.0 <= resample_threshold <= 1.0):
-            raise EstimatorConfigError(f"option 'resample_threshold': expected a fraction in [0, 1], found {resample_threshold!r}")
+            raise EstimatorConfigError(
+                f"option 'resample_threshold': expected a fraction in [0, 1], found {resample_threshold!r}")
         if seed is not None and (isinstance(seed, bool) or not isinstance(seed, (int, np.integer))):
             raise EstimatorConfigError(f"option 'seed': expected an integer or None, found {seed!r}")
         if proposal is None:
@@ -164,43 +118,36 @@ class ParticleFilter(Estimator):
             raise EstimatorConfigError(f"option 'proposal': expected one of {list(PROPOSALS)}, found {proposal!r}")
         if proposal == "optimal" and h is not None:
             raise EstimatorConfigError("option 'proposal': 'optimal' needs the model's linear measurement "
-                             "(found a user h); use 'bootstrap'")
-        self.proposal = proposal
-        self._optimal = proposal == "optimal"
-        self.n = model.n
+                                       "(found a user h); use 'bootstrap'")
         h_opt = (4.0 / (int(particles) * (model.n + 2))) ** (1.0 / (model.n + 4))
         if isinstance(regularisation, bool) or not isinstance(regularisation, (int, float)) \
                 or not 0.0 <= regularisation < 1.0 / h_opt:
-            raise EstimatorConfigError(f"option 'regularisation': expected a bandwidth factor in [0, {1.0 / h_opt:.3g}) "
-                             f"(h = factor x h_opt = {h_opt:.3g} must stay < 1), found {regularisation!r}")
-        self.bandwidth = float(regularisation) * h_opt
-        sys = discrete_system(model, prediction_period, Q=Q, R=R, N=N, x0=x0, P0=P0)
+            raise EstimatorConfigError(
+                f"option 'regularisation': expected a bandwidth factor in [0, {1.0 / h_opt:.3g}) "
+                f"(h = factor x h_opt = {h_opt:.3g} must stay < 1), found {regularisation!r}")
+        super().__init__(model, prediction_period, Q=Q, R=R, N=N, x0=x0, P0=P0)
+        sys = self.system
         if np.min(np.linalg.eigvalsh(sys.R)) <= 0.0:
-            raise EstimatorConfigError(f"option 'R': the particle filter needs a positive definite measurement noise "
-                             f"covariance, found eigenvalues {np.linalg.eigvalsh(sys.R).tolist()}")
-        self.system = sys
-        self.n, self.m, self.p, self.Ts = sys.n, sys.m, sys.p, sys.Ts
+            raise EstimatorConfigError(f"option 'R': the particle filter needs a positive definite measurement "
+                                       f"noise covariance, found eigenvalues {np.linalg.eigvalsh(sys.R).tolist()}")
+        self.proposal = proposal
+        self._optimal = proposal == "optimal"
+        self.bandwidth = float(regularisation) * h_opt
         self.particles = int(particles)
         self.seed = seed
         self.resample_threshold = float(resample_threshold)
-        self._A, self._B, self._C, self._D = sys.A, sys.B, sys.C, sys.D
-        self._has_D = bool(np.any(sys.D != 0.0))
         self._all = np.ones(self.p, dtype=bool)
         self._CA = np.ascontiguousarray(np.vstack([sys.C, sys.A]))   # [h; f] of the linear model in one product
         self._f = f
         self._h = h
-        self._G, self._Q, self._R, self._N = sys.G, sys.Q, sys.R, sys.N
-        self._corr = sys.correlated
-        GQG = sys.G @ sys.Q @ sys.G.T
-        self._GQG = sym(GQG)
-        self._noise_scale = float(np.max(np.linalg.eigvalsh(self._GQG))) if GQG.size else 0.0
+        self._noise_scale = float(np.max(np.linalg.eigvalsh(self._GQG))) if self._GQG.size else 0.0
         w0 = np.full(self.particles, 1.0 / self.particles)
         logw0 = np.full(self.particles, -math.log(self.particles))
         w0.flags.writeable = logw0.flags.writeable = False
         self._uniform = (w0, logw0)   # weights after a resampling (read-only: shared, never changed in place)
-        self._mask_cache: dict[bytes, tuple] = {}
-        self._sigma_cache: dict[tuple[bytes, int], tuple] = {}
-        self._gain_cache: dict[tuple, tuple] = {}
+        self._mask_cache: dict[bytes, MaskTerms] = {}
+        self._sigma_cache: dict[tuple[bytes, int], TransitionNoise] = {}
+        self._gain_cache: dict[tuple, OptimalGain] = {}
         self._ones = np.ones(self.n * self.particles)   # the finiteness test of a predicted cloud (a dot)
         self.resamples = 0
         self.reset()
@@ -209,18 +156,19 @@ class ParticleFilter(Estimator):
     @property
     def _X(self) -> np.ndarray:
         """The particles (n, Np), or the mixture means; a draw that :meth:`correct` left to the
-        next prediction (``_move``) is formed when they are read before it."""
-        move = self._move
-        if move is not None:
-            W, k, LF, _ = move
-            n = self.n
-            self._Xr = W[:n] + LF.dot(W[n + 1:n + 1 + k])
-            self._move = None
-        return self._Xr
+        next prediction (``CloudState.draw``) is formed when they are read before it."""
+        st = self._cloud
+        W = st.draw
+        if W is not None:
+            n, LF = self.n, st.draw_gain.LF
+            st.particles = W[:n] + LF.dot(W[n + 1:n + 1 + LF.shape[1]])
+            st.draw = None
+        return st.particles
 
-    @_X.setter
-    def _X(self, X: np.ndarray) -> None:
-        self._Xr, self._move, self._buf = X, None, None
+    def _set_particles(self, X: np.ndarray) -> None:
+        """New particles ``X`` (n, Np), formed (no draw left to the prediction, no buffer of it)."""
+        st = self._cloud
+        st.particles, st.draw, st.buffer = X, None, None
 
     def _cloud_buffer(self, k: int) -> np.ndarray:
         """W (n + 1 + k, Np) for the fused prediction: rows [0, n) the particles (unset), row n
@@ -252,48 +200,45 @@ class ParticleFilter(Estimator):
         return np.asarray(self._f(X.T, u), dtype=float).reshape(X.shape[1], self.n).T.copy()
 
     def _normals(self, rows: int) -> np.ndarray:
-        """(rows, Np) standard normals from the seeded generator. (Drawing blocks for several steps
-        saves nothing: ~10 ns per normal against ~1 us per call, and a block refill is a latency spike.)"""
+        """(rows, Np) standard normals from the seeded generator, drawn when needed: a block drawn
+        ahead for several steps would only move the cost into an occasional longer step."""
         return self._rng.standard_normal((rows, self.particles))
 
     # -- cached noise terms ----------------------------------------------------------------
-    def _mask_terms(self, mask: np.ndarray) -> tuple:
-        """(Rs^-1 (q, q), noise mean map G Ns Rs^-1 (n, q) or None) for a measurement mask."""
+    def _mask_terms(self, mask: np.ndarray) -> MaskTerms:
+        """Noise terms of a measurement mask (cached per mask)."""
         key = mask.tobytes()
         t = self._mask_cache.get(key)
         if t is None:
             Ri = inverse_spd(self._R[np.ix_(mask, mask)])
             mean_map = self._G @ self._N[:, mask] @ Ri if self._corr else None
-            t = self._mask_cache[key] = (Ri, mean_map)
+            t = self._mask_cache[key] = MaskTerms(Ri, mean_map)
         return t
 
-    def _sigma(self, key: tuple[bytes, int]) -> tuple:
-        """(Sigma (n, n), its factor (n, r)) of the transition noise ``key`` = (mask of the last
-        correction or b"" (none), predictions since): x(k) ~ N(m_i, Sigma) given particle i."""
+    def _sigma(self, key: tuple[bytes, int]) -> TransitionNoise:
+        """Transition noise of ``key`` = (mask of the last correction or b"" (none), predictions since):
+        x(k) ~ N(m_i, Sigma) given particle i."""
         t = self._sigma_cache.get(key)
         if t is None:
             start, j = key
             if j > 1:
-                S = self._A @ self._sigma(key[:1] + (j - 1,))[0] @ self._A.T + self._GQG
+                S = self._A @ self._sigma(key[:1] + (j - 1,)).Sigma @ self._A.T + self._GQG
             elif start and self._corr:
                 mask = np.frombuffer(start, dtype=bool)
                 Ns = self._N[:, mask]
-                S = self._G @ (self._Q - Ns @ self._mask_terms(mask)[0] @ Ns.T) @ self._G.T
+                S = self._G @ (self._Q - Ns @ self._mask_terms(mask).R_inv @ Ns.T) @ self._G.T
             else:
                 S = self._GQG
             S = sym(S)
-            t = self._sigma_cache[key] = (S, reduced_factor(S, self._noise_scale))
+            t = self._sigma_cache[key] = TransitionNoise(S, reduced_factor(S, self._noise_scale))
         return t
 
-    def _gain(self, key: tuple[bytes, int], mask: np.ndarray) -> tuple:
-        """(S^-1 (q, q), L (n, q), posterior factor F (n, r), C Sigma C' + R (p, p), posterior Sigma (n, n),
-        [L F] (n, q + r), [A | 0 | A L F] (n, n + 1 + q + r): the linear prediction of the drawn
-        particles, its column n set to B u when used) of the optimal proposal for the noise ``key``
-        and measurement ``mask``."""
+    def _gain(self, key: tuple[bytes, int], mask: np.ndarray) -> OptimalGain:
+        """The optimal proposal's terms for the transition noise ``key`` and measurement ``mask`` (cached)."""
         gk = key + (mask.tobytes(),)
         t = self._gain_cache.get(gk)
         if t is None:
-            Sig = self._sigma(key)[0]
+            Sig = self._sigma(key).Sigma
             Cs = self._C[mask]
             S = Cs @ Sig @ Cs.T + self._R[np.ix_(mask, mask)]
             Si = inverse_spd(sym(S))
@@ -305,23 +250,18 @@ class ParticleFilter(Estimator):
             F = reduced_factor(post, self._noise_scale)
             LF = np.hstack([L, F])
             fused = np.hstack([self._A, np.zeros((self.n, 1)), self._A @ LF])
-            t = self._gain_cache[gk] = (Si, L, F, sym(CSC), post, LF, fused)
+            t = self._gain_cache[gk] = OptimalGain(Si, L, F, sym(CSC), post, LF, fused)
         return t
 
     # -- interface ---------------------------------------------------------------------
     def reset(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
         """Draw fresh particles from N(x0, P0) (the model's unless given) with the re-seeded generator."""
         self._rng = np.random.Generator(np.random.SFC64(self.seed))
-        x0 = self.system.x0 if x0 is None else np.asarray(x0, dtype=float).reshape(self.n)
-        P0 = self.system.P0 if P0 is None else np.asarray(P0, dtype=float).reshape(self.n, self.n)
+        x0, P0 = self._initial_state(x0, P0)
         L = psd_sqrt(P0)
-        self._X = x0[:, None] + L @ self._rng.standard_normal((self.n, self.particles))
-        self._sig: tuple[bytes, int] | None = None   # None: the particles are points, else their noise key
+        self._cloud = CloudState(x0[:, None] + L @ self._rng.standard_normal((self.n, self.particles)))
         self._w, self._logw = self._uniform
         self._lognorm = 0.0   # log-weights = _logw - _lognorm (the subtraction is left to a read)
-        self._pending: tuple | None = None
-        self._stats: CloudMoments | None = None
-        self._restarted = False
 
     @property
     def states(self) -> np.ndarray:
@@ -346,9 +286,11 @@ class ParticleFilter(Estimator):
 
     def _moments(self) -> CloudMoments:
         """The moments of the current cloud (or mixture)."""
-        if self._stats is None:
-            self._stats = CloudMoments(self._X, self._w, None if self._sig is None else self._sigma(self._sig)[0])
-        return self._stats
+        st = self._cloud
+        if st.moments is None:
+            key = st.noise_key
+            st.moments = CloudMoments(self._X, self._w, None if key is None else self._sigma(key).Sigma)
+        return st.moments
 
     @property
     def x(self) -> np.ndarray:
@@ -370,13 +312,14 @@ class ParticleFilter(Estimator):
         """y(k|k-1) (p,) and S (p, p) of the outputs Y (p, Np) of the particles (or means)."""
         w = self._w
         y = Y.dot(w)
-        if self.p == 1:   # 1-D products (a (1, Np) by (Np, 1) product costs ~1 us more)
+        if self.p == 1:   # 1-D products: a (1, Np) by (Np, 1) matrix product has more overhead
             dy = Y[0] - y[0]
             S = np.array([[dy.dot(dy * w)]])
         else:
             dY = Y - y[:, None]
             S = (dY * w).dot(dY.T)
-        S += self._R if self._sig is None else self._gain(self._sig, self._all)[3]
+        key = self._cloud.noise_key
+        S += self._R if key is None else self._gain(key, self._all).S_output
         return y, (S if self.p == 1 else sym(S))
 
     def output(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -384,35 +327,85 @@ class ParticleFilter(Estimator):
 
     def _materialise(self) -> None:
         """Draw the particles from their mixture components N(m_i, Sigma) (then points)."""
-        if self._sig is not None:
-            F = self._sigma(self._sig)[1]
+        st = self._cloud
+        if st.noise_key is not None:
+            F = self._sigma(st.noise_key).factor
             if F.shape[1]:
-                self._X = self._X + F.dot(self._normals(F.shape[1]))
-            self._sig = None
+                self._set_particles(self._X + F.dot(self._normals(F.shape[1])))
+            st.noise_key = None
 
+    # -- the correction, in its steps ------------------------------------------------------
     def correct(self, y: np.ndarray, u: np.ndarray) -> StepResult:
+        """Weigh the particles by the measured entries of ``y`` (p,), draw them from their posterior
+        (optimal proposal) and resample when the effective sample size is low (module docstring)."""
         y = np.asarray(y, dtype=float).reshape(self.p)
         u = np.asarray(u, dtype=float).reshape(self.m)
-        X0 = self._X
+        st = self._cloud
+        X0 = st.particles if st.draw is None else self._X
         finite = math.isfinite(sum(y.tolist()))   # fast path (the sum overflows only past 1e308)
         mask = self._all if finite else np.isfinite(y)
         q = self.p if finite else int(mask.sum())
         self.health.nonfinite_measurements += self.p - q
-        sig = self._sig
-        Y, AX = self._hx(X0, u, with_ax=sig is None)
+        key = st.noise_key
+        Y, AX = self._hx(X0, u, with_ax=key is None)
         y_pred, S_full = self._output_stats(Y)
-        self._pending = None
+        st.pending_mask = None
         if q == 0:
             return self._uncorrected_result(y_pred, S_full)
-        Ri, mean_map = self._mask_terms(mask)
-        if sig is None:
-            Si, L, F, post, LF, fused = Ri, None, None, None, None, None
+        terms = self._mask_terms(mask)
+        if key is None:
+            gain, Si, post = None, terms.R_inv, None
         else:
-            Si, L, F, _, post, LF, fused = self._gain(sig, mask)
+            gain = self._gain(key, mask)
+            Si, post = gain.S_inv, gain.post
         full = q == self.p
         ys = y if full else y[mask]
         V = ys[:, None] - (Y if full else Y[mask])                 # (q, Np) per-particle residuals
-        if q == 1:
+        w = self._reweight(V, Si)
+        if w is None:   # no particle explains y (or y overflows): divergence guard
+            self.reset_diverged()
+            self._cloud.restarted = True   # the fresh cloud is the prior of the NEXT step: no predict now
+            return self._uncorrected_result(y_pred, S_full)
+        # the particles' posterior means X + L V are formed only when read (resampling, P)
+        moments = CloudMoments(X0, w, post, None if gain is None else (gain.L, V))
+        x = moments.x
+        if gain is None:
+            y_corr = Y @ w
+        else:
+            y_corr = self._C @ x
+            if self._has_D:
+                y_corr += self._D @ u
+        e = ys - (y_pred if full else y_pred[mask])
+        S = S_full if full else S_full[np.ix_(mask, mask)]
+        nis = float(e[0]) ** 2 / float(S[0, 0]) if q == 1 else float(e @ inverse_spd(S) @ e)
+        if 1.0 / float(w @ w) < self.resample_threshold * self.particles:
+            X, V, AX, moved = self._resample(moments, w, V, AX, gain)
+        elif gain is not None:
+            X, moved = self._draw_posterior(X0, V, q, gain), True
+        else:
+            X, moved = X0, False
+            st.particles, st.draw, st.buffer = X, None, None
+        st.noise_key = None
+        st.moments = moments   # the step's estimate (before resampling: the lower variance one)
+        if moved:   # V and A X no longer belong to the particles: the residuals (decorrelation) are recomputed
+            AX = None
+            if self._corr:
+                Y = self._hx(X, u)[0]
+                V = ys[:, None] - (Y if full else Y[mask])
+        st.pending_mask, st.pending_V, st.pending_mean_map, st.pending_AX = \
+            mask.tobytes(), V if self._corr else None, terms.mean_map, AX
+        if full:
+            innovation = e
+        else:
+            innovation = np.full(self.p, np.nan)
+            innovation[mask] = e
+        return self._result(moments, y_pred=y_pred, innovation=innovation, S=S_full, nis=nis, n_measured=q,
+                            y_corr=y_corr, corrected=True)
+
+    def _reweight(self, V: np.ndarray, Si: np.ndarray) -> np.ndarray | None:
+        """Add the log-likelihoods -1/2 v_i' Si v_i of the residuals ``V`` (q, Np) to the log-weights and
+        normalise; the new weights (Np,), or None when none is finite (divergence)."""
+        if V.shape[0] == 1:
             v = V[0]
             loglik = v * v
             loglik *= -0.5 * Si[0, 0]
@@ -424,85 +417,62 @@ class ParticleFilter(Estimator):
         total = float(w.sum())
         if not total > MIN_WEIGHT_SUM:   # tiny (or NaN): shifted to a maximum of 0 first
             top = float(logw.max())
-            if not math.isfinite(top):   # no particle explains y (or y overflows): divergence guard
-                self.reset_diverged()
-                self._restarted = True   # the fresh cloud is the prior of the NEXT step: no predict now
-                return self._uncorrected_result(y_pred, S_full)
+            if not math.isfinite(top):
+                return None
             logw -= top   # a constant shift does not change the normalised weights
             w = np.exp(logw)
             total = float(w.sum())
         w /= total
         self._w, self._logw, self._lognorm = w, logw, math.log(total)
-        # the particles' posterior means X + L V are formed only when read (resampling, P)
-        moments = CloudMoments(X0, w, post, None if L is None else (L, V))
-        x = moments.x
-        if sig is None:
-            y_corr = Y @ w
+        return w
+
+    def _resample(self, moments: CloudMoments, w: np.ndarray, V: np.ndarray, AX: np.ndarray | None,
+                  gain: OptimalGain | None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, bool]:
+        """Systematic resampling of the posterior means by the weights ``w``, then their spread
+        (regularisation, or the posterior noise): (particles (n, Np), V and A X in their order,
+        whether the particles moved away from the resampled points)."""
+        idx = systematic_resample(w, self._rng)
+        # np.take keeps C order (fancy indexing X[:, idx] returns Fortran order, which slows
+        # every later product)
+        X = np.take(moments.means, idx, axis=1)
+        if self._corr:
+            V = np.take(V, idx, axis=1)
+        if AX is not None:
+            AX = np.take(AX, idx, axis=1)
+        self._w, self._logw = self._uniform
+        self._lognorm = 0.0
+        self.resamples += 1
+        moved = gain is not None
+        if self.bandwidth > 0.0:
+            X = self._roughen(X, moments.x, moments.P, None if gain is None else gain.post)
+            moved = True
+        elif gain is not None and gain.F.shape[1]:
+            X = X + gain.F.dot(self._normals(gain.F.shape[1]))
+        self._set_particles(X)
+        return X, V, AX, moved
+
+    def _draw_posterior(self, X0: np.ndarray, V: np.ndarray, q: int, gain: OptimalGain) -> np.ndarray:
+        """The particles drawn from their posteriors, X0 + [L F] Z with Z = [V; xi], in one product;
+        with the model's f and independent noise the draw is left to the prediction, which
+        propagates it in the same product (W = [X; 1; Z], rows after X reserved by the last
+        prediction, if it made them). Returns the particles' rows (n, Np) (unset while deferred)."""
+        n, k = self.n, q + gain.F.shape[1]
+        fuse = self._f is None and not self._corr
+        W = self._cloud.buffer if fuse else None
+        if fuse and (W is None or W.shape[0] < n + 1 + k):
+            W = self._cloud_buffer(k)
+            W[:n] = X0
+        Z = np.empty((k, self.particles)) if W is None else W[n + 1:n + 1 + k]
+        Z[:q] = V
+        self._rng.standard_normal(out=Z[q:])   # the noise rows, drawn in place
+        st = self._cloud
+        if W is None:
+            X = X0 + gain.LF.dot(Z)
+            st.particles, st.draw, st.buffer = X, None, None
         else:
-            y_corr = self._C @ x
-            if self._has_D:
-                y_corr += self._D @ u
-        e = ys - (y_pred if full else y_pred[mask])
-        S = S_full if full else S_full[np.ix_(mask, mask)]
-        nis = float(e[0]) ** 2 / float(S[0, 0]) if q == 1 else float(e @ inverse_spd(S) @ e)
-        resampled = 1.0 / float(w @ w) < self.resample_threshold * self.particles
-        moved = L is not None   # then V and A X no longer belong to the particles
-        move = None
-        if resampled:
-            idx = systematic_resample(w, self._rng)
-            # np.take keeps C order (fancy indexing X[:, idx] returns Fortran order, which slows
-            # every later product)
-            X = np.take(moments.means, idx, axis=1)
-            if self._corr:
-                V = np.take(V, idx, axis=1)
-            if AX is not None:
-                AX = np.take(AX, idx, axis=1)
-            self._w, self._logw = self._uniform
-            self._lognorm = 0.0
-            self.resamples += 1
-            if self.bandwidth > 0.0:
-                X = self._roughen(X, x, moments.P, post)
-                moved = True
-            elif F is not None and F.shape[1]:
-                X = X + F.dot(self._normals(F.shape[1]))
-        elif L is not None:   # the posterior means and their noise in one product: X + [L F] Z, Z = [V; xi]
-            n, k = self.n, q + F.shape[1]
-            # with the model's f and independent noise the draw is left to the prediction, which
-            # propagates it in the same product: W = [X; 1; Z] (rows after X reserved by the last
-            # prediction, if it made them)
-            fuse = self._f is None and not self._corr
-            W = self._buf if fuse else None
-            if fuse and (W is None or W.shape[0] < n + 1 + k):
-                W = self._cloud_buffer(k)
-                W[:n] = X0
-            Z = np.empty((k, self.particles)) if W is None else W[n + 1:n + 1 + k]
-            Z[:q] = V
-            self._rng.standard_normal(out=Z[q:])   # the noise rows, drawn in place
-            if W is None:
-                X = X0 + LF.dot(Z)
-            else:
-                X, move = W[:n], (W, k, LF, fused)
-        else:
-            X = X0
-        if move is None:
-            self._X = X
-        else:
-            self._Xr, self._move, self._buf = X, move, None
-        self._sig = None
-        self._stats = moments   # the step's estimate (before resampling: the lower variance one)
-        if moved:   # the residuals of the drawn particles (decorrelation) and A X are recomputed
-            AX = None
-            if self._corr:
-                Y = self._hx(X, u)[0]
-                V = ys[:, None] - (Y if full else Y[mask])
-        self._pending = (V if self._corr else None, mean_map, mask.tobytes(), AX)
-        if full:
-            innovation = e
-        else:
-            innovation = np.full(self.p, np.nan)
-            innovation[mask] = e
-        return self._result(moments, y_pred=y_pred, innovation=innovation, S=S_full, nis=nis, n_measured=q,
-                            y_corr=y_corr, corrected=True)
+            X = W[:n]
+            st.particles, st.draw, st.draw_gain, st.buffer = X, W, gain, None
+        return X
 
     def _roughen(self, X: np.ndarray, x: np.ndarray, P: np.ndarray, post: np.ndarray | None) -> np.ndarray:
         """Regularisation kernel after a resampling (module docstring) on the resampled particle
@@ -516,40 +486,41 @@ class ParticleFilter(Estimator):
         X += robust_sqrt(cov).dot(self._normals(self.n))
         return X
 
+    # -- the prediction --------------------------------------------------------------------
     def predict(self, u: np.ndarray) -> None:
         u = np.asarray(u, dtype=float).reshape(self.m)
-        pend, self._pending = self._pending, None
-        if self._restarted:          # reset by the guard in this step's correct (see there)
-            self._restarted = False
+        st = self._cloud
+        start, st.pending_mask = st.pending_mask, None
+        if st.restarted:          # reset by the guard in this step's correct (see there)
+            st.restarted = False
             return
-        self._stats = None
-        move, out = self._move, None
-        if move is not None:   # the draw correct left, propagated: [A | B u | A L F] [X; 1; V; xi]
-            W, k, _, fused = move
-            n = self.n
+        st.moments = None
+        W, out = st.draw, None
+        key = st.noise_key
+        if W is not None:   # the draw correct left, propagated: [A | B u | A L F] [X; 1; V; xi]
+            n, fused = self.n, st.draw_gain.fused
             fused[:, n] = self._B.dot(u)
-            out = self._cloud_buffer(k)   # rows after X: the next correction's W
+            rows = fused.shape[1]
+            out = self._cloud_buffer(rows - n - 1)   # rows after X: the next correction's W
             X = out[:n]
-            np.dot(fused, W[:n + 1 + k], out=X)
-            key = (pend[2], 1)
-        elif self._sig is not None and self._optimal and self._f is None and self._sig[1] < MAX_OPEN_LOOP:
-            X, key = self._fx(self._X, u), (self._sig[0], self._sig[1] + 1)   # the mixture, exactly
+            np.dot(fused, W[:rows], out=X)
+            key = (start, 1)
+        elif key is not None and self._optimal and self._f is None and key[1] < MAX_OPEN_LOOP:
+            X, key = self._fx(st.particles, u), (key[0], key[1] + 1)   # the mixture, exactly
         else:
             self._materialise()
-            if pend is None:
-                X, key = self._fx(self._X, u), (b"", 1)
+            if start is None:
+                X, key = self._fx(st.particles, u), (b"", 1)
             else:
-                V, mean_map, start, AX = pend
-                X = self._fx(self._X, u, AX)
-                if mean_map is not None:
-                    X += mean_map.dot(V)
+                X = self._fx(st.particles, u, st.pending_AX)
+                if st.pending_mean_map is not None:
+                    X += st.pending_mean_map.dot(st.pending_V)
                 key = (start, 1)
         if not math.isfinite(float(self._ones.dot(X.ravel()))):
             self.reset_diverged()
             return
-        self._X = X
-        self._buf = out
-        self._sig = key if self._sigma(key)[1].shape[1] else None   # Sigma = 0: the means are the particles
+        st.particles, st.draw, st.buffer = X, None, out
+        st.noise_key = key if self._sigma(key).factor.shape[1] else None   # Sigma = 0: the means are the particles
         if not self._optimal:
             self._materialise()
 
@@ -558,20 +529,20 @@ class ParticleFilter(Estimator):
         the particles (or mixture means); with the linear model, that of their weighted mean (the same
         numbers, n instead of n x Np per step)."""
         U = forecast_inputs(u, horizon, self.m)
+        st = self._cloud
+        pending = st.pending_mask is not None
         if self._f is None and self._h is None:
             x = self._X.dot(self._w)
-            if self._pending is not None:
-                V, mean_map = self._pending[:2]
+            if pending:
                 x = self._A @ x + self._B @ U[0]
-                if mean_map is not None:
-                    x += mean_map @ V.dot(self._w)
+                if st.pending_mean_map is not None:
+                    x += st.pending_mean_map @ st.pending_V.dot(self._w)
             return linear_forecast(self._A, self._B, self._C, self._D, x, U[:horizon])
         X = self._X
-        if self._pending is not None:
-            V, mean_map, _, AX = self._pending
-            X = self._fx(X, U[0], None if AX is None else AX.copy())
-            if mean_map is not None:
-                X += mean_map.dot(V)
+        if pending:
+            X = self._fx(X, U[0], None if st.pending_AX is None else st.pending_AX.copy())
+            if st.pending_mean_map is not None:
+                X += st.pending_mean_map.dot(st.pending_V)
         out = np.empty((horizon, self.p))
         for i in range(horizon):
             out[i] = self._hx(X, U[i])[0] @ self._w

@@ -31,8 +31,8 @@ import numpy as np
 
 from ..linalg import inverse_spd, robust_sqrt, sym, sym_inplace
 from ..model.statespace import StateSpaceModel
-from .base import Estimator, EstimatorConfigError, StepResult
-from .common import discrete_system, forecast_inputs
+from .base import EstimatorConfigError, StepResult
+from .common import ModelBasedEstimator, forecast_inputs
 
 Function = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -70,7 +70,7 @@ def on_points(fn: Callable, X: np.ndarray, u: np.ndarray, vectorized: bool, k: i
     return np.array([np.asarray(fn(x, u), dtype=float).reshape(-1) for x in X]).reshape(X.shape[0], k)
 
 
-class UnscentedKalmanFilter(Estimator):
+class UnscentedKalmanFilter(ModelBasedEstimator):
     """UKF (module docstring). ``f``/``h`` default to the sampled linear model; user functions take one
     point (x (n,), u (m,)) unless ``vectorized=True`` (then x is (k, n) and they return (k, n)/(k, p))."""
 
@@ -78,10 +78,8 @@ class UnscentedKalmanFilter(Estimator):
                  f: Function | None = None, h: Function | None = None, vectorized: bool = False,
                  alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0,
                  Q: object = None, R: object = None, N: object = None, x0: object = None, P0: object = None) -> None:
-        super().__init__()
-        sys = discrete_system(model, prediction_period, Q=Q, R=R, N=N, x0=x0, P0=P0)
-        self.system = sys
-        self.n, self.m, self.p, self.Ts = sys.n, sys.m, sys.p, sys.Ts
+        super().__init__(model, prediction_period, Q=Q, R=R, N=N, x0=x0, P0=P0)
+        sys = self.system
         for key, value in (("alpha", alpha), ("beta", beta), ("kappa", kappa)):
             if not np.isfinite(value):
                 raise EstimatorConfigError(f"option '{key}': expected a finite number, found {value!r}")
@@ -94,15 +92,11 @@ class UnscentedKalmanFilter(Estimator):
         # throughout the step: half the call cost of @ on these small arrays.)
         # They are bound methods (as cheap to call as closures, and they pickle and deep-copy with the
         # filter: a UKF pickles whenever the user's functions do).
-        self._At, self._AGt, self._Ct, self._Gt, self._B, self._D = A.T, np.hstack([A, G]).T, C.T, G.T, B, D
+        self._At, self._AGt, self._Ct, self._Gt = A.T, np.hstack([A, G]).T, C.T, G.T
         self._user_f, self._user_h, self._vectorized = f, h, vectorized
         self._f: Function = self._linear_f if f is None else self._points_f
         self._fz: Function = self._linear_fz if f is None else self._points_fz
         self._h: Function = self._linear_h if h is None else self._points_h
-        self._G, self._Q, self._R, self._N = G, sys.Q, sys.R, sys.N
-        self._corr = sys.correlated
-        GQG = G @ sys.Q @ G.T
-        self._GQG = sym(GQG)
         self._w_n = sigma_weights(n, self.alpha, self.beta, self.kappa)
         self._Wc_col = self._w_n[1][:, None]                 # (2n+1, 1)
         self._X = np.empty((2 * n + 1, n))                   # sigma points of x, reused every call
@@ -133,8 +127,7 @@ class UnscentedKalmanFilter(Estimator):
         return on_points(self._user_h, X, u, self._vectorized, self.p)
 
     def reset(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
-        self._x = (self.system.x0 if x0 is None else np.asarray(x0, dtype=float).reshape(self.n)).copy()
-        P = self.system.P0 if P0 is None else np.asarray(P0, dtype=float).reshape(self.n, self.n)
+        self._x, P = self._initial_state(x0, P0)
         self._P = sym(P)    # exactly symmetric from here on (every update keeps it so)
         # set by correct() until the next predict(): (z(k|k) (n + g,), its covariance) with correlated
         # noise, else (None, None)
