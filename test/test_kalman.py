@@ -287,7 +287,7 @@ def test_output_and_forecast() -> None:
     np.testing.assert_array_equal(kf.x, [1.0, -1.0, 0.5])   # unchanged
     # mid-step (after correct): rows start after the current step, including G w(k|k)
     r = kf.correct(np.array([0.3, -0.2]), u)
-    w_hat = kf._pending[1].w_hat
+    w_hat = kf._pending.correction.w_hat
     F2 = kf.forecast(u, 2)
     x1 = m.A @ r.x + m.B @ u + m.G @ w_hat
     np.testing.assert_allclose(F2[0], m.C @ x1 + m.D @ u, rtol=1e-12)

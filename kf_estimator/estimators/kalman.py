@@ -26,6 +26,11 @@ steps in a row, scale = max(max|P|, max|G Q G'|)) the gains are frozen and
 :meth:`KalmanFilter.step` runs a few matrix-vector products per step; any skipped or
 partial correction, or a reset, thaws it again. ``freeze_tol=0`` disables freezing. Frozen
 numbers equal the Riccati-every-step ones to the recursion's own rounding noise (tested).
+
+Each mode is a strategy object of :mod:`kf_estimator.estimators.kalman_modes` (``TimeVarying``,
+``SteadyState``, ``ModelGain``); a correction leaves its time update to ``predict`` as a
+``PendingUpdate``; constant gains (steady, or frozen) are applied by :meth:`KalmanFilter.step` in
+one product whatever the mode.
 """
 from __future__ import annotations
 
@@ -39,42 +44,12 @@ from ..model.statespace import StateSpaceModel
 from .base import EstimatorConfigError, StepResult
 from .common import ModelBasedEstimator, forecast_inputs, linear_forecast
 from .design import SteadyStateDesign, dare_design
-from .gaussian import JosephStep, joseph_correct, predict_covariance
+from .gaussian import JosephStep, joseph_correct
+from .kalman_modes import FixedGains, ModelGain, PendingUpdate, SteadyState, TimeVarying
 
 
 #: consecutive converged steps before the time-varying gains are frozen
 FREEZE_STEPS = 20
-
-
-class _Constants:
-    """Precomputed constants of a frozen / steady correction of the rows ``idx`` (None = all).
-
-    With Cs, Ds the measured rows and ``z = [x; u; y_s]`` (buffer ``z``), one step is ``out = WH z``::
-
-        WH = [W | H],  W = [[I - M Cs, -M Ds], [A - Kp Cs, B - Kp Ds], [C - CM Cs, D - CM Ds], [-Cs, -Ds], [C, D]]
-        H = [M; Kp; CM; I; 0]          (CM = C M)
-
-    giving ``out = [x(k|k); x(k+1|k); y_corr; e; y_pred]`` (n, n, p, q, p rows).
-    """
-
-    __slots__ = ("idx", "M", "Kp", "WH", "z", "S", "S_inv", "P_post", "P_prior", "sinv11", "cuts")
-
-    def __init__(self, idx: np.ndarray | None, A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray,
-                 M: np.ndarray, Kp: np.ndarray, S: np.ndarray, S_inv: np.ndarray,
-                 P_post: np.ndarray, P_prior: np.ndarray) -> None:
-        self.idx = idx
-        self.M, self.Kp = M, Kp
-        n, p, q = A.shape[0], C.shape[0], M.shape[1]
-        Cs, Ds = (C, D) if idx is None else (C[idx], D[idx])
-        CM = C @ M
-        W = np.block([[np.eye(n) - M @ Cs, -M @ Ds], [A - Kp @ Cs, B - Kp @ Ds], [C - CM @ Cs, D - CM @ Ds],
-                      [-Cs, -Ds], [C, D]])
-        self.WH = np.ascontiguousarray(np.hstack([W, np.vstack([M, Kp, CM, np.eye(q), np.zeros((p, q))])]))
-        self.z = np.zeros(self.WH.shape[1])
-        self.cuts = (n, 2 * n, 2 * n + p, 2 * n + p + q)
-        self.S, self.S_inv = readonly(S), S_inv
-        self.P_post, self.P_prior = readonly(P_post), readonly(P_prior)
-        self.sinv11 = float(S_inv[0, 0]) if S_inv.shape == (1, 1) else None
 
 
 class KalmanFilter(ModelBasedEstimator):
@@ -108,17 +83,19 @@ class KalmanFilter(ModelBasedEstimator):
         self._u_shape = (self.m,)
         self.design: SteadyStateDesign | None = None
         self._P_fixed: np.ndarray | None = None
+        self._mode: TimeVarying | SteadyState | ModelGain
         if self.steady_state:
             if self.use_model_gain:
                 self._P_fixed = self._model_gain_covariance()
             else:
                 self.design = dare_design(sys.A, sys.C, sys.G, sys.Q, sys.R, sys.N)
                 self._P_fixed = self.design.P
-        self._joseph_ok = self._P_fixed is None and not self.use_model_gain   # time-varying Joseph filter
+            self._mode = SteadyState(self._P_fixed, self.use_model_gain)
+        else:
+            self._mode = ModelGain() if self.use_model_gain else TimeVarying()
+        self._joseph_ok = isinstance(self._mode, TimeVarying)   # the time-varying Joseph filter
         self._joseph = JosephStep(sys.A, sys.B, sys.C, sys.D, sys.G, sys.Q, sys.R, sys.N, self._corr) \
             if self._joseph_ok else None
-        self._cache: dict[bytes, _Constants] = {}
-        self._gain_terms: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
         self.reset()
 
     # -- set-up helpers ------------------------------------------------------------------
@@ -141,7 +118,7 @@ class KalmanFilter(ModelBasedEstimator):
         Qp = self._GQG - GNK - GNK.T + K @ Rs @ K.T
         return self._A - K @ Cs, sym(Qp)
 
-    def _constants(self, mask: np.ndarray, P: np.ndarray) -> _Constants:
+    def _constants(self, mask: np.ndarray, P: np.ndarray) -> FixedGains:
         """Gains of a correction of the rows ``mask`` from the prior covariance P."""
         full = bool(mask.all())
         idx = None if full else np.flatnonzero(mask)
@@ -153,25 +130,13 @@ class KalmanFilter(ModelBasedEstimator):
             S = Cs @ P @ Cs.T + Rs
             S = sym(S)
             M = np.zeros((self.n, int(mask.sum())))
-            return _Constants(idx, self._A, self._B, self._C, self._D, M, K, S, inverse_spd(S), P, P)
+            return FixedGains(idx, self._A, self._B, self._C, self._D, M, K, S, inverse_spd(S), P, P)
         Ns = self._N[:, mask] if self._corr else None
         c = joseph_correct(np.zeros(self.n), P, np.zeros(int(mask.sum())), Cs, Rs, Ns, self._Q, self._eye)
         Kp = self._A @ c.M
         if Ns is not None:
             Kp = Kp + self._G @ (Ns @ c.S_inv)
-        return _Constants(idx, self._A, self._B, self._C, self._D, c.M, Kp, c.S, c.S_inv, c.P, P)
-
-    def _fast_constants(self, mask_key: bytes | None, mask: np.ndarray) -> _Constants | None:
-        """Constants for a fast step, or None when the covariance is still moving."""
-        if self._P_fixed is not None:
-            key = mask_key if mask_key is not None else b"all"
-            c = self._cache.get(key)
-            if c is None:
-                c = self._cache[key] = self._constants(mask, self._P_fixed)
-            return c
-        if mask_key is None and self._frozen is not None:
-            return self._frozen
-        return None
+        return FixedGains(idx, self._A, self._B, self._C, self._D, c.M, Kp, c.S, c.S_inv, c.P, P)
 
     # -- interface -----------------------------------------------------------------------
     def reset(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
@@ -179,9 +144,12 @@ class KalmanFilter(ModelBasedEstimator):
         fixed = self._P_fixed is not None   # a steady filter keeps its design's covariance
         self._x, P = self._initial_state(x0, None if fixed else P0)
         self._P = self._P_fixed if fixed else P
-        self._pending: tuple | None = None
-        # steady mode: the full-measurement constants are "frozen" from the start (hot path of step)
-        self._frozen: _Constants | None = None if self._P_fixed is None else self._fast_constants(None, self._all)
+        self._pending: PendingUpdate | None = None
+        # the constant gains of a full measurement: the steady mode has them from the start, the
+        # time-varying ones once frozen (the hot path of step)
+        self._frozen: FixedGains | None = None
+        if fixed:
+            self._frozen = self._mode.fixed_gains(self, self._all, None)
         self._P_last_prior: np.ndarray | None = None
         self._still = 0
 
@@ -211,7 +179,9 @@ class KalmanFilter(ModelBasedEstimator):
         return self._correct(y, u, mask, key)
 
     def _correct(self, y: np.ndarray, u: np.ndarray, mask: np.ndarray, key: bytes | None) -> StepResult:
-        joseph = key is None and self._P_fixed is None and self._frozen is None and not self.use_model_gain
+        """Correction with the rows ``mask`` of ``y`` (``key`` None: every row): the constant gains when the
+        mode has them, else the mode's own correction; its time update is left to :meth:`predict`."""
+        joseph = key is None and self._frozen is None and self._joseph_ok
         if joseph:   # full time-varying correction: its S is the output's S
             y_pred, S_full = self._y(self._x, u), None
         else:
@@ -228,33 +198,16 @@ class KalmanFilter(ModelBasedEstimator):
             e = (y - y_pred)[mask]
             innovation = np.full(self.p, np.nan)
             innovation[mask] = e
-        c = None if joseph else self._fast_constants(key, mask)
-        if c is None and self.use_model_gain:   # time-varying covariance of the fixed model gain
-            Cs = self._C if key is None else self._C[mask]
-            Rs = self._R if key is None else self._R[np.ix_(mask, mask)]
-            S = Cs.dot(self._P).dot(Cs.T) + Rs
-            Si = inverse_spd(sym(S))
-            x_c, P_c = self._x, self._P
-            nis = float(e.dot(Si.dot(e)))
-            K = self.system.K if key is None else self.system.K[:, mask]
-            self._pending = ("gain", K.dot(e), mask)
-        elif c is not None:
+        c = None if joseph else self._mode.fixed_gains(self, mask, key)
+        if c is None:
+            x_c, P_c, nis, self._pending, S = self._mode.correct(self, e, mask, key)
+            if S_full is None:
+                S_full = S
+        else:
             x_c = self._x + c.M.dot(e)
             P_c = c.P_post
             nis = float(e.dot(c.S_inv.dot(e)))
-            if self.use_model_gain:
-                self._pending = ("gain", c.Kp.dot(e), mask)
-            else:
-                self._pending = ("fixed", (c.Kp - self._A.dot(c.M)).dot(e))
-        else:
-            Cs = self._C[mask] if key is not None else self._C
-            Rs = self._R[np.ix_(mask, mask)] if key is not None else self._R
-            Ns = (self._N[:, mask] if key is not None else self._N) if self._corr else None
-            corr = joseph_correct(self._x, self._P, e, Cs, Rs, Ns, self._Q, self._eye)
-            x_c, P_c, nis = corr.x, corr.P, corr.nis
-            self._pending = ("joseph", corr, key is None)
-            if S_full is None:
-                S_full = corr.S
+            self._pending = PendingUpdate(c.Kw.dot(e), mask, key is None, c)
         y_corr = self._y(x_c, u)
         self._x, self._P = x_c, P_c
         return StepResult(y_pred=y_pred, innovation=innovation, S=S_full, nis=nis, n_measured=q,
@@ -266,32 +219,9 @@ class KalmanFilter(ModelBasedEstimator):
         pend, self._pending = self._pending, None
         x_next = self._A.dot(self._x)
         x_next += self._B.dot(u)
-        full_correction = False
-        if pend is None:
-            P_next = None if self._P_fixed is not None else predict_covariance(self._A, self._P, self._G, self._GQG)
-        elif pend[0] == "fixed":
-            x_next += pend[1]
-            P_next = None if self._P_fixed is not None else self._frozen.P_prior
-            full_correction = True
-        elif pend[0] == "gain":
-            x_next += pend[1]
-            if self._P_fixed is None:
-                gkey = pend[2].tobytes()
-                terms = self._gain_terms.get(gkey)
-                if terms is None:
-                    terms = self._gain_terms[gkey] = self._fixed_gain_terms(pend[2])
-                F, Qp = terms
-                P_next = F.dot(self._P).dot(F.T) + Qp
-                P_next = sym(P_next)
-                full_correction = bool(pend[2].all())
-            else:
-                P_next = None
-        else:
-            corr = pend[1]
-            if corr.w_hat is not None:
-                x_next += self._G.dot(corr.w_hat)
-            P_next = predict_covariance(self._A, self._P, self._G, self._GQG, corr.X, corr.Qw)
-            full_correction = pend[2]
+        if pend is not None and pend.x_shift is not None:
+            x_next += pend.x_shift
+        P_next, full_correction = self._mode.predict_covariance(self, pend)
         self._x = x_next
         if P_next is None:
             self._P = self._P_fixed
@@ -324,29 +254,34 @@ class KalmanFilter(ModelBasedEstimator):
             self.reset_diverged()
 
     def step(self, u: np.ndarray | None, y: np.ndarray | None) -> StepResult:
-        """``Estimator.step`` with a fused fast path once the gains are constant (same numbers)."""
+        """``Estimator.step``: with constant gains (steady, or frozen) and every output measured, one
+        matrix-vector product; else the mode's full step, or ``correct`` + ``predict`` (same numbers)."""
         if type(u) is np.ndarray and u.dtype == np.float64 and u.shape == self._u_shape \
                 and math.isfinite(sum(u.tolist())):
             self._u_last = u           # Estimator.clean_input's fast path, inlined
         else:
             u = self.clean_input(u)
         if y is None:
-            return self._step_no_measurement(u)
+            y_pred, S = self.output(u)
+            result = StepResult(y_pred=y_pred, innovation=self._nan_p.copy(), S=S, nis=float("nan"), n_measured=0,
+                                y_corr=y_pred, x=self._x, P=self._P, corrected=False)
+            self.predict(u)
+            return result
         if type(y) is not np.ndarray or y.dtype != np.float64 or y.shape != self._y_shape:
             y = np.asarray(y, dtype=float).reshape(self.p)
         if self._pending is None and math.isfinite(sum(y.tolist())):
-            c = self._frozen                                 # hot path: converged, full measurement
-            if c is None and self._joseph_ok:
-                return self._riccati_step(u, y)
+            c = self._frozen                                 # hot path: constant gains, full measurement
+            if c is None:
+                return self._mode.full_step(self, u, y)
         else:
-            c = None
-        if c is None:
             mask, key = self._measure(y)
-            c = self._fast_constants(key, mask) if self._pending is None and mask.any() else None
-        if c is None:
-            result = self._correct(y, u, mask, key)
-            self.predict(u)
-            return result
+            c = self._mode.fixed_gains(self, mask, key) if self._pending is None and mask.any() else None
+            if c is None:
+                result = self._correct(y, u, mask, key)
+                self.predict(u)
+                return result
+        # the constant gains c: correction and time update in one product (kalman_modes.FixedGains),
+        # written here rather than in a method of its own because it is the whole step
         z, nm = c.z, self.n + self.m
         z[:self.n] = self._x
         z[self.n:nm] = u
@@ -371,24 +306,6 @@ class KalmanFilter(ModelBasedEstimator):
             self._guard()
         return StepResult(out[i4:], innovation, S, nis, i4 - i3, out[i2:i3], out[:i1], c.P_post, True)
 
-    def _riccati_step(self, u: np.ndarray, y: np.ndarray) -> StepResult:
-        """Time-varying step with every output measured: :class:`JosephStep` (the numbers of
-        ``correct`` + ``predict``)."""
-        result, self._x, P_next, finite = self._joseph.step(self._x, self._P, u, y)
-        if self.freeze_tol > 0.0:
-            self._update_freeze(P_next, True)
-        self._P = P_next
-        if not finite:
-            self.reset_diverged()
-        return result
-
-    def _step_no_measurement(self, u: np.ndarray) -> StepResult:
-        y_pred, S = self.output(u)
-        result = StepResult(y_pred=y_pred, innovation=self._nan_p.copy(), S=S, nis=float("nan"), n_measured=0,
-                            y_corr=y_pred, x=self._x, P=self._P, corrected=False)
-        self.predict(u)
-        return result
-
     def forecast(self, u: np.ndarray, horizon: int) -> np.ndarray:
         """y for the next ``horizon`` steps (horizon, p) from the held state, ``u`` (m,) held or (horizon, m).
 
@@ -398,11 +315,8 @@ class KalmanFilter(ModelBasedEstimator):
         U = forecast_inputs(u, horizon, self.m)
         x = self._x.copy()
         if self._pending is not None:
-            kind = self._pending[0]
             x = self._A @ x + self._B @ U[0]
-            if kind in ("fixed", "gain"):
-                x += self._pending[1]
-            elif self._pending[1].w_hat is not None:
-                x += self._G @ self._pending[1].w_hat
+            if self._pending.x_shift is not None:
+                x += self._pending.x_shift
         return linear_forecast(self._A, self._B, self._C, self._D, x, U[:horizon])
 
