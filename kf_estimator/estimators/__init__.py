@@ -1,4 +1,5 @@
 """The estimator stage: online filters sharing one interface (no rclpy here)."""
+from . import armax_tvkf as _armax_tvkf  # noqa: F401  (registers the "armax" kind in ESTIMATORS)
 from .base import Estimator, HealthCounters, StepResult
 from .design import SteadyStateDesign, care_design, dare_design, model_design
 from .ekf import ExtendedKalmanFilter
@@ -7,10 +8,23 @@ from .kalman import KalmanFilter
 from .multirate import Trace, is_correction_step, run
 from .particle import ParticleFilter
 from .ukf import UnscentedKalmanFilter
-from . import armax_tvkf as _armax_tvkf  # noqa: F401,E402  (registers the "armax" kind in ESTIMATORS)
 
 __all__ = [
-    "ESTIMATORS", "Estimator", "ExtendedKalmanFilter", "HealthCounters", "KalmanFilter", "ParticleFilter",
-    "StepResult", "SteadyStateDesign", "Trace", "UnscentedKalmanFilter", "build_estimator", "care_design",
-    "dare_design", "is_correction_step", "model_design", "register_estimator", "run",
+    "ESTIMATORS",
+    "Estimator",
+    "ExtendedKalmanFilter",
+    "HealthCounters",
+    "KalmanFilter",
+    "ParticleFilter",
+    "SteadyStateDesign",
+    "StepResult",
+    "Trace",
+    "UnscentedKalmanFilter",
+    "build_estimator",
+    "care_design",
+    "dare_design",
+    "is_correction_step",
+    "model_design",
+    "register_estimator",
+    "run",
 ]

@@ -61,8 +61,9 @@ Cost per update O(d^2 + nc d), d = na + sum(nb) + nc, with all work arrays preal
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -106,7 +107,7 @@ class ArmaxOrders:
     nk: tuple[int, ...]
 
     @classmethod
-    def parse(cls, orders: Any, m: int | None = None) -> "ArmaxOrders":
+    def parse(cls, orders: Any, m: int | None = None) -> ArmaxOrders:
         """From ``[na, nb, nc, nk]`` (nb/nk scalars or lists of one per input); ``m`` inputs if known.
 
         Raises ArmaxConfigError for negative orders, nk < 0, or no parameter at all.

@@ -38,13 +38,12 @@ from typing import Any
 
 import numpy as np
 
-from .armax_rls import (DEFAULT_C_RADIUS, DEFAULT_FORGETTING, ArmaxConfigError, ArmaxOrders,
-                        RecursiveArmax)
 from ..model.statespace import Parameter, StateSpaceModel
+from .armax_rls import DEFAULT_C_RADIUS, DEFAULT_FORGETTING, ArmaxConfigError, ArmaxOrders, RecursiveArmax
 from .base import Estimator, StepResult
-from .gaussian import joseph_correct, predict_covariance
 from .common import as_matrix, as_vector, check_psd, forecast_inputs
 from .factory import register_estimator
+from .gaussian import joseph_correct, predict_covariance
 
 DEFAULT_WINDOW = 100
 
@@ -70,7 +69,7 @@ class ObserverCanonical:
 
     def fill(self, theta: np.ndarray) -> None:
         """Write the matrices of parameter vector ``theta`` (d,) = [a, b (per input), c]."""
-        o, n, a = self.orders, self.n, self._a
+        o, a = self.orders, self._a
         a[:] = 0.0
         a[:o.na] = theta[:o.na]
         self.A[:, 0] = -a
@@ -241,7 +240,7 @@ class ArmaxTVKF(Estimator):
         if not (np.all(np.isfinite(self._x)) and np.all(np.isfinite(self._P))):
             self.reset_diverged()
 
-    # -- divergence guard (issue 8) ----------------------------------------------------------
+    # -- divergence guard ------------------------------------------------------------------
     def _guarded_rls_update(self, u: np.ndarray) -> bool:
         """The RLS update with (u(k), y(k)); False (and the estimator reset, counted) when it diverged.
 
@@ -354,7 +353,7 @@ def armax_from_polynomial(polynomial: dict[str, Any], orders: Any = None) -> tup
     if len(nk_file) == 1:
         nk_file = nk_file * B.shape[0]
     if orders is None:
-        nb = [int(len(np.trim_zeros(row, "b"))) - nk for row, nk in zip(B, nk_file)]
+        nb = [len(np.trim_zeros(row, "b")) - nk for row, nk in zip(B, nk_file)]
         orders = [len(A) - 1, nb, len(C) - 1, nk_file]
     o = orders if isinstance(orders, ArmaxOrders) else ArmaxOrders.parse(orders, B.shape[0])
     if o.m != B.shape[0]:

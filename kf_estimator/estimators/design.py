@@ -81,7 +81,7 @@ def dare_design(A: np.ndarray, C: np.ndarray, G: np.ndarray, Q: np.ndarray, R: n
     obs, reach = rank_checks(A, C, G, Q)
     try:
         P, _, _ = control.dare(A.T, C.T, sym(G @ Q @ G.T), sym(R), S=G @ N)
-    except Exception as exc:  # python-control raises several types (ControlArgument, ValueError, LinAlgError)
+    except Exception as exc:  # noqa: BLE001  (python-control raises ControlArgument, ValueError, LinAlgError)
         raise EstimatorConfigError(
             f"steady-state design failed: the DARE has no stabilising solution ({exc}); "
             f"observability rank {obs}/{n}, reachability rank of (A, G Q^1/2) {reach}/{n}"
@@ -107,7 +107,7 @@ def care_design(A: np.ndarray, C: np.ndarray, G: np.ndarray, Q: np.ndarray, R: n
     obs, reach = rank_checks(A, C, G, Q)
     try:
         P, _, _ = control.care(A.T, C.T, sym(G @ Q @ G.T), sym(R), S=G @ N)
-    except Exception as exc:  # see dare_design
+    except Exception as exc:  # noqa: BLE001  (see dare_design)
         raise EstimatorConfigError(
             f"steady-state design failed: the CARE has no stabilising solution ({exc}); "
             f"observability rank {obs}/{n}, reachability rank of (A, G Q^1/2) {reach}/{n}"

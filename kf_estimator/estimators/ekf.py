@@ -13,7 +13,7 @@ linear model the KF's :class:`~kf_estimator.estimators.gaussian.JosephStep`), th
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

@@ -7,8 +7,9 @@ matrix, in the model's own domain), ``x0``, ``P0``.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 from ..model.statespace import StateSpaceModel
 from .base import Estimator, EstimatorConfigError

@@ -17,9 +17,9 @@ entry was gated for ``max_consecutive`` corrections in a row has lost its measur
 never accept one again) and is reset like a divergence (``health.extra["gate_resets"]``).
 
 The first ``warmup`` corrections after a start or reset (default: one window) are not judged:
-a filter started from a prior inconsistent with the data (x0 = 0 on a system in motion: NIS in
-the thousands for a few dozen steps, measured on the recursive ARMAX filter on the robot-arm
-validation bag) is converging, not diverging, and resetting it would only restart that transient.
+a filter started from a prior inconsistent with the data (x0 = 0 on a system in motion gives a
+NIS in the thousands for dozens of steps) is converging, not diverging, and resetting it would
+only restart that transient.
 """
 from __future__ import annotations
 

@@ -39,14 +39,13 @@ import math
 import numpy as np
 from scipy.linalg import solve_discrete_lyapunov
 
-from ..linalg import inverse_spd, readonly, sym
+from ..linalg import inverse_spd, sym
 from ..model.statespace import StateSpaceModel
 from .base import EstimatorConfigError, StepResult
 from .common import ModelBasedEstimator, forecast_inputs, linear_forecast
 from .design import SteadyStateDesign, dare_design
 from .gaussian import JosephStep, joseph_correct
 from .kalman_modes import FixedGains, ModelGain, PendingUpdate, SteadyState, TimeVarying
-
 
 #: consecutive converged steps before the time-varying gains are frozen
 FREEZE_STEPS = 20
@@ -123,7 +122,6 @@ class KalmanFilter(ModelBasedEstimator):
         full = bool(mask.all())
         idx = None if full else np.flatnonzero(mask)
         Cs = self._C if full else self._C[mask]
-        Ds = self._D if full else self._D[mask]
         Rs = self._R if full else self._R[np.ix_(mask, mask)]
         if self.use_model_gain:
             K = self.system.K[:, mask]

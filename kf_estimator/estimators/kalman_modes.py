@@ -45,7 +45,7 @@ class FixedGains:
     x(k|k) = x + M e: x(k+1|k) = A x(k|k) + B u + Kw e.
     """
 
-    __slots__ = ("idx", "M", "Kp", "Kw", "WH", "z", "S", "S_inv", "P_post", "P_prior", "sinv11", "cuts")
+    __slots__ = ("Kp", "Kw", "M", "P_post", "P_prior", "S", "S_inv", "WH", "cuts", "idx", "sinv11", "z")
 
     def __init__(self, idx: np.ndarray | None, A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray,
                  M: np.ndarray, Kp: np.ndarray, S: np.ndarray, S_inv: np.ndarray,

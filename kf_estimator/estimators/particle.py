@@ -73,7 +73,7 @@ sampled linear model. Rs must be positive definite.
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 

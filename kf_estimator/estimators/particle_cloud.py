@@ -114,8 +114,19 @@ class CloudState:
     ``restarted``         the divergence guard reset the filter inside this step's correction.
     """
 
-    __slots__ = ("particles", "draw", "draw_gain", "buffer", "noise_key", "pending_mask", "pending_V",
-                 "pending_mean_map", "pending_AX", "moments", "restarted")
+    __slots__ = (
+        "buffer",
+        "draw",
+        "draw_gain",
+        "moments",
+        "noise_key",
+        "particles",
+        "pending_AX",
+        "pending_V",
+        "pending_mask",
+        "pending_mean_map",
+        "restarted",
+    )
 
     def __init__(self, particles: np.ndarray) -> None:
         self.particles = particles

@@ -25,7 +25,7 @@ cross covariance ``-M N'`` with x(k|k)); the time update then propagates sigma p
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -86,10 +86,10 @@ class UnscentedKalmanFilter(ModelBasedEstimator):
         if not alpha > 0:
             raise EstimatorConfigError(f"option 'alpha': expected a number > 0, found {alpha!r}")
         self.alpha, self.beta, self.kappa = float(alpha), float(beta), float(kappa)
-        n, A, B, C, D, G = self.n, sys.A, sys.B, sys.C, sys.D, sys.G
+        n, A, C, G = self.n, sys.A, sys.C, sys.G
         # _f / _h: points (k, n) -> (k, n) / (k, p); _fz: points of z = [x; w] (k, n + g) -> f(x, u) + G w.
         # The default linear ones need no reshaping, and _fz is then one product with [A G]'. (ndarray.dot
-        # throughout the step: half the call cost of @ on these small arrays.)
+        # throughout the step: its call overhead is below that of @, which dominates on these small arrays.)
         # They are bound methods (as cheap to call as closures, and they pickle and deep-copy with the
         # filter: a UKF pickles whenever the user's functions do).
         self._At, self._AGt, self._Ct, self._Gt = A.T, np.hstack([A, G]).T, C.T, G.T
