@@ -5,8 +5,16 @@ import numpy as np
 import pytest
 import scipy.linalg
 
-from kf_estimator.linalg import (inverse_spd, psd_sqrt, readonly, readonly_view, reduced_factor, robust_sqrt, sym,
-                                 sym_inplace)
+from kf_estimator.linalg import (
+    inverse_spd,
+    psd_sqrt,
+    readonly,
+    readonly_view,
+    reduced_factor,
+    robust_sqrt,
+    sym,
+    sym_inplace,
+)
 
 
 def _spd(k: int, seed: int, rank: int | None = None) -> np.ndarray:
