@@ -102,7 +102,7 @@ class TimeVarying:
         Ns = (kf._N if key is None else kf._N[:, mask]) if kf._corr else None
         corr = joseph_correct(kf._x, kf._P, e, Cs, Rs, Ns, kf._Q, kf._eye)
         shift = None if corr.w_hat is None else kf._G.dot(corr.w_hat)
-        return (corr.x, corr.P, corr.nis, PendingUpdate(shift, mask, key is None, correction=corr), corr.S)
+        return (corr.x, corr.P, corr.nis, PendingUpdate(shift, mask, key is None, None, corr), corr.S)
 
     def predict_covariance(self, kf: KalmanFilter, pend: PendingUpdate | None) -> tuple[np.ndarray, bool]:
         """(P(k+1|k), whether it follows a correction of every output)."""
