@@ -120,13 +120,15 @@ class ArmaxOrders:
         if m is None:
             sizes = {len(x) for x in (nb_raw, nk_raw) if isinstance(x, (list, tuple, np.ndarray))}
             if len(sizes) > 1:
-                raise ArmaxConfigError(f"'orders': nb and nk must have one entry per input, found {nb_raw!r} and {nk_raw!r}")
+                raise ArmaxConfigError(
+                    f"'orders': nb and nk must have one entry per input, found {nb_raw!r} and {nk_raw!r}")
             m = sizes.pop() if sizes else 1
         nb = _per_input("orders.nb", nb_raw, m, 0)
         nk = _per_input("orders.nk", nk_raw, m, 0)
         if na + sum(nb) + nc == 0:
             raise ArmaxConfigError(
-                f"'orders': na + nb + nc must be >= 1 (the regressor would be empty and singular), found {list(orders)!r}")
+                f"'orders': na + nb + nc must be >= 1 (the regressor would be empty and singular), "
+                f"found {list(orders)!r}")
         return cls(na=na, nb=nb, nc=nc, nk=nk)
 
     @property
@@ -177,7 +179,8 @@ def project_monic_stable(c: np.ndarray, radius: float = DEFAULT_C_RADIUS) -> np.
 def _vector(key: str, value: Any, d: int) -> np.ndarray:
     arr = np.asarray(value, dtype=float).reshape(-1) if value is not None else np.zeros(d)
     if arr.shape != (d,) or not np.all(np.isfinite(arr)):
-        raise ArmaxConfigError(f"'{key}': expected {d} finite numbers (theta order a, b, c), found {np.asarray(value).tolist()!r}")
+        raise ArmaxConfigError(
+            f"'{key}': expected {d} finite numbers (theta order a, b, c), found {np.asarray(value).tolist()!r}")
     return arr.copy()
 
 

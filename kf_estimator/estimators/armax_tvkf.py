@@ -341,7 +341,8 @@ def armax_from_polynomial(polynomial: dict[str, Any], orders: Any = None) -> tup
     for key in ("D", "F"):
         other = np.trim_zeros(np.asarray(polynomial.get(key, [1.0]), dtype=float).reshape(-1)[1:], "b")
         if other.size:
-            raise ArmaxConfigError(f"model 'polynomial.{key}': an ARMAX model needs {key} = 1, found {polynomial[key]!r}")
+            raise ArmaxConfigError(
+                f"model 'polynomial.{key}': an ARMAX model needs {key} = 1, found {polynomial[key]!r}")
     A = _poly_coefficients("A", polynomial["A"])[0]
     B = _poly_coefficients("B", polynomial["B"])
     C = _poly_coefficients("C", polynomial.get("C", [1.0]))[0]
@@ -373,7 +374,8 @@ def armax_from_polynomial(polynomial: dict[str, Any], orders: Any = None) -> tup
     for j, (nb, nk) in enumerate(zip(o.nb, o.nk)):
         row = B[j]
         if np.any(row[:nk] != 0.0):
-            raise ArmaxConfigError(f"model 'polynomial.B': the first nk = {nk} coefficients must be 0, found {row[:nk].tolist()}")
+            raise ArmaxConfigError(
+                f"model 'polynomial.B': the first nk = {nk} coefficients must be 0, found {row[:nk].tolist()}")
         parts.append(take("B", row[nk:], nb))
     parts.append(take("C", C[1:], o.nc))
     return o, np.concatenate(parts)
@@ -416,7 +418,8 @@ def build_armax(model: StateSpaceModel | None, prediction_period: float | None =
     if orders is None:
         raise ArmaxConfigError("'orders': expected [na, nb, nc, nk] (no ARMAX polynomial to take them from)")
     if prediction_period is None:
-        raise ArmaxConfigError("'prediction_period': expected the ARMAX sample time in seconds (no model to take it from)")
+        raise ArmaxConfigError(
+            "'prediction_period': expected the ARMAX sample time in seconds (no model to take it from)")
     return ArmaxTVKF(orders, float(prediction_period), forgetting_factor=forgetting_factor,
                      initial_parameters=initial_parameters, initial_covariance=initial_covariance,
                      variance_window=variance_window,

@@ -68,7 +68,8 @@ def as_matrix(key: str, value: object, rows: int, cols: int) -> np.ndarray:
     try:
         a = np.asarray(value, dtype=float)
     except (TypeError, ValueError):
-        raise EstimatorConfigError(f"option '{key}': expected a {rows} x {cols} matrix of numbers, found {value!r:.80}") from None
+        raise EstimatorConfigError(
+            f"option '{key}': expected a {rows} x {cols} matrix of numbers, found {value!r:.80}") from None
     if a.ndim == 0 and rows == cols == 1:
         a = a.reshape(1, 1)
     elif a.ndim == 1 and rows == cols and a.size == rows:

@@ -6,7 +6,8 @@ that sum is FAR outside its band: above both ``chi2.isf(false_alarm, D)`` (defau
 one false alarm per 10^9 windows on a correct model) and ``factor * D`` (default 100: a mean NIS
 a hundred times its expected value of 1, so the transient after a reset or a mis-tuned
 filter - reported, not reset, by the node's NIS band - does not trigger it): a state that is
-finite but far off (e.g. after a huge input) and no longer pulled back by the measurements. :func:`guarded_step` then resets the
+finite but far off (e.g. after a huge input) and no longer pulled back by the measurements.
+:func:`guarded_step` then resets the
 estimator and counts it in ``health.resets`` and ``health.extra["nis_resets"]``. (A
 non-finite state is each estimator's own guard; this one covers the finite divergence.)
 
@@ -115,7 +116,8 @@ class MahalanobisGate:
             raise EstimatorConfigError(f"Mahalanobis gate threshold: expected a finite number > 0 (squared sigmas), "
                              f"found {threshold!r}")
         if max_consecutive < 1:
-            raise EstimatorConfigError(f"Mahalanobis gate max_consecutive: expected an integer >= 1, found {max_consecutive!r}")
+            raise EstimatorConfigError(
+                f"Mahalanobis gate max_consecutive: expected an integer >= 1, found {max_consecutive!r}")
         self.threshold = float(threshold)
         self.max_consecutive = int(max_consecutive)
         self._streak = 0

@@ -24,8 +24,10 @@ def is_correction_step(k: int, correction_every: int = 1) -> bool:
 
 def check_correction_every(correction_every: object) -> int:
     """``correction_every`` as an int >= 1, else ValueError naming it."""
-    if isinstance(correction_every, bool) or not isinstance(correction_every, (int, np.integer)) or correction_every < 1:
-        raise EstimatorConfigError(f"option 'correction_every': expected an integer >= 1 (steps), found {correction_every!r}")
+    if isinstance(correction_every, bool) or not isinstance(correction_every, (int, np.integer)) \
+            or correction_every < 1:
+        raise EstimatorConfigError(
+            f"option 'correction_every': expected an integer >= 1 (steps), found {correction_every!r}")
     return int(correction_every)
 
 
@@ -92,7 +94,8 @@ def run(estimator: Estimator, u: np.ndarray, y: np.ndarray, correction_every: in
     u = _record(u, m, "u")
     y = _record(y, p, "y")
     if u.shape[0] != y.shape[0]:
-        raise EstimatorConfigError(f"arguments 'u'/'y': expected the same number of steps, found {u.shape[0]} and {y.shape[0]}")
+        raise EstimatorConfigError(
+            f"arguments 'u'/'y': expected the same number of steps, found {u.shape[0]} and {y.shape[0]}")
     T = y.shape[0]
     tr = Trace(
         y_pred=np.empty((T, p)), innovation=np.empty((T, p)), S=np.empty((T, p, p)), nis=np.empty(T),

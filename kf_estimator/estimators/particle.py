@@ -1,6 +1,7 @@
 """Vectorised particle filter with Gaussian noise, log-weights, systematic resampling and the optimal proposal.
 
-Np particles (``states`` (Np, n); stored as columns (n, Np)) with log-weights; additive Gaussian noise as in the other filters
+Np particles (``states`` (Np, n); stored as columns (n, Np)) with log-weights; additive Gaussian noise as in the
+other filters
 (``x+ = f(x, u) + G w``, ``y = h(x, u) + v``, E[ww'] = Q, E[vv'] = R, E[wv'] = N). Correlated noise is
 decorrelated per particle: after a correction with residual ``v_i = y_s - h_s(x_i, u)`` (measured
 entries s) the process noise given v_i is ``w_i ~ N(Ns Rs^-1 v_i, Q - Ns Rs^-1 Ns')`` (exact for
@@ -60,15 +61,15 @@ With the model's linear f and independent noise (N = 0) that draw is left to the
 propagates it in the same product: A (X + [L F] [V; xi]) + B u = [A | B u | A L F] [X; 1; V; xi]
 (the rows after X are reserved when the particles are predicted; the drawn particles are formed
 only if read in between). Everything deferred this way is held in one
-:class:`~kf_estimator.estimators.particle_cloud.CloudState`. With the model's linear f and h, ``forecast`` propagates the weighted
-mean (the same numbers as propagating every particle). The log-weights are kept unnormalised
-(<= 0; shifted to a maximum of 0 only when their exponentials underflow, ``MIN_WEIGHT_SUM``);
+:class:`~kf_estimator.estimators.particle_cloud.CloudState`. With the model's linear f and h,
+``forecast`` propagates the weighted mean (the same numbers as propagating every particle). The log-weights
+are kept unnormalised (<= 0; shifted to a maximum of 0 only when their exponentials underflow, ``MIN_WEIGHT_SUM``);
 ``log_weights`` subtracts the normaliser when read.
 
 Reproducible: every random number comes from ``numpy.random.Generator(numpy.random.SFC64(seed))``
 (SFC64: its normal draws are cheaper than those of the default PCG64, and the draws are a large
-part of the step); ``reset`` re-seeds. ``f``/``h`` (vectorised: X (Np, n), u (m,) -> (Np, n) / (Np, p)) default to the
-sampled linear model. Rs must be positive definite.
+part of the step); ``reset`` re-seeds. ``f``/``h`` (vectorised: X (Np, n), u (m,) -> (Np, n) / (Np, p))
+default to the sampled linear model. Rs must be positive definite.
 """
 from __future__ import annotations
 
