@@ -25,6 +25,7 @@ from ..linalg import sym
 from ..model.discretise import discretise
 from ..model.statespace import StateSpaceModel, SystemSizes
 from .base import Estimator, EstimatorConfigError
+from .design import dare_design
 
 
 @dataclass(frozen=True)
@@ -185,8 +186,6 @@ def stationary_prior(A: np.ndarray, C: np.ndarray, G: np.ndarray, Q: np.ndarray,
     the DARE, so the filter starts at the uncertainty it would settle to (an identity P0 is
     meaningless on a badly scaled model such as seed 000's, C ~ 850). ``fallback`` (usually the
     identity) when the DARE has no stabilising solution."""
-    from .design import dare_design  # design imports this module
-
     try:
         return dare_design(A, C, G, Q, R, N).P.copy()
     except (ValueError, np.linalg.LinAlgError):

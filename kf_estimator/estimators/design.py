@@ -21,6 +21,7 @@ reported as numbers (ranks out of n), together with the predictor's closed-loop 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import control
 import numpy as np
@@ -28,7 +29,9 @@ import numpy as np
 from ..linalg import psd_sqrt, robust_sqrt, sym
 from ..model.statespace import StateSpaceModel
 from .base import EstimatorConfigError
-from .common import DiscreteSystem
+
+if TYPE_CHECKING:   # common builds on this module's DARE design; the type is only annotated here
+    from .common import DiscreteSystem
 
 __all__ = ["SteadyStateDesign", "care_design", "dare_design", "model_design", "psd_sqrt", "rank_checks",
            "robust_sqrt", "system_design"]
