@@ -34,6 +34,10 @@ from typing import Any
 import numpy as np
 import yaml
 
+from ..found import found_repr
+from ..yamlio import YamlFileError, load_yaml_file
+from .limits import (MAX_INPUTS, MAX_OUTPUTS, MAX_STATES, Refusal, check_dimension, check_sample_time, to_float)
+from .limits import describe as _describe
 from .statespace import FORMAT, Parameter, Signal, StateSpaceModel
 
 REQUIRED = ("format", "name", "domain", "inputs", "outputs", "A", "B", "C", "D", "provenance")
@@ -47,18 +51,21 @@ class ModelFileError(ValueError):
     """A model file (or model) that breaks the v1 contract; the message names the key."""
 
 
-def _describe(value: Any) -> str:
-    """Short description of what was found (type and shape) for error messages."""
-    if isinstance(value, (list, tuple)):
-        if value and all(isinstance(r, (list, tuple)) for r in value):
-            widths = sorted({len(r) for r in value})
-            w = str(widths[0]) if len(widths) == 1 else "ragged " + "/".join(map(str, widths))
-            return f"a {len(value)} x {w} matrix"
-        return f"a list of {len(value)}"
-    if isinstance(value, np.ndarray):
-        return f"an array of shape {value.shape}"
-    text = repr(value)
-    return f"{type(value).__name__} {text[:60]}"
+def _number(where: str, key: str, value: Any, allow_inf: bool = False, entry: str = "") -> float:
+    """The one conversion of a model-file number (see :func:`.limits.to_float`), naming the key
+    (and the ``entry`` of a matrix, e.g. ``[0][2]``)."""
+    try:
+        return to_float(value, allow_inf)
+    except Refusal as exc:
+        raise ModelFileError(f"{where}: key '{key}'{' entry ' + entry if entry else ''}: {exc}") from None
+
+
+def _bounded(where: str, key: str, count: int, bound: int, what: str) -> None:
+    """Refuse a dimension over its bound (see :mod:`.limits`), naming the key."""
+    try:
+        check_dimension(count, bound, what)
+    except Refusal as exc:
+        raise ModelFileError(f"{where}: key '{key}': {exc}") from None
 
 
 def _matrix(where: str, key: str, value: Any, rows: int | None, cols: int | None) -> np.ndarray:
@@ -84,13 +91,11 @@ def _matrix(where: str, key: str, value: Any, rows: int | None, cols: int | None
     found_r, found_c = len(value), widths.pop()
     if (rows is not None and found_r != rows) or (cols is not None and found_c != cols and not (cols == 0 and found_c == 0)):
         raise ModelFileError(f"{where}: key '{key}': expected a {want} matrix, found {found_r} x {found_c}")
+    out = np.empty((found_r, found_c))
     for i, row in enumerate(value):
         for j, x in enumerate(row):
-            if isinstance(x, bool) or not isinstance(x, (int, float, np.floating, np.integer)):
-                raise ModelFileError(f"{where}: key '{key}': entry [{i}][{j}] must be a number, found {_describe(x)}")
-            if not math.isfinite(float(x)):
-                raise ModelFileError(f"{where}: key '{key}': entry [{i}][{j}] must be finite, found {x}")
-    return np.array(value, dtype=float).reshape(found_r, found_c)
+            out[i, j] = x if type(x) is float and math.isfinite(x) else _number(where, key, x, entry=f"[{i}][{j}]")
+    return out
 
 
 def _vector(where: str, key: str, value: Any, length: int) -> np.ndarray:
@@ -126,7 +131,7 @@ def _signals(where: str, key: str, value: Any) -> list[Signal]:
             raise ModelFileError(f"{where}: key '{key}[{i}]': expected a mapping with a non-empty string 'name', found {_describe(item)}")
         unknown = set(item) - {"name", "unit"}
         if unknown:
-            raise ModelFileError(f"{where}: key '{key}[{i}]': unknown keys {sorted(unknown)} (allowed: name, unit)")
+            raise ModelFileError(f"{where}: key '{key}[{i}]': unknown keys {found_repr(sorted(unknown))} (allowed: name, unit)")
         unit = item.get("unit", "")
         if unit is None:
             unit = ""
@@ -135,7 +140,7 @@ def _signals(where: str, key: str, value: Any) -> list[Signal]:
         out.append(Signal(item["name"], unit))
     names = [s.name for s in out]
     if len(set(names)) != len(names):
-        raise ModelFileError(f"{where}: key '{key}': names must be unique, found {names}")
+        raise ModelFileError(f"{where}: key '{key}': names must be unique, found {found_repr(names)}")
     return out
 
 
@@ -149,21 +154,13 @@ def _parameters(where: str, value: Any) -> list[Parameter]:
             raise ModelFileError(f"{where}: key '{k}': expected a mapping {{name, value, std, min, max, fixed}}, found {_describe(item)}")
         unknown = set(item) - PARAMETER_KEYS
         if unknown:
-            raise ModelFileError(f"{where}: key '{k}': unknown keys {sorted(unknown)} (allowed: {sorted(PARAMETER_KEYS)})")
+            raise ModelFileError(f"{where}: key '{k}': unknown keys {found_repr(sorted(unknown))} (allowed: {sorted(PARAMETER_KEYS)})")
         if not isinstance(item.get("name"), str):
             raise ModelFileError(f"{where}: key '{k}.name': expected a string, found {_describe(item.get('name'))}")
 
         def num(field: str, default: float | None, allow_inf: bool) -> float | None:
             x = item.get(field, default)
-            if x is None:
-                return None
-            if isinstance(x, str) and allow_inf and x.strip().lower() in ("inf", "+inf", "-inf", ".inf", "-.inf"):
-                x = float(x.replace(".", ""))
-            if isinstance(x, bool) or not isinstance(x, (int, float)):
-                raise ModelFileError(f"{where}: key '{k}.{field}': expected a number, found {_describe(x)}")
-            if math.isnan(x) or (not allow_inf and math.isinf(x)):
-                raise ModelFileError(f"{where}: key '{k}.{field}': expected a finite number, found {x}")
-            return float(x)
+            return None if x is None else _number(where, f"{k}.{field}", x, allow_inf)
 
         if "value" not in item:
             raise ModelFileError(f"{where}: key '{k}.value': missing (expected a number)")
@@ -191,27 +188,32 @@ def model_from_dict(doc: Any, where: str = "model") -> StateSpaceModel:
         raise ModelFileError(f"{where}: expected a YAML mapping at the top level, found {_describe(doc)}")
     unknown = sorted(set(map(str, doc)) - ALLOWED)
     if unknown:
-        raise ModelFileError(f"{where}: unknown top-level keys {unknown}; put extra data under 'extra' or 'provenance' (allowed: {sorted(ALLOWED)})")
+        raise ModelFileError(f"{where}: unknown top-level keys {found_repr(unknown)}; put extra data under 'extra' or 'provenance' (allowed: {sorted(ALLOWED)})")
     for key in REQUIRED:
         if key not in doc:
             raise ModelFileError(f"{where}: key '{key}': missing (required keys: {list(REQUIRED)})")
     if doc["format"] != FORMAT:
-        raise ModelFileError(f"{where}: key 'format': expected '{FORMAT}', found {doc['format']!r}")
+        raise ModelFileError(f"{where}: key 'format': expected '{FORMAT}', found {found_repr(doc['format'])}")
     if not isinstance(doc["name"], str) or not doc["name"]:
         raise ModelFileError(f"{where}: key 'name': expected a non-empty string, found {_describe(doc['name'])}")
     domain = doc["domain"]
     if domain not in ("discrete", "continuous"):
-        raise ModelFileError(f"{where}: key 'domain': expected 'discrete' or 'continuous', found {domain!r}")
+        raise ModelFileError(f"{where}: key 'domain': expected 'discrete' or 'continuous', found {found_repr(domain)}")
     Ts = doc.get("Ts")
     if domain == "discrete":
-        if isinstance(Ts, bool) or not isinstance(Ts, (int, float)) or not math.isfinite(Ts) or Ts <= 0:
-            raise ModelFileError(f"{where}: key 'Ts': a discrete model needs a sample time > 0 in seconds, found {Ts!r}")
-        Ts = float(Ts)
+        try:
+            Ts = check_sample_time(Ts)
+        except Refusal as exc:
+            raise ModelFileError(f"{where}: key 'Ts': {exc}") from None
     elif Ts is not None:
-        raise ModelFileError(f"{where}: key 'Ts': a continuous model has no sample time (omit it or set null), found {Ts!r}")
+        raise ModelFileError(f"{where}: key 'Ts': a continuous model has no sample time (omit it or set null), found {found_repr(Ts)}")
     inputs = _signals(where, "inputs", doc["inputs"])
     outputs = _signals(where, "outputs", doc["outputs"])
     m, p = len(inputs), len(outputs)
+    _bounded(where, "inputs", m, MAX_INPUTS, "inputs")
+    _bounded(where, "outputs", p, MAX_OUTPUTS, "outputs")
+    if isinstance(doc["A"], (list, tuple)):   # before any matrix is converted: the bound is about time
+        _bounded(where, "A", len(doc["A"]), MAX_STATES, "states (rows of A)")
     A = _matrix(where, "A", doc["A"], None, None)
     n = A.shape[0]
     if A.shape != (n, n) or n == 0:
@@ -269,14 +271,9 @@ def load_model(path: str | os.PathLike) -> StateSpaceModel:
     """Load and validate a model file; errors name the file and the key."""
     where = f"model file {os.fspath(path)}"
     try:
-        with open(path, encoding="utf-8") as fh:
-            doc = yaml.safe_load(fh)
-    except FileNotFoundError:
-        raise ModelFileError(f"{where}: no such file") from None
-    except yaml.YAMLError as exc:
-        raise ModelFileError(f"{where}: not valid YAML: {exc}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ModelFileError(f"{where}: cannot be read: {exc}") from None
+        doc = load_yaml_file(path, "model file")
+    except YamlFileError as exc:
+        raise ModelFileError(str(exc)) from None
     return model_from_dict(doc, where)
 
 
