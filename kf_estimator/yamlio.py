@@ -30,8 +30,9 @@ from yaml.resolver import Resolver
 from .errors import KfEstimatorError
 from .found import found_repr
 
-#: largest YAML file read, in bytes (a 200-state model with dense A, Q and P0 is about 3 MB)
-MAX_BYTES = 8 * 2**20
+#: largest YAML file read, in bytes: a model at the state bound (100) with dense A, Q and P0 is about
+#: 0.8 MB, and parsing runs at about 1 MB/s
+MAX_BYTES = 4 * 2**20
 #: deepest nesting of sequences/mappings accepted (model files need 3, params files about 4)
 MAX_DEPTH = 100
 #: longest integer literal read, in digits (Python parses long integers in quadratic time)

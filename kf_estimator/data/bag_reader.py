@@ -34,7 +34,7 @@ from rosbags.rosbag2.errors import ReaderError
 from rosbags.typesys import Stores, get_typestore
 
 from .channels import Channel, field_names, parse_channel, read_channel
-from .dataset import IOData
+from .dataset import IOData, check_channel_lists
 from .errors import DataError
 
 #: an output gap (between consecutive stamps) longer than this many sample periods is refused
@@ -257,6 +257,7 @@ def read_bag(path: str | os.PathLike, inputs: Sequence[str], outputs: Sequence[s
     ``ts`` in seconds (default: median stamp spacing of the outputs); t0 is the header stamp
     of the first grid point. Names are the channels' short names, units from :data:`UNITS`.
     """
+    check_channel_lists(inputs, outputs, f"bag '{path}'")
     chans = [parse_channel(c) for c in list(inputs) + list(outputs)]
     series = read_series(path, chans)
     m = len(inputs)

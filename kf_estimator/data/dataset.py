@@ -1,10 +1,31 @@
 """Uniformly sampled input/output records: what identification and offline filtering consume."""
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Sequence
 
 import numpy as np
+
+from ..found import found_repr
+from .errors import DataError
+
+
+def check_channel_lists(inputs: Sequence[str], outputs: Sequence[str], where: str) -> None:
+    """Refuse a channel (column or ``TOPIC:FIELD``) given twice, as input and output or within one list.
+
+    ``where`` (e.g. ``"CSV 'x.csv'"``) starts the message. An estimator fed its own output as an
+    input would learn a trivial model, so this is an error, not a warning.
+    """
+    inputs, outputs = [str(c).strip() for c in inputs], [str(c).strip() for c in outputs]
+    both = sorted(set(inputs) & set(outputs))
+    if both:
+        raise DataError(f"{where}: channel {found_repr(both[0])} is given as both an input and an output "
+                        "(a channel can be one or the other)")
+    for kind, names in (("input", inputs), ("output", outputs)):
+        twice = sorted(c for c, k in Counter(names).items() if k > 1)
+        if twice:
+            raise DataError(f"{where}: {kind} channel {found_repr(twice[0])} is given more than once")
 
 
 @dataclass

@@ -26,10 +26,11 @@ TS_MIN = 1e-6
 TS_MAX = 3600.0
 #: the nodes run on integer nanoseconds: rounding Ts to the grid may change it by this fraction at most
 TS_GRID_TOLERANCE = 1e-6
-#: most states: loading a dense model file and solving its Riccati equation (the nodes' start-up
-#: design) takes about a second at 200 states and grows as n^3 (about 20 s at 500)
-MAX_STATES = 200
-#: most inputs and outputs (the Riccati and gain computations grow with them as well)
+#: most states: loading a dense model file and the nodes' start-up design (rank checks and the
+#: Riccati equation) take about a second at 100 states and grow as n^3 (several seconds at 150,
+#: about ten at 200 on a two-core machine)
+MAX_STATES = 100
+#: most inputs and outputs (the design's rank checks and Riccati equation grow with them too)
 MAX_INPUTS = 100
 MAX_OUTPUTS = 100
 
