@@ -163,6 +163,44 @@ def test_looping_player_stops_on_sigterm_and_recorder_on_duration(tmp_path, shor
     assert wrote > 200 and len(read_raw(out)[JOINTS]) == wrote   # closed cleanly: all of it readable
 
 
+
+def _readable(bag: Path) -> dict[str, list[bytes]] | None:
+    """The bag's messages, or None while it cannot be opened (no metadata.yaml yet, a write under way)."""
+    try:
+        return read_raw(bag)
+    except Exception:   # noqa: BLE001 - any reader failure means "not readable now"
+        return None
+
+
+def test_recorder_killed_with_sigkill_leaves_a_readable_sqlite3_bag(tmp_path, short_bag):
+    """A recorder that received every message and is then killed (SIGKILL: no handler, no close) leaves a
+    bag rosbags opens, holding every message committed before the kill; ``--reindex`` rebuilds its
+    metadata.yaml from the database alone, with the same counts as rosbags' own metadata of the source."""
+    bag, _, _ = short_bag
+    want = read_raw(bag)
+    out = tmp_path / "killed"
+    rec = Proc("kf_estimator.tools.bag_recorder", str(out), "--topics", TORQUE, JOINTS, "--checkpoint", "0.2")
+    try:
+        play = player(str(bag), "--rate", "0", "-w", "1")
+        assert play.returncode == 0, play.stderr
+        assert sent_counts(play.stdout) == {t: len(v) for t, v in want.items()}
+        # every message committed: the bag is readable while the recorder runs (bounded wait)
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and _readable(out) != want:
+            time.sleep(0.2)
+    finally:
+        rec.p.kill()
+        rec.p.wait(10)
+    assert rec.p.returncode == -signal.SIGKILL
+    assert read_raw(out) == want, {t: len(v) for t, v in (_readable(out) or {}).items()}
+    (out / "metadata.yaml").unlink()
+    proc = subprocess.run([PY, "-m", "kf_estimator.tools.bag_recorder", "--reindex", str(out)], capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert f"{sum(map(len, want.values()))} messages on 2 topics" in proc.stdout
+    assert read_raw(out) == want
+
+
 def test_same_predictions_at_rate_1_10_and_0_and_every_message_accounted(ros_context, executor, short_bag):
     """One bag replayed at rates 1, 10 and 0 (concurrently, each remapped under its own prefix into its
     own kalman_node): identical outputs, equal to the core, and every sent message accounted for."""

@@ -1,11 +1,18 @@
 """``bag_recorder OUT [--topics T... | --all] [--duration S] [--ros-args ...]``: record a rosbag2 folder.
 
+``bag_recorder --reindex BAG`` rebuilds the metadata.yaml of an sqlite3 bag from its database.
+
 Like ``ros2 bag record``: subscribes to the topics as they appear (raw CDR, never
 deserialised), with a QoS matching their publishers (reliable when every publisher is
 reliable, else best effort; transient-local when every publisher is), and writes every
 message with its receive time (node clock) via rosbags, spun by
 :func:`~kf_estimator.nodes.executor.make_executor` (``KF_ESTIMATOR_EXECUTOR``). SIGINT/SIGTERM
 or the end of ``--duration`` close the bag cleanly. Message definitions come from rosbags' type store.
+
+The sqlite3 storage (the default) survives a kill: every ``--checkpoint`` seconds the recorder
+commits what it wrote and updates metadata.yaml (:mod:`~kf_estimator.tools.bag_index`), so a
+SIGKILL loses at most the last interval. mcap is written on close only: a killed mcap recording
+cannot be read.
 """
 from __future__ import annotations
 
@@ -15,22 +22,38 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
+from .bag_index import BagIndexError, checkpoint, reindex, start_checkpoints
 from .ros_env import init_ros, qos_to_rosbags, split_ros_args, stop_event
 
 PROG = "bag_recorder"
 SKIP_ALL = ("/rosout", "/parameter_events")
+#: seconds between two commits of an sqlite3 recording (what a kill can lose)
+CHECKPOINT_S = 0.5
 
 
 def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     """Command line (without ROS arguments)."""
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
-    p.add_argument("out", help="rosbag2 folder to create (must not exist)")
-    what = p.add_mutually_exclusive_group(required=True)
+    p.add_argument("out", nargs="?", help="rosbag2 folder to create (must not exist)")
+    p.add_argument("--reindex", metavar="BAG", help="rebuild BAG/metadata.yaml from its sqlite3 database "
+                   "(after a recorder was killed) and exit")
+    what = p.add_mutually_exclusive_group()
     what.add_argument("--topics", nargs="+", metavar="T", help="topics to record")
     what.add_argument("-a", "--all", action="store_true", help="every topic (except /rosout, /parameter_events)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
-    p.add_argument("-s", "--storage", choices=("sqlite3", "mcap"), default="sqlite3", help="storage plugin")
+    p.add_argument("-s", "--storage", choices=("sqlite3", "mcap"), default="sqlite3",
+                   help="storage plugin (sqlite3 survives a kill; mcap is written on close only)")
+    p.add_argument("--checkpoint", type=float, default=CHECKPOINT_S, metavar="S",
+                   help=f"sqlite3: commit and update metadata.yaml every S seconds (default {CHECKPOINT_S})")
     args = p.parse_args(list(argv))
+    if args.reindex is not None:
+        if args.out is not None or args.topics or args.all:
+            p.error("--reindex BAG takes no other arguments")
+        return args
+    if args.out is None or not (args.topics or args.all):
+        p.error("expected OUT and one of --topics T... / --all (or --reindex BAG)")
+    if not args.checkpoint > 0:
+        p.error(f"--checkpoint must be > 0 s, found {args.checkpoint}")
     if args.duration is not None and args.duration <= 0:
         p.error(f"--duration must be > 0 s, found {args.duration}")
     return args
@@ -40,6 +63,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Console script ``bag_recorder``; returns the exit code."""
     own, ros_args = split_ros_args(sys.argv[1:] if argv is None else argv)
     args = parse_args(own)
+    if args.reindex is not None:
+        try:
+            doc = reindex(args.reindex)["rosbag2_bagfile_information"]
+        except BagIndexError as exc:
+            print(f"{PROG}: error: {exc}", file=sys.stderr)
+            return 2
+        print(f"{PROG}: reindexed {args.reindex}: {doc['message_count']} messages on "
+              f"{len(doc['topics_with_message_count'])} topics", flush=True)
+        return 0
     out = Path(args.out)
     if out.exists():
         print(f"{PROG}: error: {out} exists (choose a new folder)", file=sys.stderr)
@@ -66,6 +98,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     plugin = StoragePlugin.MCAP if args.storage == "mcap" else StoragePlugin.SQLITE3
     writer = Writer(out, version=8, storage_plugin=plugin)
     writer.open()
+    if plugin == StoragePlugin.SQLITE3:
+        start_checkpoints(writer)
+    else:
+        print(f"{PROG}: note: mcap is written on close only; a killed recorder leaves no readable bag "
+              "(sqlite3 survives a kill)", flush=True)
     node = rclpy.create_node("bag_recorder")
     executor.add_node(node)
     subs: dict[str, Any] = {}
@@ -109,12 +146,15 @@ def main(argv: Sequence[str] | None = None) -> int:
                 subscribe(topic, types[0])
 
     t_end = None if args.duration is None else time.monotonic() + args.duration
-    last_discovery = 0.0
+    last_discovery = last_checkpoint = 0.0
     try:
         while not stop.is_set() and (t_end is None or time.monotonic() < t_end):
             if time.monotonic() - last_discovery > 0.1:
                 discover()
                 last_discovery = time.monotonic()
+            if plugin == StoragePlugin.SQLITE3 and time.monotonic() - last_checkpoint > args.checkpoint:
+                checkpoint(writer)
+                last_checkpoint = time.monotonic()
             executor.spin_once(timeout_sec=0.02)
         # drain what is already queued: until 0.25 s pass without a message (at most 5 s)
         drain_end, quiet = time.monotonic() + 5.0, time.monotonic()
