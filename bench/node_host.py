@@ -30,7 +30,7 @@ import time
 from typing import Any
 
 import numpy as np
-import yaml
+from kf_estimator.yamlio import load_yaml_text
 
 PAGE = os.sysconf("SC_PAGE_SIZE")
 RSS_EVERY = 1000
@@ -199,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
         params = {}
         for p in args.param:
             k, v = p.split("=", 1)
-            params[k] = yaml.safe_load(v)
+            params[k] = load_yaml_text(v, f"--param {k}")
         node = estimator_node(args.node, params, probe, ctx)
     ex, executor_kind = make_executor(ctx, args.executor, timers=args.node not in PEERS and node.values["mode"] == "timer")
     ex.add_node(node)

@@ -57,6 +57,67 @@ def test_csv_needs_sample_time_and_uniform_time(tmp_path):
         read_csv(bad, ["u"], ["y"], ts=1.0)
 
 
+
+def _csv_bytes(tmp_path: Path, data: bytes) -> Path:
+    path = tmp_path / "rec.csv"
+    path.write_bytes(data)
+    return path
+
+
+def test_csv_with_a_utf8_bom_finds_its_first_column(tmp_path):
+    path = _csv_bytes(tmp_path, "u,y\n1,2\n3,4\n".encode("utf-8-sig"))
+    d = read_csv(path, ["u"], ["y"], ts=0.1)
+    np.testing.assert_array_equal(d.u[:, 0], [1, 3])
+
+
+def test_csv_duplicate_column_names_are_refused_naming_them(tmp_path):
+    path = _csv(tmp_path, "u,y,u,y,z\n1,2,3,4,5\n")
+    with pytest.raises(DataError, match=r"the header names columns 'u', 'y' more than once \(columns: u, y, u, y, z\)"):
+        read_csv(path, ["u"], ["z"], ts=0.1)
+
+
+@pytest.mark.parametrize("inputs,outputs,words", [
+    (["u"], ["u"], "channel 'u' is given as both an input and an output"),
+    (["u", "y"], ["y"], "channel 'y' is given as both"),
+    (["u", "u"], ["y"], "input channel 'u' is given more than once"),
+    (["u"], [" y", "y"], "output channel 'y' is given more than once"),
+])
+def test_csv_the_same_column_twice_is_refused(tmp_path, inputs, outputs, words):
+    path = _csv(tmp_path, "u,y\n1,2\n3,4\n")
+    with pytest.raises(DataError, match=words):
+        read_csv(path, inputs, outputs, ts=0.1)
+
+
+@pytest.mark.parametrize("data,words", [
+    (b"u,y\n1,2\n3," + b"4" * 200_000 + b"\n", r"line 3: field larger than field limit \(131072\)"),
+    (b"u,y\n1,2\n3,\xff\n", r"not UTF-8 text \(byte 0xff on line 3\)"),
+    (b"u,y\n" + b"1,2\n" * 1000 + b"\xc3(", r"not UTF-8 text \(byte 0xc3 on line 1002\)"),
+    (b"u,y\n" + b"1" * (3 * 2**20), r"line 2 is longer than 1048576 characters"),
+], ids=["200kB-field", "non-utf8", "non-utf8-late", "no-line-break"])
+def test_csv_beyond_the_bounds_is_one_data_error(tmp_path, data, words):
+    path = _csv_bytes(tmp_path, data)
+    with pytest.raises(DataError, match=words) as err:
+        read_csv(path, ["u"], ["y"], ts=0.1)
+    assert "\n" not in str(err.value) and len(str(err.value)) < 300
+
+
+def test_csv_over_the_size_bound_is_refused_without_reading(tmp_path):
+    from kf_estimator.data.csv_reader import MAX_CSV_BYTES
+
+    path = tmp_path / "sparse.csv"
+    with path.open("wb") as fh:
+        fh.truncate(2 * 2**30)            # 2 GiB of NUL bytes, sparse: no disk, no line break
+    with pytest.raises(DataError, match=rf"2147483648 bytes, over the bound of {MAX_CSV_BYTES} bytes"):
+        read_csv(path, ["u"], ["y"], ts=0.1)
+
+
+def test_csv_huge_header_is_listed_bounded(tmp_path):
+    path = _csv(tmp_path, ",".join(f"column_{i}" for i in range(5000)) + "\n" + ",".join(["1"] * 5000) + "\n")
+    with pytest.raises(DataError, match=r"no column 'u' \(columns: column_0, .*\.\.\. \(5000 columns\)\)") as err:
+        read_csv(path, ["u"], ["column_1"], ts=0.1)
+    assert len(str(err.value)) < 600
+
+
 def test_csv_empty_cell_is_nan_and_check_finite_names_rows(tmp_path):
     path = _csv(tmp_path, "u,y\n1,2\n,4\n5,6\n")
     d = read_csv(path, ["u"], ["y"], ts=1.0)
@@ -214,6 +275,13 @@ def test_bag_unknown_topic_and_field_list_what_exists(bag):
     assert "no field 'speed'" in str(err.value) and "velocity" in str(err.value)
     with pytest.raises(ChannelError, match=r"index \[5\] out of range \(2 elements\)"):
         read_bag(folder, [], ["/robot_arm/joint_states:velocity[5]"])
+
+
+
+def test_bag_the_same_channel_as_input_and_output_is_refused(bag):
+    folder, _ = bag
+    with pytest.raises(DataError, match=r"channel '/robot_arm/joint_states:velocity\[0\]' is given as both"):
+        read_bag(folder, ["/robot_arm/joint_states:velocity[0]"], ["/robot_arm/joint_states:velocity[0]"])
 
 
 @pytest.mark.parametrize("plugin", sorted(PLUGINS))

@@ -13,6 +13,7 @@ import math
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -110,6 +111,78 @@ def test_node_started_on_a_bad_model_file_exits_2_with_one_line(tmp_path):
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
     assert lines[0].startswith("kalman_node: error: model file ") and "key 'noise_variance'" in lines[0]
     assert "positive semi-definite" in lines[0] and "-0.5" in lines[0]
+
+
+
+def _bomb(levels: int, width: int, mapping: bool) -> str:
+    """A flow-style alias bomb: ``levels`` anchors each referring ``width`` times to the previous one."""
+    first = "[" + ", ".join(['"lol"'] * width) + "]"
+    refs = [(", ".join(f"k{j}: *a{i}" for j in range(width)) if mapping else ", ".join([f"*a{i}"] * width))
+            for i in range(levels)]
+    body = [f"&a0 {first}"] + [("&a%d {%s}" if mapping else "&a%d [%s]") % (i + 1, r) for i, r in enumerate(refs)]
+    return "[" + ", ".join(body) + "]"
+
+
+@SETTINGS
+@given(key=st.sampled_from(["format", "name", "domain", "A", "provenance", "extra"]),
+       attack=st.one_of(
+           st.tuples(st.just("bomb"), st.integers(2, 9), st.integers(2, 10), st.booleans()),
+           st.tuples(st.just("flow_depth"), st.integers(101, 20000)),
+           st.tuples(st.just("block_depth"), st.integers(101, 3000))))
+def test_model_file_attacks_are_refused_fast_in_one_line(tmp_path_factory, key, attack):
+    """Alias bombs (any key, sequence or mapping), deep nesting (flow or block): one ModelFileError line
+    naming the file and a line, within two seconds and without expanding anything."""
+    doc = copy.deepcopy(BASE)
+    doc[key] = "PLACEHOLDER"
+    text = yaml.safe_dump(doc, sort_keys=False)
+    if attack[0] == "bomb":
+        value = _bomb(*attack[1:])
+    elif attack[0] == "flow_depth":
+        value = "[" * attack[1] + "]" * attack[1]
+    else:
+        value = "".join("\n" + "  " * (i + 1) + "-" for i in range(attack[1])) + " 1"
+    path = tmp_path_factory.mktemp("m") / "model.yaml"
+    path.write_text(text.replace("PLACEHOLDER", value, 1))
+    start = time.perf_counter()
+    with pytest.raises(ModelFileError) as info:
+        load_model(path)
+    assert time.perf_counter() - start < 2.0
+    message = str(info.value)
+    one_line(message)
+    assert message.startswith(f"model file {path}: ") and "line " in message and len(message) < 400, message
+
+
+@pytest.mark.parametrize("content,words", [
+    (b"format: kf_estimator/model/v1\nname: \"\xff\"\n", ["not UTF-8 text", "line 2"]),
+    (None, ["bytes, over the bound of"]),
+    (b"format: kf_estimator/model/v1\nformat: kf_estimator/model/v1\n", ["line 2", "duplicate key 'format'"]),
+    (b"A: [[1.0e+400]]\n", ["line 1", "overflows a 64-bit float"]),
+])
+def test_unreadable_model_file_is_one_line(tmp_path, content, words):
+    path = tmp_path / "model.yaml"
+    if content is None:
+        with path.open("wb") as fh:
+            fh.truncate(2 * 2**30)
+    else:
+        path.write_bytes(content)
+    with pytest.raises(ModelFileError) as info:
+        load_model(path)
+    one_line(str(info.value))
+    assert str(path) in str(info.value)
+    for w in words:
+        assert w in str(info.value), str(info.value)
+
+
+def test_params_file_with_a_mapping_alias_bomb_is_refused_by_the_loader(tmp_path):
+    """What the nodes' params-file pre-check reads with: no 7.7 GB expansion, one line."""
+    from kf_estimator.yamlio import YamlFileError, load_yaml_file
+
+    f = tmp_path / "params.yaml"
+    f.write_text("/**:\n  ros__parameters:\n    extra: " + _bomb(9, 9, mapping=True) + "\n")
+    with pytest.raises(YamlFileError) as info:
+        load_yaml_file(f, "params file")
+    one_line(str(info.value))
+    assert str(info.value).startswith(f"params file {f}: line 3") and "anchor" in str(info.value)
 
 
 # -- params files ------------------------------------------------------------------------------
@@ -246,6 +319,34 @@ def test_identify_on_a_fuzzed_csv_succeeds_or_gives_one_error_line(tmp_path_fact
     if rc == 2:
         errors = [ln for ln in lines if ln.startswith("identify: error:")]
         assert len(errors) == 1 and len(lines) == 1, lines
+
+
+
+@pytest.mark.parametrize("content,args,words", [
+    (b"torque,speed\n1,2\n3," + b"4" * 200_000 + b"\n", (), "field larger than field limit"),
+    (None, (), "over the bound of"),
+    (b"torque,speed,torque\n1,2,3\n", (), "names column 'torque' more than once"),
+    (b"torque,speed\n1,2\n", ("--input", "speed"), "channel 'speed' is given as both an input and an output"),
+    (b"torque,speed\n1,\xff\n", (), "not UTF-8 text (byte 0xff on line 2)"),
+], ids=["200kB-field", "2GiB-sparse", "duplicate-header", "input-is-output", "non-utf8"])
+def test_identify_on_a_csv_beyond_the_bounds_gives_one_error_line(tmp_path, capfd, content, args, words):
+    f = tmp_path / "data.csv"
+    if content is None:
+        with f.open("wb") as fh:
+            fh.truncate(2 * 2**30)
+    else:
+        f.write_bytes(content)
+    rc, lines = _identify(capfd, "--data", str(f), "--input", "torque", "--output", "speed", "--ts", "0.005", *args)
+    assert rc == 2 and len(lines) == 1 and lines[0].startswith("identify: error: "), lines
+    assert words in lines[0], lines[0]
+
+
+def test_identify_reads_a_csv_with_a_utf8_bom(tmp_path, capfd):
+    u, y, _ = simulate_linsys2(400, seed=5)
+    f = tmp_path / "data.csv"
+    f.write_bytes(("torque,speed\n" + "".join(f"{a:.17g},{b:.17g}\n" for a, b in zip(u[:, 0], y[:, 0]))).encode("utf-8-sig"))
+    rc, lines = _identify(capfd, "--data", str(f), "--input", "torque", "--output", "speed", "--ts", "0.005")
+    assert rc == 0, lines
 
 
 @pytest.fixture(scope="module")

@@ -249,3 +249,81 @@ def test_yaml_on_disk_is_plain_and_readable(tmp_path: Path) -> None:
     doc = yaml.safe_load((tmp_path / "m.yaml").read_text())
     assert doc["A"] == [[0.9, 0.1], [0.0, 0.8]] and doc["format"] == "kf_estimator/model/v1"
     assert copy.deepcopy(model_to_dict(model_from_dict(doc))) == doc
+
+
+# -- numbers, sample time and size bounds (kf_estimator.model.limits) ------------------------------
+@pytest.mark.parametrize("ts,words", [
+    (1e-12, ["1e-06 s <= Ts <= 3600 s", "found 1e-12"]),
+    (1e300, ["found 1e+300"]),
+    (3600.5, ["found 3600.5"]),
+    (1.0005e-6, ["1 ns grid", "1000.500 ns"]),
+    (float("inf"), ["finite", "inf"]),
+    (True, ["number", "bool"]),
+    ("1e-3", ["str '1e-3'", "1.0e-3"]),
+    (10**400, ["overflow"]),
+], ids=["1e-12", "1e300", "3600.5", "off-grid", "inf", "bool", "text", "10^400"])
+def test_sample_time_outside_range_or_off_the_nanosecond_grid_is_refused(ts, words) -> None:
+    doc = base_doc(); doc["Ts"] = ts
+    refused(doc, "key 'Ts'", *words)
+
+
+@pytest.mark.parametrize("ts", [1e-6, 0.005, 1 / 3, 1 / 300, 3600.0, 2])
+def test_sample_times_on_the_grid_are_kept_exactly(ts) -> None:
+    doc = base_doc(); doc["Ts"] = ts
+    assert model_from_dict(doc).Ts == float(ts)
+
+
+@pytest.mark.parametrize("key,where", [("A", (0, 1)), ("C", (0, 0)), ("K", (1, 0)), ("noise_variance", (0, 0))])
+def test_integer_beyond_the_float_range_is_an_overflow_naming_the_entry(key, where) -> None:
+    doc = base_doc(); doc[key][where[0]][where[1]] = 10**400
+    refused(doc, f"key '{key}' entry [{where[0]}][{where[1]}]", "64-bit float range", "overflow")
+
+
+def test_every_number_goes_through_one_conversion() -> None:
+    """Parameters and x0 give the same message as matrix entries for the same bad value."""
+    for key, put in (("A", lambda d: d["A"][0].__setitem__(0, "abc")), ("x0", lambda d: d.__setitem__("x0", [0.0, "abc"])),
+                     ("parameters[0].value", lambda d: d.__setitem__("parameters", [{"name": "a", "value": "abc"}]))):
+        doc = base_doc(); put(doc)
+        assert refused(doc, f"key '{key}'").endswith("expected a number, found str 'abc'")
+
+
+@pytest.mark.parametrize("n,key", [(101, "A"), (1000, "A")])
+def test_more_states_than_the_bound_are_refused_before_conversion(n, key) -> None:
+    from kf_estimator.model.limits import MAX_STATES
+
+    doc = base_doc()
+    doc["A"] = [[0.0] * n for _ in range(n)]
+    assert n > MAX_STATES
+    import time
+
+    start = time.perf_counter()
+    refused(doc, f"key '{key}'", f"at most {MAX_STATES} states", f"found {n}")
+    assert time.perf_counter() - start < 0.5
+
+
+def test_models_at_the_state_bound_are_accepted() -> None:
+    from kf_estimator.model.limits import MAX_STATES
+
+    n = MAX_STATES
+    doc = base_doc()
+    doc.update(A=(0.5 * np.eye(n)).tolist(), B=[[1.0]] * n, C=[[1.0] * n], K=[[0.1]] * n)
+    assert model_from_dict(doc).A.shape == (n, n)
+
+
+@pytest.mark.parametrize("key,count,bound", [("inputs", 101, "MAX_INPUTS"), ("outputs", 101, "MAX_OUTPUTS")])
+def test_more_inputs_or_outputs_than_the_bound_are_refused(key, count, bound) -> None:
+    import kf_estimator.model.limits as limits
+
+    doc = base_doc(); doc[key] = [f"s{i}" for i in range(count)]
+    refused(doc, f"key '{key}'", f"at most {getattr(limits, bound)} {key}", f"found {count}")
+
+
+HUGE = {"list": ["lol" * 10] * 10**6, "mapping": {"lol": ["lol"] * 10**6}, "string": "lol" * 10**6}
+
+
+@pytest.mark.parametrize("key,kind", [(k, v) for k in ("format", "name", "domain") for v in HUGE
+                                      if not (k == "name" and v == "string")])   # any string is a valid name
+def test_huge_found_values_are_shown_bounded(key, kind) -> None:
+    doc = base_doc(); doc[key] = HUGE[kind]
+    text = refused(doc, f"key '{key}'")
+    assert len(text) < 300, text

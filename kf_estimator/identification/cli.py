@@ -376,7 +376,7 @@ def _precheck_polynomial(method: str, orders: list[int], data: IOData) -> None:
 
 def structure_options(items: Sequence[str] | None) -> dict[str, Any]:
     """``KEY=VALUE`` strings -> keyword options (values parsed as YAML: 2, [0, 2], 0.01, seed)."""
-    import yaml
+    from kf_estimator.yamlio import YamlFileError, load_yaml_text
 
     out: dict[str, Any] = {}
     for item in items or []:
@@ -384,9 +384,9 @@ def structure_options(items: Sequence[str] | None) -> dict[str, Any]:
         if not sep or not key.strip().isidentifier():
             raise IdentificationError(f"--structure-option: expected KEY=VALUE (e.g. den_order=2), found {item!r}")
         try:
-            out[key.strip()] = yaml.safe_load(value)
-        except yaml.YAMLError:
-            raise IdentificationError(f"--structure-option {key}: cannot parse the value {value!r}") from None
+            out[key.strip()] = load_yaml_text(value, f"--structure-option {key}")
+        except YamlFileError as exc:
+            raise IdentificationError(str(exc)) from None
     return out
 
 
