@@ -30,6 +30,7 @@ import time
 from typing import Any
 
 import numpy as np
+
 from kf_estimator.yamlio import load_yaml_text
 
 PAGE = os.sysconf("SC_PAGE_SIZE")

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 import yaml
-from conftest import JOINTS, TORQUE, REPO, short_arm_bag, simulate_linsys2, write_arm_bag
+from conftest import JOINTS, REPO, TORQUE, short_arm_bag, simulate_linsys2, write_arm_bag
 
 from kf_estimator.tools.bag_index import BagIndexError, reindex
 

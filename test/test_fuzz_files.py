@@ -344,7 +344,8 @@ def test_identify_on_a_csv_beyond_the_bounds_gives_one_error_line(tmp_path, capf
 def test_identify_reads_a_csv_with_a_utf8_bom(tmp_path, capfd):
     u, y, _ = simulate_linsys2(400, seed=5)
     f = tmp_path / "data.csv"
-    f.write_bytes(("torque,speed\n" + "".join(f"{a:.17g},{b:.17g}\n" for a, b in zip(u[:, 0], y[:, 0]))).encode("utf-8-sig"))
+    rows = "".join(f"{a:.17g},{b:.17g}\n" for a, b in zip(u[:, 0], y[:, 0]))
+    f.write_bytes(("torque,speed\n" + rows).encode("utf-8-sig"))
     rc, lines = _identify(capfd, "--data", str(f), "--input", "torque", "--output", "speed", "--ts", "0.005")
     assert rc == 0, lines
 

@@ -281,7 +281,8 @@ def test_integer_beyond_the_float_range_is_an_overflow_naming_the_entry(key, whe
 
 def test_every_number_goes_through_one_conversion() -> None:
     """Parameters and x0 give the same message as matrix entries for the same bad value."""
-    for key, put in (("A", lambda d: d["A"][0].__setitem__(0, "abc")), ("x0", lambda d: d.__setitem__("x0", [0.0, "abc"])),
+    for key, put in (("A", lambda d: d["A"][0].__setitem__(0, "abc")),
+                     ("x0", lambda d: d.__setitem__("x0", [0.0, "abc"])),
                      ("parameters[0].value", lambda d: d.__setitem__("parameters", [{"name": "a", "value": "abc"}]))):
         doc = base_doc(); put(doc)
         assert refused(doc, f"key '{key}'").endswith("expected a number, found str 'abc'")

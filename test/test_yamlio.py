@@ -116,7 +116,8 @@ def test_files_over_the_bound_are_refused_before_reading(tmp_path):
     with big.open("wb") as fh:
         fh.truncate(2 * 2**30)                     # sparse: 2 GiB of NUL bytes, no disk used
     start = time.perf_counter()
-    with pytest.raises(YamlFileError, match=rf"params file .*big.yaml: 2147483648 bytes, over the bound of {MAX_BYTES}"):
+    bound = rf"over the bound of {MAX_BYTES} bytes"
+    with pytest.raises(YamlFileError, match=rf"params file .*big.yaml: 2147483648 bytes, {bound}"):
         load_yaml_file(big, "params file")
     assert time.perf_counter() - start < 1.0
 

@@ -23,7 +23,10 @@ One model per file; the contract between identification and every estimator::
     extra: {...}                # anything else
 
 Every violation raises :class:`ModelFileError` naming the key, what was expected and
-what was found.
+what was found. The file is read by :func:`kf_estimator.yamlio.load_yaml_file` (no anchors or
+aliases, bounded size and nesting); every number goes through one conversion, and the sample
+time and the dimensions are bounded (:mod:`kf_estimator.model.limits`: 1 us <= Ts <= 1 h on the
+1 ns grid, at most 100 states, 100 inputs and 100 outputs).
 """
 from __future__ import annotations
 
@@ -36,7 +39,7 @@ import yaml
 
 from ..found import found_repr
 from ..yamlio import YamlFileError, load_yaml_file
-from .limits import (MAX_INPUTS, MAX_OUTPUTS, MAX_STATES, Refusal, check_dimension, check_sample_time, to_float)
+from .limits import MAX_INPUTS, MAX_OUTPUTS, MAX_STATES, Refusal, check_dimension, check_sample_time, to_float
 from .limits import describe as _describe
 from .statespace import FORMAT, Parameter, Signal, StateSpaceModel
 
@@ -131,7 +134,8 @@ def _signals(where: str, key: str, value: Any) -> list[Signal]:
             raise ModelFileError(f"{where}: key '{key}[{i}]': expected a mapping with a non-empty string 'name', found {_describe(item)}")
         unknown = set(item) - {"name", "unit"}
         if unknown:
-            raise ModelFileError(f"{where}: key '{key}[{i}]': unknown keys {found_repr(sorted(unknown))} (allowed: name, unit)")
+            raise ModelFileError(f"{where}: key '{key}[{i}]': unknown keys {found_repr(sorted(unknown))} "
+                                 "(allowed: name, unit)")
         unit = item.get("unit", "")
         if unit is None:
             unit = ""
@@ -154,7 +158,8 @@ def _parameters(where: str, value: Any) -> list[Parameter]:
             raise ModelFileError(f"{where}: key '{k}': expected a mapping {{name, value, std, min, max, fixed}}, found {_describe(item)}")
         unknown = set(item) - PARAMETER_KEYS
         if unknown:
-            raise ModelFileError(f"{where}: key '{k}': unknown keys {found_repr(sorted(unknown))} (allowed: {sorted(PARAMETER_KEYS)})")
+            raise ModelFileError(f"{where}: key '{k}': unknown keys {found_repr(sorted(unknown))} "
+                                 f"(allowed: {sorted(PARAMETER_KEYS)})")
         if not isinstance(item.get("name"), str):
             raise ModelFileError(f"{where}: key '{k}.name': expected a string, found {_describe(item.get('name'))}")
 
@@ -188,7 +193,8 @@ def model_from_dict(doc: Any, where: str = "model") -> StateSpaceModel:
         raise ModelFileError(f"{where}: expected a YAML mapping at the top level, found {_describe(doc)}")
     unknown = sorted(set(map(str, doc)) - ALLOWED)
     if unknown:
-        raise ModelFileError(f"{where}: unknown top-level keys {found_repr(unknown)}; put extra data under 'extra' or 'provenance' (allowed: {sorted(ALLOWED)})")
+        raise ModelFileError(f"{where}: unknown top-level keys {found_repr(unknown)}; put extra data under 'extra' "
+                             f"or 'provenance' (allowed: {sorted(ALLOWED)})")
     for key in REQUIRED:
         if key not in doc:
             raise ModelFileError(f"{where}: key '{key}': missing (required keys: {list(REQUIRED)})")
@@ -206,7 +212,8 @@ def model_from_dict(doc: Any, where: str = "model") -> StateSpaceModel:
         except Refusal as exc:
             raise ModelFileError(f"{where}: key 'Ts': {exc}") from None
     elif Ts is not None:
-        raise ModelFileError(f"{where}: key 'Ts': a continuous model has no sample time (omit it or set null), found {found_repr(Ts)}")
+        raise ModelFileError(f"{where}: key 'Ts': a continuous model has no sample time (omit it or set null), "
+                             f"found {found_repr(Ts)}")
     inputs = _signals(where, "inputs", doc["inputs"])
     outputs = _signals(where, "outputs", doc["outputs"])
     m, p = len(inputs), len(outputs)
