@@ -378,3 +378,21 @@ def test_package_exports_the_readers():
     assert data.read_csv is csv_reader.read_csv and data.read_bag is bag_reader.read_bag
     assert data.list_topics is bag_reader.list_topics and data.DataError is errors.DataError
     assert {"read_csv", "read_bag", "list_topics", "DataError"} <= set(data.__all__)
+
+
+def test_bag_metadata_with_an_alias_bomb_is_refused_before_rosbags_reads_it(bag, tmp_path):
+    """The bag metadata is read with the bounded loader before rosbags (whose YAML reader expands aliases)."""
+    import shutil
+
+    import yaml
+
+    folder = tmp_path / "bomb"
+    shutil.copytree(bag[0], folder)
+    meta = folder / "metadata.yaml"
+    doc = yaml.safe_load(meta.read_text())
+    first = doc["rosbag2_bagfile_information"].pop("topics_with_message_count")[0]
+    levels = [f"  x0: &a0 [{yaml.safe_dump(first, default_flow_style=True, width=10**6).strip()}]"]
+    levels += [f"  x{i + 1}: &a{i + 1} [{', '.join([f'*a{i}'] * 9)}]" for i in range(8)]
+    meta.write_text(yaml.safe_dump(doc) + "\n".join(levels) + "\n  topics_with_message_count: *a8\n")
+    with pytest.raises(DataError, match=r"^bag '.*bomb': metadata .*metadata.yaml: line \d+, column 7: anchor '&a0'"):
+        read_bag(folder, [], ["/robot_arm/joint_states:velocity[0]"])

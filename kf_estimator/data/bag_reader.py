@@ -33,6 +33,7 @@ from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.rosbag2.errors import ReaderError
 from rosbags.typesys import Stores, get_typestore
 
+from ..yamlio import YamlFileError, load_yaml_file
 from .channels import Channel, field_names, parse_channel, read_channel
 from .dataset import IOData, check_channel_lists
 from .errors import DataError
@@ -92,6 +93,10 @@ def _bag_folder(path: str | os.PathLike) -> Path:
     if not (path / "metadata.yaml").is_file():
         found = ", ".join(sorted(p.name for p in path.iterdir())) or "nothing"
         raise DataError(f"bag '{path}': missing metadata.yaml (a rosbag2 folder needs it; found: {found})")
+    try:   # rosbags' own YAML reader would expand an alias bomb: the bounded loader checks the file first
+        load_yaml_file(path / "metadata.yaml", f"bag '{path}': metadata")
+    except YamlFileError as exc:
+        raise DataError(str(exc)) from None
     return path
 
 
