@@ -73,11 +73,9 @@ class _BoundedLoader(Composer, *_PARSING, SafeConstructor, Resolver):  # type: i
     (not libyaml's) builds the nodes and :meth:`compose_node` sees every event."""
 
     def __init__(self, stream: str) -> None:
-        if len(_PARSING) == 1:
-            _PARSING[0].__init__(self, stream)
-        else:
-            for i, base in enumerate(_PARSING):
-                base.__init__(self, *([stream] if i == 0 else []))
+        _PARSING[0].__init__(self, stream)   # CParser, or the pure-Python Reader
+        for base in _PARSING[1:]:             # the pure-Python Scanner and Parser
+            base.__init__(self)
         Composer.__init__(self)
         SafeConstructor.__init__(self)
         Resolver.__init__(self)

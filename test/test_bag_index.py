@@ -95,3 +95,19 @@ def test_reindex_refuses_what_it_cannot_rebuild(tmp_path, capfd):
                           capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
     assert proc.stderr.startswith("bag_recorder: error: bag ") and "Traceback" not in proc.stderr
+
+
+def test_reindex_reads_an_older_schema_without_qos_and_hash_columns(tmp_path):
+    """A schema-2 style database (no type_description_hash, no offered_qos_profiles): rosbags reads the result."""
+    import sqlite3
+
+    bag, _, _ = short_arm_bag(tmp_path, seed=4)
+    db = next(bag.glob("*.db3"))
+    with sqlite3.connect(db) as conn:
+        conn.execute("ALTER TABLE topics DROP COLUMN type_description_hash")
+        conn.execute("ALTER TABLE topics DROP COLUMN offered_qos_profiles")
+        conn.execute("DROP TABLE schema")
+    (bag / "metadata.yaml").unlink()
+    doc = reindex(bag)["rosbag2_bagfile_information"]
+    assert [t["topic_metadata"]["type_description_hash"] for t in doc["topics_with_message_count"]] == ["", ""]
+    assert _count(bag) == {TORQUE: 200, JOINTS: 200}

@@ -148,3 +148,30 @@ def test_found_values_are_shown_bounded(make):
 def test_short_found_values_are_their_repr():
     for value in ("abc", 1.5, None, True, [1, 2], {"a": 1}):
         assert found_repr(value) == repr(value)
+
+
+def test_pure_python_parsing_gives_the_same_results():
+    """Without libyaml (PyYAML's pure-Python parser) the same documents and the same refusals."""
+    import subprocess
+    import sys
+
+    script = (
+        "import sys; sys.modules['yaml._yaml'] = None\n"
+        "from kf_estimator import yamlio\n"
+        "assert yamlio._PARSING[0].__name__ == 'Reader'\n"
+        "for text in sys.argv[1:]:\n"
+        "    try:\n"
+        "        print(repr(yamlio.load_yaml_text(text, 'x')))\n"
+        "    except yamlio.YamlFileError as exc:\n"
+        "        print(exc)\n")
+    texts = [BILLION_LAUGHS, "a: [1, 2.5, {b: c}]", "[" * 150 + "]" * 150, "a: 1\na: 2", "x: 1.0e+400"]
+    proc = subprocess.run([sys.executable, "-c", script, *texts], capture_output=True, text=True, timeout=60,
+                          cwd=REPO, check=False)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stdout.splitlines()
+    assert lines[0] == ("x: line 1, column 4: anchor '&a': YAML anchors and aliases are not accepted "
+                        "(write the value out)")
+    assert lines[1] == repr({"a": [1, 2.5, {"b": "c"}]})
+    assert lines[2] == "x: line 1, column 101: nesting deeper than 100 levels"
+    assert lines[3] == "x: line 2, column 1: duplicate key 'a' in a mapping"
+    assert lines[4] == "x: line 1, column 4: number '1.0e+400' overflows a 64-bit float (|x| > 1.8e308)"

@@ -119,10 +119,14 @@ def reindex(bag: str | os.PathLike) -> dict[str, Any]:
     try:
         conn = sqlite3.connect(f"file:{dbs[0]}?mode=rw", uri=True)
         try:
+            # older rosbag2 schemas lack these columns: their metadata holds empty strings instead
+            have = {row[1] for row in conn.execute("PRAGMA table_info(topics)")}
+            qos, digest = (f"topics.{c}" if c in have else "''" for c in ("offered_qos_profiles",
+                                                                           "type_description_hash"))
             rows = conn.execute(
-                "SELECT topics.name, topics.type, topics.serialization_format, topics.offered_qos_profiles, "
-                "topics.type_description_hash, COUNT(messages.id) FROM topics LEFT JOIN messages "
-                "ON topics.id = messages.topic_id GROUP BY topics.id ORDER BY topics.id").fetchall()
+                f"SELECT topics.name, topics.type, topics.serialization_format, {qos}, {digest}, "
+                "COUNT(messages.id) FROM topics LEFT JOIN messages ON topics.id = messages.topic_id "
+                "GROUP BY topics.id ORDER BY topics.id").fetchall()
             start, end = conn.execute("SELECT MIN(timestamp), MAX(timestamp) FROM messages").fetchone()
         finally:
             conn.close()
