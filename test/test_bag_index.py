@@ -45,15 +45,15 @@ KILLED_WRITER = textwrap.dedent("""
     import hashlib, os, signal, sys
     from rosbags.rosbag2 import Writer
     from kf_estimator.demo.bag_writer import TYPESTORE, joint_state
-    from kf_estimator.tools.bag_index import checkpoint, start_checkpoints
+    from kf_estimator.tools.bag_index import Checkpoints
 
     w = Writer(sys.argv[1], version=8)
     w.open()
-    start_checkpoints(w)
+    checkpoints = Checkpoints(w)
     conn = w.add_connection("/joints", "sensor_msgs/msg/JointState", typestore=TYPESTORE)
     for k in range(400):
         if k == 100:
-            checkpoint(w)
+            assert checkpoints.commit() and not checkpoints.commit()   # the second: nothing new
             print(hashlib.sha256(w.storage.path.read_bytes()).hexdigest(), flush=True)
         msg = joint_state(10**9 + k * 10**7, "arm", ["motor"], [0.5] * 10000, [float(k)])   # 80 kB each
         w.write(conn, 10**9 + k * 10**7, TYPESTORE.serialize_cdr(msg, msg.__msgtype__))

@@ -128,7 +128,7 @@ def _bomb(levels: int, width: int, mapping: bool) -> str:
        attack=st.one_of(
            st.tuples(st.just("bomb"), st.integers(2, 9), st.integers(2, 10), st.booleans()),
            st.tuples(st.just("flow_depth"), st.integers(101, 20000)),
-           st.tuples(st.just("block_depth"), st.integers(101, 3000))))
+           st.tuples(st.just("block_depth"), st.integers(101, 1500))))   # 1500: the file stays under 4 MiB
 def test_model_file_attacks_are_refused_fast_in_one_line(tmp_path_factory, key, attack):
     """Alias bombs (any key, sequence or mapping), deep nesting (flow or block): one ModelFileError line
     naming the file and a line, within two seconds and without expanding anything."""

@@ -95,7 +95,7 @@ def _matrix(where: str, key: str, value: Any, rows: int | None, cols: int | None
     if (rows is not None and found_r != rows) or (cols is not None and found_c != cols and not (cols == 0 and found_c == 0)):
         raise ModelFileError(f"{where}: key '{key}': expected a {want} matrix, found {found_r} x {found_c}")
     out = np.empty((found_r, found_c))
-    for i, row in enumerate(value):
+    for i, row in enumerate(value):   # a finite float (the common entry) needs no conversion
         for j, x in enumerate(row):
             out[i, j] = x if type(x) is float and math.isfinite(x) else _number(where, key, x, entry=f"[{i}][{j}]")
     return out

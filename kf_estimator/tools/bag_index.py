@@ -2,7 +2,7 @@
 
 rosbags' :class:`~rosbags.rosbag2.Writer` commits the sqlite3 database and writes
 ``metadata.yaml`` only in ``close()``: a recorder killed with SIGKILL leaves an empty database and
-no metadata, which no reader opens. :func:`checkpoint` commits what was written so far and
+no metadata, which no reader opens. :class:`Checkpoints` commits what was written so far and
 writes a ``metadata.yaml`` describing exactly that, so a kill loses at most the messages since
 the last checkpoint; :func:`reindex` rebuilds ``metadata.yaml`` from the database alone (after a
 kill between a commit and its metadata, or for a bag whose metadata was lost).
@@ -27,6 +27,7 @@ METADATA = "metadata.yaml"
 VERSION = 8
 #: rosbags' start time of a bag without messages
 NO_START = 2**63 - 1
+_DUMPER = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
 
 
 class BagIndexError(KfEstimatorError):
@@ -72,33 +73,44 @@ def metadata_document(db_name: str, topics: Sequence[TopicCount], start_ns: int,
 def write_metadata(bag: Path, document: dict[str, Any]) -> None:
     """Write ``bag/metadata.yaml`` atomically (a reader never sees half a file)."""
     tmp = bag / (METADATA + ".tmp")
-    tmp.write_text(yaml.safe_dump(document, sort_keys=False), encoding="utf-8")
+    tmp.write_text(yaml.dump(document, Dumper=_DUMPER, sort_keys=False), encoding="utf-8")
     os.replace(tmp, bag / METADATA)
 
 
-def start_checkpoints(writer: Any) -> None:
-    """Prepare an open rosbags sqlite3 Writer for :func:`checkpoint` and write its first metadata.
-
-    Pages of an uncommitted transaction stay in memory (``cache_spill`` off), so the database
-    file only ever holds committed transactions, whatever moment the process dies.
-    """
-    writer.storage.conn.execute("PRAGMA cache_spill = OFF")
-    checkpoint(writer)
-
-
-def checkpoint(writer: Any) -> None:
-    """Commit an open rosbags sqlite3 Writer and write the metadata of what is committed.
+class Checkpoints:
+    """Checkpoints of an open rosbags sqlite3 Writer: :meth:`commit` commits what was written and
+    writes the metadata of exactly that (nothing when nothing was written since the last one).
 
     Uses the Writer's public state (connections, counts, first/last timestamps) and its sqlite3
-    connection; call it from the thread that writes.
+    connection; call :meth:`commit` from the thread that writes. Pages of an uncommitted
+    transaction stay in memory (``cache_spill`` off), so the database file only ever holds
+    committed transactions, whatever moment the process dies.
     """
-    from rosbags.rosbag2.metadata import dump_qos_v8
 
-    writer.storage.conn.commit()
-    topics = [TopicCount(c.topic, c.msgtype, c.ext.serialization_format, dump_qos_v8(c.ext.offered_qos_profiles),
-                         c.digest, writer.counts[c.id]) for c in writer.connections]
-    write_metadata(writer.path, metadata_document(writer.storage.path.name, topics, writer.min_timestamp,
-                                                  writer.max_timestamp))
+    def __init__(self, writer: Any) -> None:
+        self.writer = writer
+        self._qos: dict[int, str] = {}
+        self._state: tuple[int, int] | None = None
+        writer.storage.conn.execute("PRAGMA cache_spill = OFF")
+        self.commit()
+
+    def commit(self) -> bool:
+        """Commit and rewrite metadata.yaml if messages or topics were added; True when it did."""
+        from rosbags.rosbag2.metadata import dump_qos_v8
+
+        w = self.writer
+        state = (sum(w.counts.values()), len(w.connections))
+        if state == self._state:
+            return False
+        w.storage.conn.commit()
+        for c in w.connections:
+            if c.id not in self._qos:
+                self._qos[c.id] = dump_qos_v8(c.ext.offered_qos_profiles)
+        topics = [TopicCount(c.topic, c.msgtype, c.ext.serialization_format, self._qos[c.id], c.digest, w.counts[c.id])
+                  for c in w.connections]
+        write_metadata(w.path, metadata_document(w.storage.path.name, topics, w.min_timestamp, w.max_timestamp))
+        self._state = state
+        return True
 
 
 def reindex(bag: str | os.PathLike) -> dict[str, Any]:

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 from typing import Any, Sequence
 
-from .bag_index import BagIndexError, checkpoint, reindex, start_checkpoints
+from .bag_index import BagIndexError, Checkpoints, reindex
 from .ros_env import init_ros, qos_to_rosbags, split_ros_args, stop_event
 
 PROG = "bag_recorder"
@@ -98,9 +98,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     plugin = StoragePlugin.MCAP if args.storage == "mcap" else StoragePlugin.SQLITE3
     writer = Writer(out, version=8, storage_plugin=plugin)
     writer.open()
-    if plugin == StoragePlugin.SQLITE3:
-        start_checkpoints(writer)
-    else:
+    checkpoints = Checkpoints(writer) if plugin == StoragePlugin.SQLITE3 else None
+    if checkpoints is None:
         print(f"{PROG}: note: mcap is written on close only; a killed recorder leaves no readable bag "
               "(sqlite3 survives a kill)", flush=True)
     node = rclpy.create_node("bag_recorder")
@@ -152,8 +151,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             if time.monotonic() - last_discovery > 0.1:
                 discover()
                 last_discovery = time.monotonic()
-            if plugin == StoragePlugin.SQLITE3 and time.monotonic() - last_checkpoint > args.checkpoint:
-                checkpoint(writer)
+            if checkpoints is not None and time.monotonic() - last_checkpoint > args.checkpoint:
+                checkpoints.commit()   # nothing to do (and no CPU used) while no message arrives
                 last_checkpoint = time.monotonic()
             executor.spin_once(timeout_sec=0.02)
         # drain what is already queued: until 0.25 s pass without a message (at most 5 s)
