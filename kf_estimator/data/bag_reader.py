@@ -37,8 +37,9 @@ from rosbags.rosbag2.errors import ReaderError
 from rosbags.serde import SerdeError
 from rosbags.typesys import TypesysError
 
+from ..yamlio import YamlFileError, load_yaml_file
 from .channels import Channel, field_names, parse_channel, read_channel
-from .dataset import IOData
+from .dataset import IOData, check_channel_lists
 from .errors import DataError
 from .msgtypes import TypeCatalog
 from .sources import detect, is_recording, open_reader
@@ -96,7 +97,13 @@ def _bag_folder(path: str | os.PathLike) -> Path:
     kind = detect(path)
     if kind == "csv":
         raise DataError(f"bag '{path}': a CSV text file, not a recording (rosbag2 folder, ROS 1 bag or mcap file)")
-    return path.parent if kind == "rosbag2" and path.is_file() else path
+    folder = path.parent if kind == "rosbag2" and path.is_file() else path
+    if kind == "rosbag2":
+        try:   # rosbags' own YAML reader would expand an alias bomb: the bounded loader checks the file first
+            load_yaml_file(folder / "metadata.yaml", f"bag '{folder}': metadata")
+        except YamlFileError as exc:
+            raise DataError(str(exc)) from None
+    return folder
 
 
 @contextmanager
@@ -264,6 +271,7 @@ def read_bag(path: str | os.PathLike, inputs: Sequence[str], outputs: Sequence[s
     ``ts`` in seconds (default: median stamp spacing of the outputs); t0 is the header stamp
     of the first grid point. Names are the channels' short names, units from :data:`UNITS`.
     """
+    check_channel_lists(inputs, outputs, f"bag '{path}'")
     chans = [parse_channel(c) for c in list(inputs) + list(outputs)]
     series = read_series(path, chans)
     m = len(inputs)
