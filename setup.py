@@ -4,7 +4,6 @@ The ROS 2 Python packages (rclpy, message packages) are deliberately *not* in
 install_requires: a machine with a system ROS 2 uses its own rclpy, and
 scripts/setup.sh installs the ROS 2 wheels only where no ROS 2 is present.
 """
-from glob import glob
 import os
 
 from setuptools import find_packages, setup

@@ -26,9 +26,8 @@ import time
 from typing import Callable
 
 import numpy as np
-from scipy import signal
-
 from common import MODEL_FILE, fmt, peak_flops, step_times, table
+from scipy import signal
 
 T_SAMPLES = 10_000
 PARTICLES = 1000
@@ -134,8 +133,8 @@ class Runner:
 
 def runners(model: object, u: np.ndarray, y: np.ndarray, Q: np.ndarray, R: float) -> list[Runner]:
     """Our filters and the peers on the same model, data and noise."""
-    from kf_estimator.estimators.factory import build_estimator
     from kf_estimator.estimators.ekf import ExtendedKalmanFilter as OurEKF
+    from kf_estimator.estimators.factory import build_estimator
     from kf_estimator.estimators.kalman import KalmanFilter
     from kf_estimator.estimators.particle import ParticleFilter
 
@@ -175,8 +174,8 @@ def runners(model: object, u: np.ndarray, y: np.ndarray, Q: np.ndarray, R: float
                       note="Monte Carlo: not comparable"))
 
     try:
-        from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter as FKF, MerweScaledSigmaPoints, \
-            UnscentedKalmanFilter
+        from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
+        from filterpy.kalman import KalmanFilter as FKF
     except ImportError:
         FKF = None
     if FKF is not None:

@@ -28,7 +28,6 @@ def main(argv: list[str] | None = None) -> int:
     import rclpy
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
-
     from test_fuzz_messages import NODES, run_fuzz
 
     names = {cls.NODE_NAME.removesuffix("_node"): (cls, params) for cls, params in NODES}

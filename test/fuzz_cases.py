@@ -32,8 +32,8 @@ import copy
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from conftest import Harness, simulate_linsys2, spin_until
+
 from kf_estimator.estimators.multirate import run
 
 TS_NS = 5_000_000
@@ -77,9 +77,8 @@ class FuzzLog:
 
 
 def _joints(h: Harness, t_ns: int, value: float, variant: str | None) -> None:
-    from sensor_msgs.msg import JointState
-
     from conftest import stamp_of
+    from sensor_msgs.msg import JointState
 
     msg = JointState()
     msg.header.stamp = stamp_of(t_ns if variant != "zero_stamp" else 0)
@@ -95,9 +94,8 @@ def _joints(h: Harness, t_ns: int, value: float, variant: str | None) -> None:
 
 
 def _torque(h: Harness, t_ns: int, value: float, variant: str | None) -> None:
-    from geometry_msgs.msg import WrenchStamped
-
     from conftest import stamp_of
+    from geometry_msgs.msg import WrenchStamped
 
     msg = WrenchStamped()
     msg.header.stamp = stamp_of(t_ns if variant != "zero_stamp" else 0)
@@ -153,11 +151,10 @@ def output_topics(h: Harness) -> list[tuple[str, type]]:
 
 def _garbage(cls: type, k: int, value: float) -> object:
     """Message ``k`` of a garbage stream of type ``cls`` (JointState, Float64, Float64MultiArray, DiagnosticArray)."""
+    from conftest import stamp_of
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64, Float64MultiArray
-
-    from conftest import stamp_of
 
     stamp = stamp_of((0, T0_NS + k * TS_NS, 10**18)[k % 3])
     msg = cls()

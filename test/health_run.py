@@ -18,13 +18,13 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
+from estimator_cases import independent_noise, seed_model, simulate
 from scipy.stats import chi2
 
-from estimator_cases import independent_noise, seed_model, simulate
-from kf_estimator.model.statespace import StateSpaceModel
 from kf_estimator.estimators import armax_tvkf  # noqa: F401  (registers the "armax" kind)
 from kf_estimator.estimators.common import discrete_system
 from kf_estimator.estimators.factory import build_estimator
+from kf_estimator.model.statespace import StateSpaceModel
 
 #: seed-000 model files and the prediction period used for the continuous ones (s); a name with the
 #: suffix INDEPENDENT is the discrete model with its noise made independent (see :func:`health_model`)

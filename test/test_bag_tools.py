@@ -15,8 +15,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import (JOINTS, LINSYS2, REPO, TORQUE, Harness, short_arm_bag, simulate_linsys2, spin_for, spin_until,
-                      write_arm_bag)
+from conftest import (
+    JOINTS,
+    LINSYS2,
+    REPO,
+    TORQUE,
+    Harness,
+    short_arm_bag,
+    simulate_linsys2,
+    spin_for,
+    spin_until,
+    write_arm_bag,
+)
 
 from kf_estimator.estimators.factory import build_estimator
 from kf_estimator.estimators.multirate import run

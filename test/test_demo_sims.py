@@ -19,7 +19,9 @@ from scipy.integrate import solve_ivp
 
 from kf_estimator.data.bag_reader import read_bag
 from kf_estimator.data.channels import parse_channel, read_channel
-from kf_estimator.demo import make_bags, robot_arm_sim as arm, uav_sim as uav
+from kf_estimator.demo import make_bags
+from kf_estimator.demo import robot_arm_sim as arm
+from kf_estimator.demo import uav_sim as uav
 from kf_estimator.demo.bag_writer import TYPESTORE, write_bag
 
 REPO = Path(__file__).resolve().parents[1]

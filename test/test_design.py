@@ -4,9 +4,9 @@ from __future__ import annotations
 import control
 import numpy as np
 import pytest
+from estimator_cases import correlated_model, seed_model
 from scipy.linalg import solve_discrete_are
 
-from estimator_cases import correlated_model, seed_model
 from kf_estimator.estimators.common import discrete_system
 from kf_estimator.estimators.design import care_design, dare_design, model_design, psd_sqrt, system_design
 

@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from estimator_cases import correlated_model, seed_model, simulate_model
 from filterpy.kalman import KalmanFilter as FilterPyKF
 
-from estimator_cases import correlated_model, seed_model, simulate_model
 from kf_estimator.estimators import ESTIMATORS, KalmanFilter, build_estimator, register_estimator, run
 from kf_estimator.estimators.base import Estimator
 

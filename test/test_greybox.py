@@ -7,10 +7,10 @@ import time
 
 import numpy as np
 import pytest
+from _identification_sims import arm_record, arm_truth, uav_records, uav_truth
 from scipy.linalg import solve_continuous_are, solve_discrete_are
 from scipy.signal import lfilter
 
-from _identification_sims import arm_record, arm_truth, uav_records, uav_truth
 from kf_estimator.data.dataset import IOData
 from kf_estimator.identification.errors import IdentificationError
 from kf_estimator.identification.greybox import GreyStructure, greyest, kalman_innovations

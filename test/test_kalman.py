@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from estimator_cases import correlated_model, seed_model, simulate_model
 from filterpy.kalman import KalmanFilter as FilterPyKF
 from pykalman.datasets import load_robot
 
-from estimator_cases import correlated_model, seed_model, simulate_model
 from kf_estimator.estimators import KalmanFilter, run
 from kf_estimator.estimators.design import dare_design
 from kf_estimator.model.discretise import discretise

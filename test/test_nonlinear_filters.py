@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from estimator_cases import correlated_model, seed_model, simulate_model
+
 from kf_estimator.estimators import ExtendedKalmanFilter, KalmanFilter, UnscentedKalmanFilter, run
 from kf_estimator.estimators.ekf import numerical_jacobian
 from kf_estimator.estimators.ukf import robust_sqrt, sigma_points, sigma_weights

@@ -16,11 +16,11 @@ import math
 
 import numpy as np
 import pytest
-
+from estimator_cases import seed_model, simulate
 from health_run import INDEPENDENT, health_model, health_run
+
 from kf_estimator.estimators.factory import build_estimator
 from kf_estimator.estimators.guard import NISGuard, guarded_step
-from estimator_cases import seed_model, simulate
 
 LINSYS1 = "seed000_linsys1_continuous"   # badly scaled: C[0, 0] ~ -852
 LINSYS2 = "seed000_linsys2"

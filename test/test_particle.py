@@ -5,12 +5,11 @@ import time
 
 import numpy as np
 import pytest
-
 from estimator_cases import correlated_model, seed_model, simulate, simulate_model, uncorrelated_model
+
 from kf_estimator.estimators import KalmanFilter, ParticleFilter, run
 from kf_estimator.estimators.common import discrete_system
 from kf_estimator.estimators.particle import CloudMoments, systematic_resample
-
 
 NOISE_MODELS = {"correlated": correlated_model, "uncorrelated": uncorrelated_model,
                 "uncorrelated, 1 output": lambda: uncorrelated_model(1)}

@@ -3,15 +3,21 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from _identification_sims import uav_records, uav_truth
-from kf_estimator.identification.greybox import greyest
+
 from kf_estimator.identification.errors import IdentificationError
+from kf_estimator.identification.greybox import greyest
 from kf_estimator.identification.result import IdentResult
 from kf_estimator.identification.structures import uav_lateral
-from kf_estimator.identification.uncertainty import (bode_band, draw_parameters, frequency_grid,
-                                                     frequency_response, monte_carlo,
-                                                     parameter_table, pole_zero_cloud)
+from kf_estimator.identification.uncertainty import (
+    bode_band,
+    draw_parameters,
+    frequency_grid,
+    frequency_response,
+    monte_carlo,
+    parameter_table,
+    pole_zero_cloud,
+)
 
 
 def _seed_result(scale: float = 1.0) -> IdentResult:
@@ -113,6 +119,7 @@ def test_bj_pole_zero_cloud_has_only_the_zeros_of_B():
     """The innovations form of a BJ model has the noise poles D in A; the u -> y channel cannot
     see them, so the pencil gives decoupling zeros on top of them: the cloud must not show them."""
     import control
+
     from kf_estimator.identification.polyss import Polynomials, poly_to_ss
     from kf_estimator.identification.uncertainty import cancel_pairs
     poly = Polynomials(A=[1.0], B=[0, 0.8549, -1.104, 0.4614, 0.3785, -0.5058], C=[1, 0.9427, 0.818, 0.2944],

@@ -9,8 +9,21 @@ from dataclasses import dataclass
 from typing import Any
 
 from ..share import share_path
-from .job import (ARMAX_ORDERS, BAG_NAMES, MONTE_CARLO, PROG, QUICK_MONTE_CARLO, QUICK_SECONDS, REPO, SPEED, TORQUE,
-                  UAV_INPUT, UAV_OUTPUTS, Job, StepFailed)
+from .job import (
+    ARMAX_ORDERS,
+    BAG_NAMES,
+    MONTE_CARLO,
+    PROG,
+    QUICK_MONTE_CARLO,
+    QUICK_SECONDS,
+    REPO,
+    SPEED,
+    TORQUE,
+    UAV_INPUT,
+    UAV_OUTPUTS,
+    Job,
+    StepFailed,
+)
 from .processes import run_process, tail
 
 

@@ -17,7 +17,7 @@ import yaml
 
 from ..model.model_file import load_model
 from .job import ARMAX_FORGETTING, ARMAX_ORDERS, CORRECTION_EVERY, ROBOT_TS, SPEED, SPEED_NAME, TORQUE, Job, StepFailed
-from .processes import Background, run_process, ros_env, start_process, tail, wait_idle
+from .processes import Background, ros_env, run_process, start_process, tail, wait_idle
 
 
 @dataclass(frozen=True)

@@ -12,8 +12,17 @@ from .errors import IdentificationError
 from .identify_data import Records
 from .identify_options import IdentifyOptions, Progress
 from .result import IdentResult
-from .validation import (Coherence, Comparison, ResidualAnalysis, Stability, coherence, compare,
-                         merge_comparisons, resid, stability)
+from .validation import (
+    Coherence,
+    Comparison,
+    ResidualAnalysis,
+    Stability,
+    coherence,
+    compare,
+    merge_comparisons,
+    resid,
+    stability,
+)
 
 
 @dataclass

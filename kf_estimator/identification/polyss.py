@@ -17,10 +17,9 @@ Box-Jenkins model). The realisation differs from MATLAB's scaling; G and H are i
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
-
-import warnings
 
 import numpy as np
 from scipy.linalg import block_diag

@@ -38,8 +38,8 @@ import numpy as np
 import yaml
 
 from ..errors import KfEstimatorError
-from ..linalg import sym
 from ..found import found_repr
+from ..linalg import sym
 from ..yamlio import YamlFileError, load_yaml_file
 from .limits import MAX_INPUTS, MAX_OUTPUTS, MAX_STATES, Refusal, check_dimension, check_sample_time, to_float
 from .limits import describe as _describe
