@@ -324,8 +324,8 @@ def markdown(res: dict) -> str:
              f"(with user functions: {fmt(rat.get('filterpy_ekf_over_ours_ekf_user_functions'))}x); "
              f"filterpy UKF / ours UKF: {fmt(rat.get('filterpy_ukf_over_ours_ukf'))}x; "
              f"pykalman / ours KF (Riccati every step): {fmt(rat.get('pykalman_over_ours_kf_riccati'))}x"]
-    return head + table(["filter", "median us/step", "run medians us", "p90 us/step (all runs)", "flops/step", "x floor",
-                         "max rel. diff x(k|k) vs ours KF"], rows) + "\n\n" + "\n".join(lines) + "\n"
+    return head + table(["filter", "median us/step", "run medians us", "p90 us/step (all runs)", "flops/step",
+                         "x floor", "max rel. diff x(k|k) vs ours KF"], rows) + "\n\n" + "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

@@ -67,7 +67,10 @@ def timer_cost_ns() -> int:
     """Median cost (ns) of one perf_counter_ns pair around an empty call (measured once)."""
     if not _TIMER_NS:
         clock = time.perf_counter_ns
-        noop = (lambda k: None)
+
+        def noop(k: int) -> None:
+            return None
+
         d = []
         for k in range(20000):
             t0 = clock()

@@ -1,6 +1,7 @@
 """Fuzzed messages, 10,000 per input and per output topic, into every estimator node (issue 8).
 
-``python bench/fuzz_nodes.py [--per-topic 10000] [--nodes kalman ekf ukf pf armax_rls] [--out bench/out/fuzz_nodes.json]``
+``python bench/fuzz_nodes.py [--per-topic 10000] [--nodes kalman ekf ukf pf armax_rls]
+[--out bench/out/fuzz_nodes.json]``
 
 The checks of ``test/test_fuzz_messages.py`` (:func:`run_fuzz`: exact accounting by reason,
 /diagnostics equal to it, one prediction per step, garbage from a foreign node on every output
@@ -59,8 +60,9 @@ def main(argv: list[str] | None = None) -> int:
         results[name] = {"sent_torque": log.sent_u, "sent_joints": log.sent_y, "sent_per_output_topic": per_output,
                          "variants": log.variants,
                          "node": {k: diag.get(k) for k in keys}, "wall_s": round(time.monotonic() - t0, 1)}
-        print(f"{cls.NODE_NAME}: sent {log.sent_u} torque + {log.sent_y} joint-state messages, {per_output} per output topic in "
-              f"{results[name]['wall_s']} s; faults {dict(sorted(log.variants.items()))}; node "
+        print(f"{cls.NODE_NAME}: sent {log.sent_u} torque + {log.sent_y} joint-state messages, "
+              f"{per_output} per output topic in {results[name]['wall_s']} s; "
+              f"faults {dict(sorted(log.variants.items()))}; node "
               + " ".join(f"{k}={v}" for k, v in results[name]["node"].items()), flush=True)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(results, indent=1))

@@ -64,8 +64,8 @@ def main(argv: list[str] | None = None) -> int:
         results[node] = json.loads(parts[node].read_text())
     args.out.write_text(json.dumps(results, indent=1))
     keys = ("data_seconds", "sent", "received", "processed", "late", "rejected", "lost", "steps",
-            "predictions_received", "diagnostics_received", "diagnostics_not_ok", "diagnostics_not_ok_other", "resets", "nis_mean",
-            "rss_after_warmup_mb", "rss_end_mb", "rss_growth_mb", "wall_s", "messages_per_s")
+            "predictions_received", "diagnostics_received", "diagnostics_not_ok", "diagnostics_not_ok_other",
+            "resets", "nis_mean", "rss_after_warmup_mb", "rss_end_mb", "rss_growth_mb", "wall_s", "messages_per_s")
     print("key".ljust(24) + "".join(f"{n + '_node':>16}" for n in results))
     for k in keys:
         row = []

@@ -6,11 +6,11 @@ feeder publishes torque (WrenchStamped) and joint-state (JointState velocity[0])
 at most ``window`` messages outstanding, so nothing is dropped by a queue), simulated from the
 continuous seed-000 grey-box model (5 states, torque -> motor speed) sampled at 1 / rate_hz with
 its own noise and a white torque (known truth); ``model`` selects another continuous model file.
-Measured: resident memory (``/proc/self/statm``) after each chunk, the message accounting of the node, every /diagnostics status it published, the predictions it
-published, and the wall time; with ``trace_heap``, also the Python heap (numpy arrays
-included: numpy reports its buffers to tracemalloc) allocated after warm-up and still alive at
-the end, the leak check that the middleware's own pools (native, outside tracemalloc, grown in
-steps when the transport stalls) do not blur.
+Measured: resident memory (``/proc/self/statm``) after each chunk, the message accounting of the node,
+every /diagnostics status it published, the predictions it published, and the wall time; with
+``trace_heap``, also the Python heap (numpy arrays included: numpy reports its buffers to
+tracemalloc) allocated after warm-up and still alive at the end, the leak check that the middleware's
+own pools (native, outside tracemalloc, grown in steps when the transport stalls) do not blur.
 """
 from __future__ import annotations
 

@@ -129,8 +129,8 @@ def test_csv_empty_cell_is_nan_and_check_finite_names_rows(tmp_path):
 # -- bags ------------------------------------------------------------------------------------
 def _header(t: float):
     sec = int(np.floor(t))
-    return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((t - sec) * 1e9))),
-                                    frame_id="base")
+    stamp = T["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((t - sec) * 1e9)))
+    return T["std_msgs/msg/Header"](stamp=stamp, frame_id="base")
 
 
 def _write(conn, writer, msg, t_recv: float) -> None:

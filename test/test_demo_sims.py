@@ -90,8 +90,8 @@ def test_arm_rk4_matches_solve_ivp_on_the_nonlinear_arm() -> None:
     worst = 0.0
     for k in range(0, 199, 9):
         x0 = np.r_[sim.x[k], sim.truth["position"][k]]
-        sol = solve_ivp(lambda _t, x: arm.derivative(x, sim.truth["u"][k], p), (0.0, arm.TS), x0,
-                        method="DOP853", rtol=1e-11, atol=1e-12)
+        sol = solve_ivp(lambda _t, x, u_k: arm.derivative(x, u_k, p), (0.0, arm.TS), x0,
+                        method="DOP853", rtol=1e-11, atol=1e-12, args=(sim.truth["u"][k],))
         worst = max(worst, float(np.max(np.abs(sol.y[:5, -1] - sim.x[k + 1]) / (1.0 + np.abs(sim.x[k + 1])))))
     # local error of ten 0.5 ms RK4 steps per period: ~1e-6, 1e5 times below the 0.1 rad/s speed noise
     assert worst < 1e-5

@@ -91,7 +91,8 @@ def test_readme_is_short() -> None:
 
 def test_readme_names_exactly_the_two_setup_commands() -> None:
     commands = set(re.findall(r"\bbash\s+(\S+\.sh)\b", README.read_text(encoding="utf-8")))
-    assert commands == SETUP_COMMANDS, f"README.md: set-up commands {sorted(commands)}, expected {sorted(SETUP_COMMANDS)}"
+    assert commands == SETUP_COMMANDS, (f"README.md: set-up commands {sorted(commands)}, "
+                                        f"expected {sorted(SETUP_COMMANDS)}")
     for script in SETUP_COMMANDS:
         assert (REPO / script).is_file(), f"{script} does not exist"
 

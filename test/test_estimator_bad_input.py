@@ -72,7 +72,7 @@ def test_garbage_data_never_raises(kind: str) -> None:
     rng = np.random.default_rng(5)
     est = build_estimator(kind, m, **_opts(kind))
     choices = np.array([np.nan, np.inf, -np.inf, 1e300, -1e300, 0.0, 1.0])
-    for k in range(200):
+    for _ in range(200):
         u = rng.choice(choices, size=1) if rng.random() < 0.3 else rng.standard_normal(1)
         y = rng.choice(choices, size=2) if rng.random() < 0.3 else rng.standard_normal(2)
         r = est.step(u, None if rng.random() < 0.1 else y)
@@ -186,7 +186,7 @@ def test_kalman_modes_on_garbage_data(options: dict) -> None:
     rng = np.random.default_rng(9)
     kf = build_estimator("kalman", m, **options)
     choices = np.array([np.nan, np.inf, -np.inf, 1e300, 0.0, 1.0])
-    for k in range(300):
+    for _ in range(300):
         u = rng.choice(choices, size=1) if rng.random() < 0.2 else rng.standard_normal(1)
         y = rng.choice(choices, size=1) if rng.random() < 0.2 else rng.standard_normal(1)
         r = kf.step(u, y)

@@ -79,37 +79,44 @@ def test_valid_document_loads() -> None:
 
 
 def test_missing_key() -> None:
-    doc = base_doc(); del doc["C"]
+    doc = base_doc()
+    del doc["C"]
     refused(doc, "'C'", "missing")
 
 
 def test_unknown_top_level_key() -> None:
-    doc = base_doc(); doc["Kalman"] = 1
+    doc = base_doc()
+    doc["Kalman"] = 1
     refused(doc, "Kalman", "extra")
 
 
 def test_wrong_format() -> None:
-    doc = base_doc(); doc["format"] = "v0"
+    doc = base_doc()
+    doc["format"] = "v0"
     refused(doc, "'format'", "kf_estimator/model/v1", "v0")
 
 
 def test_bad_domain() -> None:
-    doc = base_doc(); doc["domain"] = "hybrid"
+    doc = base_doc()
+    doc["domain"] = "hybrid"
     refused(doc, "'domain'", "hybrid")
 
 
 def test_discrete_without_ts() -> None:
-    doc = base_doc(); del doc["Ts"]
+    doc = base_doc()
+    del doc["Ts"]
     refused(doc, "'Ts'", "discrete", "None")
 
 
 def test_discrete_with_nonpositive_ts() -> None:
-    doc = base_doc(); doc["Ts"] = -0.1
+    doc = base_doc()
+    doc["Ts"] = -0.1
     refused(doc, "'Ts'", "-0.1")
 
 
 def test_continuous_with_ts() -> None:
-    doc = base_doc(); doc["domain"] = "continuous"
+    doc = base_doc()
+    doc["domain"] = "continuous"
     refused(doc, "'Ts'", "continuous")
 
 
@@ -122,80 +129,103 @@ def test_continuous_with_ts() -> None:
     ("noise_variance", [[1.0, 0.0], [0.0, 1.0]], "1 x 1"),
 ])
 def test_wrong_shape_names_key_expected_and_found(key: str, value: list, expect: str) -> None:
-    doc = base_doc(); doc[key] = value
+    doc = base_doc()
+    doc[key] = value
     refused(doc, f"'{key}'", expect)
 
 
 def test_ragged_matrix() -> None:
-    doc = base_doc(); doc["A"] = [[1.0, 0.0], [1.0]]
+    doc = base_doc()
+    doc["A"] = [[1.0, 0.0], [1.0]]
     refused(doc, "'A'", "ragged")
 
 
 def test_non_numeric_entry() -> None:
-    doc = base_doc(); doc["A"][1][0] = "x"
+    doc = base_doc()
+    doc["A"][1][0] = "x"
     refused(doc, "'A'", "[1][0]", "number")
 
 
 @pytest.mark.parametrize("bad", [float("nan"), float("inf")])
 def test_non_finite_entry(bad: float) -> None:
-    doc = base_doc(); doc["B"][1][0] = bad
+    doc = base_doc()
+    doc["B"][1][0] = bad
     refused(doc, "'B'", "finite")
 
 
 def test_noise_missing_entirely() -> None:
-    doc = base_doc(); del doc["K"]; del doc["noise_variance"]
+    doc = base_doc()
+    del doc["K"]
+    del doc["noise_variance"]
     refused(doc, "no noise description")
 
 
 def test_innovations_form_needs_both() -> None:
-    doc = base_doc(); del doc["noise_variance"]
+    doc = base_doc()
+    del doc["noise_variance"]
     refused(doc, "'noise_variance'", "both")
 
 
 def test_process_form_needs_both() -> None:
-    doc = base_doc(); doc["Q"] = [[1.0, 0.0], [0.0, 1.0]]
+    doc = base_doc()
+    doc["Q"] = [[1.0, 0.0], [0.0, 1.0]]
     refused(doc, "'R'", "both")
 
 
 def test_non_symmetric_covariance() -> None:
-    doc = base_doc(); doc["Q"] = [[1.0, 0.5], [0.0, 1.0]]; doc["R"] = [[1.0]]
+    doc = base_doc()
+    doc["Q"] = [[1.0, 0.5], [0.0, 1.0]]
+    doc["R"] = [[1.0]]
     refused(doc, "'Q'", "symmetric")
 
 
 def test_not_psd_covariance() -> None:
-    doc = base_doc(); doc["noise_variance"] = [[-1.0]]
+    doc = base_doc()
+    doc["noise_variance"] = [[-1.0]]
     refused(doc, "'noise_variance'", "positive semi-definite", "-1")
 
 
 def test_joint_noise_not_psd_with_cross_term() -> None:
-    doc = base_doc(); doc["Q"] = [[1.0, 0.0], [0.0, 1.0]]; doc["R"] = [[1.0]]; doc["N"] = [[2.0], [0.0]]
+    doc = base_doc()
+    doc["Q"] = [[1.0, 0.0], [0.0, 1.0]]
+    doc["R"] = [[1.0]]
+    doc["N"] = [[2.0], [0.0]]
     refused(doc, "'N'", "positive semi-definite")
 
 
 def test_noise_input_matrix_sets_q_size() -> None:
-    doc = base_doc(); doc["G"] = [[1.0], [0.0]]; doc["Q"] = [[1.0, 0.0], [0.0, 1.0]]; doc["R"] = [[1.0]]
+    doc = base_doc()
+    doc["G"] = [[1.0], [0.0]]
+    doc["Q"] = [[1.0, 0.0], [0.0, 1.0]]
+    doc["R"] = [[1.0]]
     refused(doc, "'Q'", "1 x 1", "2 x 2")
     doc["Q"] = [[2.0]]
     assert model_from_dict(doc).noise().G.shape == (2, 1)
 
 
 def test_x0_length_and_p0_psd() -> None:
-    doc = base_doc(); doc["x0"] = [0.0, 0.0, 0.0]
+    doc = base_doc()
+    doc["x0"] = [0.0, 0.0, 0.0]
     refused(doc, "'x0'", "2")
-    doc = base_doc(); doc["P0"] = [[1.0, 2.0], [2.0, 1.0]]
+    doc = base_doc()
+    doc["P0"] = [[1.0, 2.0], [2.0, 1.0]]
     refused(doc, "'P0'", "positive semi-definite")
 
 
 def test_signals_must_be_named_and_unique() -> None:
-    doc = base_doc(); doc["outputs"] = [{"unit": "m"}]
+    doc = base_doc()
+    doc["outputs"] = [{"unit": "m"}]
     refused(doc, "'outputs[0]'", "name")
-    doc = base_doc(); doc["inputs"] = [{"name": "u"}, {"name": "u"}]
-    doc["B"] = [[0.0, 0.0], [1.0, 1.0]]; doc["D"] = [[0.0, 0.0]]
+    doc = base_doc()
+    doc["inputs"] = [{"name": "u"}, {"name": "u"}]
+    doc["B"] = [[0.0, 0.0], [1.0, 1.0]]
+    doc["D"] = [[0.0, 0.0]]
     refused(doc, "'inputs'", "unique")
 
 
 def test_input_count_defines_b_width() -> None:
-    doc = base_doc(); doc["inputs"].append({"name": "u2"})
+    doc = base_doc()
+    doc["inputs"].append({"name": "u2"})
     refused(doc, "'B'", "2 x 2", "2 x 1")
 
 
@@ -214,12 +244,15 @@ def test_parameter_rules(field: str, value: object, expect: str) -> None:
 
 
 def test_sub_mappings_must_be_mappings() -> None:
-    doc = base_doc(); doc["provenance"] = "matlab"
+    doc = base_doc()
+    doc["provenance"] = "matlab"
     refused(doc, "'provenance'", "mapping")
 
 
 def test_integers_accepted_as_floats() -> None:
-    doc = base_doc(); doc["A"] = [[1, 0], [0, 1]]; doc["Ts"] = 1
+    doc = base_doc()
+    doc["A"] = [[1, 0], [0, 1]]
+    doc["Ts"] = 1
     model = model_from_dict(doc)
     assert model.A.dtype == float and model.Ts == 1.0
 
@@ -263,19 +296,22 @@ def test_yaml_on_disk_is_plain_and_readable(tmp_path: Path) -> None:
     (10**400, ["overflow"]),
 ], ids=["1e-12", "1e300", "3600.5", "off-grid", "inf", "bool", "text", "10^400"])
 def test_sample_time_outside_range_or_off_the_nanosecond_grid_is_refused(ts, words) -> None:
-    doc = base_doc(); doc["Ts"] = ts
+    doc = base_doc()
+    doc["Ts"] = ts
     refused(doc, "key 'Ts'", *words)
 
 
 @pytest.mark.parametrize("ts", [1e-6, 0.005, 1 / 3, 1 / 300, 3600.0, 2])
 def test_sample_times_on_the_grid_are_kept_exactly(ts) -> None:
-    doc = base_doc(); doc["Ts"] = ts
+    doc = base_doc()
+    doc["Ts"] = ts
     assert model_from_dict(doc).Ts == float(ts)
 
 
 @pytest.mark.parametrize("key,where", [("A", (0, 1)), ("C", (0, 0)), ("K", (1, 0)), ("noise_variance", (0, 0))])
 def test_integer_beyond_the_float_range_is_an_overflow_naming_the_entry(key, where) -> None:
-    doc = base_doc(); doc[key][where[0]][where[1]] = 10**400
+    doc = base_doc()
+    doc[key][where[0]][where[1]] = 10**400
     refused(doc, f"key '{key}' entry [{where[0]}][{where[1]}]", "64-bit float range", "overflow")
 
 
@@ -284,7 +320,8 @@ def test_every_number_goes_through_one_conversion() -> None:
     for key, put in (("A", lambda d: d["A"][0].__setitem__(0, "abc")),
                      ("x0", lambda d: d.__setitem__("x0", [0.0, "abc"])),
                      ("parameters[0].value", lambda d: d.__setitem__("parameters", [{"name": "a", "value": "abc"}]))):
-        doc = base_doc(); put(doc)
+        doc = base_doc()
+        put(doc)
         assert refused(doc, f"key '{key}'").endswith("expected a number, found str 'abc'")
 
 
@@ -315,7 +352,8 @@ def test_models_at_the_state_bound_are_accepted() -> None:
 def test_more_inputs_or_outputs_than_the_bound_are_refused(key, count, bound) -> None:
     import kf_estimator.model.limits as limits
 
-    doc = base_doc(); doc[key] = [f"s{i}" for i in range(count)]
+    doc = base_doc()
+    doc[key] = [f"s{i}" for i in range(count)]
     refused(doc, f"key '{key}'", f"at most {getattr(limits, bound)} {key}", f"found {count}")
 
 
@@ -325,6 +363,7 @@ HUGE = {"list": ["lol" * 10] * 10**6, "mapping": {"lol": ["lol"] * 10**6}, "stri
 @pytest.mark.parametrize("key,kind", [(k, v) for k in ("format", "name", "domain") for v in HUGE
                                       if not (k == "name" and v == "string")])   # any string is a valid name
 def test_huge_found_values_are_shown_bounded(key, kind) -> None:
-    doc = base_doc(); doc[key] = HUGE[kind]
+    doc = base_doc()
+    doc[key] = HUGE[kind]
     text = refused(doc, f"key '{key}'")
     assert len(text) < 300, text

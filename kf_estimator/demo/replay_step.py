@@ -231,7 +231,7 @@ def step_replay(job: Job, parallel: int = 1) -> None:
 
     with ThreadPoolExecutor(max_workers=parallel) as pool:
         list(pool.map(lambda a: lane(*a), list(enumerate(lanes))))
-    for (key, every), r in job.replays.items():
+    for (_key, every), r in job.replays.items():
         late, rejected = _summary_count(r.node_summary, "late"), _summary_count(r.node_summary, "rejected")
         if late != 0 or rejected != 0:
             failures.append(f"{r.spec.node} (correction_every {every}): late={late} rejected={rejected} "

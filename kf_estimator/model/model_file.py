@@ -89,12 +89,15 @@ def _matrix(where: str, key: str, value: Any, rows: int | None, cols: int | None
     if rows == 0 or (len(value) == 0 and rows is None):
         return np.zeros((0, cols or 0))
     if not all(isinstance(r, (list, tuple, np.ndarray)) for r in value):
-        raise ModelFileError(f"{where}: key '{key}': expected a {want} matrix (a list of rows), found {_describe(value)}")
+        raise ModelFileError(f"{where}: key '{key}': expected a {want} matrix (a list of rows), "
+                             f"found {_describe(value)}")
     widths = {len(r) for r in value}
     if len(widths) != 1:
-        raise ModelFileError(f"{where}: key '{key}': expected a {want} matrix, found {_describe(value)} (rows differ in length)")
+        raise ModelFileError(f"{where}: key '{key}': expected a {want} matrix, found {_describe(value)} "
+                             "(rows differ in length)")
     found_r, found_c = len(value), widths.pop()
-    if (rows is not None and found_r != rows) or (cols is not None and found_c != cols and not (cols == 0 and found_c == 0)):
+    if (rows is not None and found_r != rows) or (
+            cols is not None and found_c != cols and not (cols == 0 and found_c == 0)):
         raise ModelFileError(f"{where}: key '{key}': expected a {want} matrix, found {found_r} x {found_c}")
     out = np.empty((found_r, found_c))
     for i, row in enumerate(value):   # a finite float (the common entry) needs no conversion
@@ -133,7 +136,8 @@ def _signals(where: str, key: str, value: Any) -> list[Signal]:
         if isinstance(item, str):
             item = {"name": item}
         if not isinstance(item, dict) or not isinstance(item.get("name"), str) or not item["name"]:
-            raise ModelFileError(f"{where}: key '{key}[{i}]': expected a mapping with a non-empty string 'name', found {_describe(item)}")
+            raise ModelFileError(f"{where}: key '{key}[{i}]': expected a mapping with a non-empty string 'name', "
+                                 f"found {_describe(item)}")
         unknown = set(item) - {"name", "unit"}
         if unknown:
             raise ModelFileError(f"{where}: key '{key}[{i}]': unknown keys {found_repr(sorted(unknown))} "
@@ -157,7 +161,8 @@ def _parameters(where: str, value: Any) -> list[Parameter]:
     for i, item in enumerate(value):
         k = f"parameters[{i}]"
         if not isinstance(item, dict):
-            raise ModelFileError(f"{where}: key '{k}': expected a mapping {{name, value, std, min, max, fixed}}, found {_describe(item)}")
+            raise ModelFileError(f"{where}: key '{k}': expected a mapping {{name, value, std, min, max, fixed}}, "
+                                 f"found {_describe(item)}")
         unknown = set(item) - PARAMETER_KEYS
         if unknown:
             raise ModelFileError(f"{where}: key '{k}': unknown keys {found_repr(sorted(unknown))} "
@@ -165,7 +170,8 @@ def _parameters(where: str, value: Any) -> list[Parameter]:
         if not isinstance(item.get("name"), str):
             raise ModelFileError(f"{where}: key '{k}.name': expected a string, found {_describe(item.get('name'))}")
 
-        def num(field: str, default: float | None, allow_inf: bool) -> float | None:
+        # item and k are bound as defaults: num is called only within this iteration, so they are the same
+        def num(field: str, default: float | None, allow_inf: bool, item: dict = item, k: str = k) -> float | None:
             x = item.get(field, default)
             return None if x is None else _number(where, f"{k}.{field}", x, allow_inf)
 
@@ -184,7 +190,8 @@ def _parameters(where: str, value: Any) -> list[Parameter]:
         if p.std is not None and p.std < 0:
             raise ModelFileError(f"{where}: key '{k}.std': expected a number >= 0, found {p.std}")
         if not p.min <= p.value <= p.max:
-            raise ModelFileError(f"{where}: key '{k}.value': expected within [min, max] = [{p.min}, {p.max}], found {p.value}")
+            raise ModelFileError(f"{where}: key '{k}.value': expected within [min, max] = [{p.min}, {p.max}], "
+                                 f"found {p.value}")
         out.append(p)
     return out
 
@@ -226,7 +233,8 @@ def model_from_dict(doc: Any, where: str = "model") -> StateSpaceModel:
     A = _matrix(where, "A", doc["A"], None, None)
     n = A.shape[0]
     if A.shape != (n, n) or n == 0:
-        raise ModelFileError(f"{where}: key 'A': expected a square n x n matrix with n >= 1, found {A.shape[0]} x {A.shape[1]}")
+        raise ModelFileError(f"{where}: key 'A': expected a square n x n matrix with n >= 1, "
+                             f"found {A.shape[0]} x {A.shape[1]}")
     if p == 0:
         raise ModelFileError(f"{where}: key 'outputs': expected at least one output, found none")
     B = _matrix(where, "B", doc["B"] if m else [[] for _ in range(n)], n, m)
@@ -240,7 +248,8 @@ def model_from_dict(doc: Any, where: str = "model") -> StateSpaceModel:
     NV = opt("noise_variance", p, p)
     if (K is None) != (NV is None):
         missing = "noise_variance" if NV is None else "K"
-        raise ModelFileError(f"{where}: key '{missing}': the innovations form needs both K ({n} x {p}) and noise_variance ({p} x {p})")
+        raise ModelFileError(f"{where}: key '{missing}': the innovations form needs both K ({n} x {p}) "
+                             f"and noise_variance ({p} x {p})")
     G = opt("G", n, None)
     g = G.shape[1] if G is not None else n
     Q = opt("Q", g, g)
@@ -248,9 +257,11 @@ def model_from_dict(doc: Any, where: str = "model") -> StateSpaceModel:
     Nc = opt("N", g, p)
     if (Q is None) != (R is None):
         missing = "R" if R is None else "Q"
-        raise ModelFileError(f"{where}: key '{missing}': the process/measurement form needs both Q ({g} x {g}) and R ({p} x {p})")
+        raise ModelFileError(f"{where}: key '{missing}': the process/measurement form needs both Q ({g} x {g}) "
+                             f"and R ({p} x {p})")
     if K is None and Q is None:
-        raise ModelFileError(f"{where}: key 'K'/'Q': no noise description; give K ({n} x {p}) with noise_variance ({p} x {p}), or Q ({g} x {g}) with R ({p} x {p})")
+        raise ModelFileError(f"{where}: key 'K'/'Q': no noise description; give K ({n} x {p}) "
+                             f"with noise_variance ({p} x {p}), or Q ({g} x {g}) with R ({p} x {p})")
     if (G is not None or Nc is not None) and Q is None:
         raise ModelFileError(f"{where}: key '{'G' if G is not None else 'N'}': only meaningful with Q and R")
     for key, M in (("noise_variance", NV), ("Q", Q), ("R", R)):
