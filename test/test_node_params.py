@@ -27,9 +27,16 @@ def test_with_defaults_replaces_only_the_named_defaults():
     assert all(a == b for a, b in zip(specs, COMMON) if a.name not in ("model_file", "horizon"))
 
 
-def test_specs_are_read_once_unless_marked_runtime_changeable():
-    assert not any(s.runtime_changeable for s in COMMON)
-    assert ParamSpec("x", "float", 1.0, "d", runtime_changeable=True).runtime_changeable
+def test_the_runtime_changeable_parameters_are_the_documented_ones_and_the_rest_is_read_only():
+    from kf_estimator.nodes.param_table import NODES
+    from kf_estimator.nodes.params import descriptor
+
+    assert {s.name for s in COMMON if s.runtime_changeable} == {
+        "Q", "R", "correction_every", "horizon", "mahalanobis_gate", "sensor_timeout", "diagnostics_period",
+        "frame_id", "model_file"}
+    for cls in NODES:
+        for spec in cls.PARAMETERS:   # a node's own parameters shape its estimator: read once
+            assert not spec.runtime_changeable and descriptor(spec).read_only, (cls.NODE_NAME, spec.name)
 
 
 def test_time_jump_threshold_must_exceed_the_reorder_window():

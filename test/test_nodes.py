@@ -295,14 +295,14 @@ def test_timer_mode_predicts_on_the_clock(ros_context, executor):
 
 
 @pytest.mark.parametrize("params,name,words", [
-    ({"correction_every": 2.5}, "correction_every", ["an integer >= 1", "double 2.5"]),
-    ({"correction_every": 0}, "correction_every", ["an integer >= 1", "integer 0"]),
+    ({"correction_every": 2.5}, "correction_every", ["an integer in [1, 1000000]", "double 2.5"]),
+    ({"correction_every": 0}, "correction_every", ["an integer in [1, 1000000]", "integer 0"]),
     ({"reorder_window": "fast"}, "reorder_window", ["a number >= 0", "string 'fast'"]),
     ({"inputs": ["/a:data", "/b:data"]}, "inputs", ["1 channel", "array of 2"]),
     ({"Q": [1.0, 2.0, 3.0]}, "Q", ["1 numbers (diagonal)", "7 numbers (diagonal)", "array of 3"]),
     ({"mode": "fast"}, "mode", ["'data'", "'timer'", "string 'fast'"]),
     ({"time_jump_threshold": 0.01}, "time_jump_threshold", ["> reorder_window", "double 0.01"]),
-    ({"qos_depth": -1}, "qos_depth", ["an integer >= 0", "integer -1"]),
+    ({"qos_depth": -1}, "qos_depth", ["an integer in [0, 100000]", "integer -1"]),
     ({"mahalanobis_gate": -2.0}, "mahalanobis_gate", ["a number >= 0", "-2"]),
 ])
 def test_bad_parameters_are_named(ros_context, params, name, words):
@@ -333,7 +333,7 @@ def test_integers_are_accepted_where_floats_are_expected(ros_context):
 
 BAD_FILES = [
     ("/**:\n  ros__parameters:\n    correction_every: ten\n",
-     ["parameter 'correction_every'", "an integer >= 1", "string 'ten'"]),
+     ["parameter 'correction_every'", "an integer in [1, 1000000]", "string 'ten'"]),
     ("/**:\n  ros__parameters:\n    reoder_window: 0.1\n", ["unknown parameter 'reoder_window'"]),
     ("/**:\n  ros__parameters:\n    model_file: /nonexistent/model.yaml\n",
      ["model file /nonexistent/model.yaml: no such file"]),

@@ -56,8 +56,8 @@ class ArmaxRlsNode(EstimatorNode):
                   optional=True, minimum=0.0, strict=True),
     )
 
-    def __init__(self, **kwargs: Any) -> None:
-        super().__init__(**kwargs)
+    def _make_publishers(self) -> None:
+        super()._make_publishers()
         qos = self._qos_out()
         self.pub_parameters = self.create_publisher(Float64MultiArray, "~/parameters", qos)
         self.pub_parameter_var = self.create_publisher(Float64MultiArray, "~/parameter_variance", qos)
@@ -81,9 +81,9 @@ class ArmaxRlsNode(EstimatorNode):
         nb, nk = list(flat[1:1 + m]), list(flat[2 + m:])
         return [flat[0], nb if m > 1 else nb[0], flat[1 + m], nk if m > 1 else nk[0]]
 
-    def load_model(self, path: str) -> StateSpaceModel:
+    def load_model(self, path: str, values: dict[str, Any]) -> StateSpaceModel:
         """The ARMAX model at theta(0): from the model file's polynomial, or from the parameters alone."""
-        v = self.values
+        v = values
         source = load_model(path) if v["model_file"] else None
         try:
             est = build_armax(source, v["prediction_period"], **self.estimator_options(v))

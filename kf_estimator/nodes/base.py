@@ -58,6 +58,7 @@ from typing import Any, Callable, ClassVar, Sequence
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.lifecycle import LifecycleNodeMixin
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.qos import QoSProfile
@@ -71,21 +72,27 @@ from ..estimators.multirate import is_correction_step
 from ..model.model_file import ModelFileError, load_model
 from ..model.statespace import StateSpaceModel
 from ..share import share_path
-from .common_params import COMMON, check_common
+from .common_params import COMMON, check_common, check_period
 from .diagnostics import Counters, NISWindow, RateMeter, StatusReport, StepTimer, status_values, summary_line
 from .errors import StartupError
 from .intake import Arrivals, Payload, Rejected, TopicGroup, read_message, subscribe, topic_groups, type_mismatches
+from .managed import ManagedTransitions
 from .outputs import StepOutputs, diagnostic_array
 from .params import ParameterError, ParamSpec, declare, matrix_param, unknown_names, validate_all, with_defaults
+from .runtime_params import RuntimeParameters
 from .scheduler import INPUT, MEASUREMENT, InputHold, ReorderBuffer, SensorWatch, Step, Verdict, seconds_to_ns
-from .transport import input_qos, output_qos
+from .transport import input_qos, output_qos, qos_overrides
 
 _monotonic, _perf_counter_ns = time.monotonic, time.perf_counter_ns   # looked up once (per message / step)
 _BUFFERED = Verdict.BUFFERED   # a module constant: on_message runs per message
 
 
-class EstimatorNode(Node):
-    """ROS 2 node running one :class:`~kf_estimator.estimators.base.Estimator` (module docstring)."""
+class EstimatorNode(RuntimeParameters, ManagedTransitions, LifecycleNodeMixin, Node):
+    """ROS 2 node running one :class:`~kf_estimator.estimators.base.Estimator` (module docstring).
+
+    With ``managed: false`` (default) a plain node, configured and active from the start; with
+    ``managed: true`` a lifecycle node (:mod:`~kf_estimator.nodes.managed`). Runtime parameter
+    changes: :mod:`~kf_estimator.nodes.runtime_params`."""
 
     NODE_NAME: ClassVar[str] = "estimator_node"
     ESTIMATOR: ClassVar[str] = "kalman"
@@ -97,8 +104,9 @@ class EstimatorNode(Node):
         """The factory options from this node's own (validated) PARAMETERS values."""
         return {}
 
-    def load_model(self, path: str) -> StateSpaceModel:
-        """Load the model file at ``path`` (raises ModelFileError)."""
+    def load_model(self, path: str, values: dict[str, Any]) -> StateSpaceModel:
+        """Load the model file at ``path`` (raises ModelFileError); ``values``: the parameter values
+        it is loaded for (at start-up or for a runtime ``model_file`` change)."""
         return load_model(path)
 
     def build_estimator(self, model: StateSpaceModel, period: float | None, options: dict[str, Any]) -> Estimator:
@@ -118,28 +126,37 @@ class EstimatorNode(Node):
     # -- set-up --------------------------------------------------------------------------
     def __init__(self, *, context: Any = None, parameter_overrides: list | None = None,
                  node_name: str | None = None, namespace: str | None = None) -> None:
-        super().__init__(node_name or self.NODE_NAME, context=context, namespace=namespace,
-                         parameter_overrides=parameter_overrides)
+        Node.__init__(self, node_name or self.NODE_NAME, context=context, namespace=namespace,
+                      parameter_overrides=parameter_overrides)
+        self.configured = self.active = False
+        self.model_swaps = 0
+        self._lock = threading.RLock()
+        self._activity: list[Any] = []    # what activation made: subscriptions and timers
         try:
-            self._set_up()
+            self.values = self._read_parameters()
+            self.managed = bool(self.values["managed"])
+            self.add_on_set_parameters_callback(self._on_set_parameters)
+            if self.managed:
+                LifecycleNodeMixin.__init__(self)
+                self.get_logger().info(f"{self.ESTIMATOR}: managed node, unconfigured (configure, then activate)")
+            else:
+                self._configure()
+                self._activate()
         except (ModelFileError, ChannelError) as exc:   # the user errors of the model and data layers
             raise StartupError(str(exc)) from None
 
-    def _set_up(self) -> None:
-        """Parameters, model, estimator, topic groups, the time ordering, publishers, subscriptions."""
-        self.values = self._read_parameters()
+    def _configure(self) -> None:
+        """Model, estimator, topic groups, the time ordering, publishers and the reset service."""
         v = self.values
         self._timer_mode = v["mode"] == "timer"
-        self.model = self.load_model(self._model_path(v["model_file"]))
-        self.input_channels = self._channels("inputs", v["inputs"], self.model.m, "inputs")
-        self.output_channels = self._channels("outputs", v["outputs"], self.model.p, "outputs")
-        self.estimator = self._make_estimator()
+        self.model, self.input_channels, self.output_channels, self.estimator = self._build(v)
         self.period_ns = seconds_to_ns(self.estimator.Ts)
         self.every = int(v["correction_every"])
         self.horizon = int(v["horizon"])
         self.groups = topic_groups(self.input_channels, self.output_channels, v["topic_types"] or [])
 
         self.counters = Counters()
+        self.model_swaps = 0
         self.timer = StepTimer()
         self.rate = RateMeter()
         self.nis = NISWindow()
@@ -159,20 +176,32 @@ class EstimatorNode(Node):
         self._tick_last: int | None = None
         self._pending_y = np.full(self.model.p, np.nan)
         self._p = self.model.p
-        self._lock = threading.RLock()
 
+        known = {id(pub) for pub in self.publishers}
         self._make_publishers()
+        self._configured_publishers = [pub for pub in self.publishers if id(pub) not in known]
+        self._reset_service = self.create_service(Trigger, "~/reset", self._on_reset)
+        self.configured = True
+
+    def _activate(self) -> None:
+        """Subscriptions and timers: the node steps and publishes from now on."""
+        v = self.values
         qos_in = input_qos(v["qos"], v["qos_depth"])
-        self.input_subscriptions = [subscribe(self, g, qos_in, self._on_raw, self._on_incompatible_qos)
-                                    for g in self.groups.values()]
-        self.create_service(Trigger, "~/reset", self._on_reset)
-        self.create_timer(v["diagnostics_period"], self.publish_diagnostics)
+        self.input_subscriptions = []
+        for g in self.groups.values():
+            self.input_subscriptions.append(subscribe(self, g, qos_in, self._on_raw, self._on_incompatible_qos,
+                                                      overrides=qos_overrides()))
+            self._activity.append(self.input_subscriptions[-1])
+        self._diagnostics_timer = self.create_timer(v["diagnostics_period"], self.publish_diagnostics)
+        self._activity.append(self._diagnostics_timer)
         if self._timer_mode:
-            self.create_timer(self.estimator.Ts, lambda: self._guarded("timer", self._on_tick))
+            self._activity.append(self.create_timer(self.estimator.Ts, lambda: self._guarded("timer", self._on_tick)))
         elif v["flush_timeout"] > 0:
             self._idle_interval = min(0.05, v["flush_timeout"] / 2)
             self._last_idle_check = time.monotonic()
-            self.create_timer(self._idle_interval, lambda: self._guarded("flush", self._on_idle_check))
+            self._activity.append(self.create_timer(self._idle_interval,
+                                                    lambda: self._guarded("flush", self._on_idle_check)))
+        self.active = True
         self.get_logger().info(
             f"{self.ESTIMATOR} on model '{self.model.name}' (n={self.model.n}, m={self.model.m}, "
             f"p={self.model.p}), period {self.estimator.Ts:g} s, correction every {self.every}, "
@@ -183,12 +212,12 @@ class EstimatorNode(Node):
     def _read_parameters(self) -> dict[str, Any]:
         """Declare every parameter, refuse unknown names, validate; the values (name -> value)."""
         specs = self.parameter_specs()
-        raw = declare(self, specs)
         unknown = unknown_names(specs, self._parameter_overrides)
         if unknown:
             raise StartupError(
                 f"unknown parameter{'s' if len(unknown) > 1 else ''} {', '.join(repr(u) for u in unknown)} "
                 f"(known: {', '.join(s.name for s in specs)})")
+        raw = declare(self, specs, {name: p.value for name, p in self._parameter_overrides.items()})
         values = validate_all(specs, raw)
         check_common(values)
         return values
@@ -199,10 +228,21 @@ class EstimatorNode(Node):
             return name
         return os.fspath(share_path(*name.split("/")))
 
-    def _channels(self, key: str, texts: Sequence[str], count: int, what: str) -> list[Channel]:
+    def _build(self, v: dict[str, Any]) -> tuple[StateSpaceModel, list[Channel], list[Channel], Estimator]:
+        """(model, input channels, output channels, estimator) for the parameter values ``v``."""
+        model = self.load_model(self._model_path(v["model_file"]), v)
+        inputs = self._channels("inputs", v["inputs"], model, "inputs")
+        outputs = self._channels("outputs", v["outputs"], model, "outputs")
+        estimator = self._make_estimator(v, model)
+        source = "prediction_period" if v["prediction_period"] is not None else f"model '{model.name}''s Ts"
+        check_period(estimator.Ts, f"the estimator's period, from {source}")
+        return model, inputs, outputs, estimator
+
+    def _channels(self, key: str, texts: Sequence[str], model: StateSpaceModel, what: str) -> list[Channel]:
+        count = len(getattr(model, what))
         if len(texts) != count:
-            raise ParameterError(key, f"{count} channel{'s' if count != 1 else ''} (model '{self.model.name}' "
-                                 f"has {count} {what}: {[s.name for s in getattr(self.model, what)]})", texts)
+            raise ParameterError(key, f"{count} channel{'s' if count != 1 else ''} (model '{model.name}' "
+                                 f"has {count} {what}: {[s.name for s in getattr(model, what)]})", texts)
         out = []
         for i, text in enumerate(texts):
             try:
@@ -215,8 +255,7 @@ class EstimatorNode(Node):
                                  f"topics), short names {names}", texts)
         return out
 
-    def _make_estimator(self) -> Estimator:
-        v, model = self.values, self.model
+    def _make_estimator(self, v: dict[str, Any], model: StateSpaceModel) -> Estimator:
         g = model.noise().G.shape[1] if (v["Q"] is not None) else model.n
         overrides = {
             "Q": matrix_param("Q", v["Q"], sorted({g, model.n})),
@@ -352,7 +391,9 @@ class EstimatorNode(Node):
                     self._run(self.buffer.release(silent=silent))
 
     def flush(self) -> None:
-        """Process everything in the reorder buffer now (data mode)."""
+        """Process everything in the reorder buffer now (data mode; nothing when not configured)."""
+        if not self.configured:
+            return
         with self._lock:
             self._run(self.buffer.release(flush=True))
 
@@ -361,19 +402,23 @@ class EstimatorNode(Node):
         ``straggling``: after a backward time jump (see :meth:`ReorderBuffer.restart`)."""
         with self._lock:
             self._run(self.buffer.release(flush=True))
-            self.buffer.restart(straggling=straggling)
-            self.arrivals.new_timeline(None)
-            self.guard.clear()
-            if self.gate is not None:
-                self.gate.clear()
-            self.estimator.reset()
-            self.hold.reset()
-            self.watch.reset()
-            self.nis.clear()
-            self.last_step = None
-            self._tick_k, self._tick_last = 0, None
-            self._pending_y[:] = np.nan
+            self._restart_state(straggling)
             self.counters.resets += 1
+
+    def _restart_state(self, straggling: bool = False) -> None:
+        """The state part of :meth:`restart` (nothing flushed, nothing counted)."""
+        self.buffer.restart(straggling=straggling)
+        self.arrivals.new_timeline(None)
+        self.guard.clear()
+        if self.gate is not None:
+            self.gate.clear()
+        self.estimator.reset()
+        self.hold.reset()
+        self.watch.reset()
+        self.nis.clear()
+        self.last_step = None
+        self._tick_k, self._tick_last = 0, None
+        self._pending_y[:] = np.nan
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
         self.restart()
@@ -473,11 +518,15 @@ class EstimatorNode(Node):
     # -- diagnostics -----------------------------------------------------------------------
     def diagnostic_values(self) -> dict[str, str]:
         """The key/values of the /diagnostics status (also used by tests and the exit summary)."""
-        return status_values(self.counters, self.timer, self.rate, self.nis, self.estimator.health,
-                             len(self.buffer), self.period_ns, self.timed_out)
+        values = status_values(self.counters, self.timer, self.rate, self.nis, self.estimator.health,
+                               len(self.buffer), self.period_ns, self.timed_out)
+        values["model_swaps"] = str(self.model_swaps)
+        return values
 
     def publish_diagnostics(self) -> None:
-        """Publish one DiagnosticArray on /diagnostics."""
+        """Publish one DiagnosticArray on /diagnostics (nothing when not configured)."""
+        if not self.configured:
+            return
         mismatches = self.type_mismatches()
         with self._lock:
             values = self.diagnostic_values()
@@ -492,4 +541,6 @@ class EstimatorNode(Node):
 
     def summary(self) -> str:
         """One line of message accounting for the log at exit."""
+        if not self.configured:
+            return "not configured (managed node): no messages taken"
         return summary_line(self.diagnostic_values())

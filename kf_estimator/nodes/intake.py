@@ -193,15 +193,16 @@ class Arrivals:
 
 
 def subscribe(node: Any, group: TopicGroup, qos: Any, on_raw: Callable[[TopicGroup, bytes], None],
-              on_incompatible_qos: Callable[[TopicGroup, Any], None]) -> Any:
+              on_incompatible_qos: Callable[[TopicGroup, Any], None], overrides: Any = None) -> Any:
     """A raw subscription of ``node`` to ``group``'s topic: its callback gets the CDR bytes and
     calls ``on_raw(group, raw)`` (which decodes them with ``group.decoder``); rclpy's
-    requested-incompatible-QoS event calls ``on_incompatible_qos(group, info)``."""
+    requested-incompatible-QoS event calls ``on_incompatible_qos(group, info)``; ``overrides``:
+    rclpy QoSOverridingOptions (the ``qos_overrides.<topic>.subscription.*`` parameters)."""
     from rclpy.event_handler import SubscriptionEventCallbacks
 
     events = SubscriptionEventCallbacks(incompatible_qos=lambda info: on_incompatible_qos(group, info))
     return node.create_subscription(group.cls, group.topic, lambda raw: on_raw(group, raw),
-                                    qos, event_callbacks=events, raw=True)
+                                    qos, event_callbacks=events, raw=True, qos_overriding_options=overrides)
 
 
 def type_mismatches(node: Any, groups: Sequence[TopicGroup]) -> list[str]:

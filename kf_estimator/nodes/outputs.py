@@ -24,6 +24,7 @@ from ..estimators.base import StepResult
 from . import messages
 from .diagnostics import Counters
 from .intake import TopicGroup
+from .transport import qos_overrides
 
 RCLError = _rclpy_impl.RCLError   # what a refused publish raises
 
@@ -62,7 +63,8 @@ class StepOutputs:
         self.channels = list(channels)
         self.groups = list(groups)
         self.horizon = int(horizon)
-        self._forecast_dt = self.horizon * int(period_ns)
+        self._period_ns = int(period_ns)
+        self._forecast_dt = self.horizon * self._period_ns
         self.frame_id = frame_id
         self.predicted: list[Publisher] = []
         self.innovation: list[Publisher] = []
@@ -90,11 +92,21 @@ class StepOutputs:
 
     def _step_publisher(self, cls: type, topic: str, qos: QoSProfile) -> Publisher:
         """A publisher whose matched-subscription count :meth:`count_subscribers` reads each step."""
-        pub = self._node.create_publisher(cls, topic, qos)
+        pub = self._node.create_publisher(cls, topic, qos, qos_overriding_options=qos_overrides())
         self.step_publishers.append(pub)
         self._counts.append((id(pub), pub.handle.get_subscription_count))
         self.subscribers[id(pub)] = 0
         return pub
+
+    def retune(self, n: int, horizon: int, frame_id: str) -> None:
+        """A running node's new state size ``n`` (a model swap), ``horizon`` (> 0 only when it
+        was > 0 at start: the forecast publishers exist then) and ``frame_id``."""
+        if (horizon > 0) != (self.horizon > 0):  # pragma: no cover - the node refuses such a change
+            raise ValueError(f"horizon {self.horizon} -> {horizon}: forecast publishers cannot appear or go")
+        self.horizon = int(horizon)
+        self._forecast_dt = self.horizon * self._period_ns
+        self.frame_id = frame_id
+        self._state_msg.layout.dim[0].size = self._state_msg.layout.dim[0].stride = int(n)
 
     def count_subscribers(self) -> None:
         """Read every step publisher's matched-subscription count into :attr:`subscribers`.

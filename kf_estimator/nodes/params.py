@@ -6,8 +6,9 @@ Every parameter is declared with dynamic typing (so a params file may give ``1``
 Validation is plain Python (rclpy is imported only by :func:`declare`).
 
 A :class:`ParamSpec` carries everything a parameter's contract needs (type, range, choices,
-description, whether it may change while the node runs), so that a ROS parameter descriptor,
-an on-set-parameters check or a ``--help`` table can all be derived from the same table.
+description, whether it may change while the node runs): the ROS parameter descriptor
+(:func:`descriptor`), the start-up and on-set-parameters checks (:meth:`ParamSpec.validate`),
+docs/nodes.md's tables and ``--help`` are all derived from it.
 """
 from __future__ import annotations
 
@@ -66,9 +67,9 @@ class ParamSpec:
     """One parameter: ``kind`` (see KINDS), default, description and range / choice rules.
 
     ``optional``: None (not set) is allowed and means "use the model's / built-in value".
-    ``minimum`` with ``strict`` (> instead of >=) applies to float and int kinds.
-    ``runtime_changeable``: the node can take a new value while it runs (none does yet: every
-    parameter is read once at start-up).
+    ``minimum`` (with ``strict``: > instead of >=) and ``maximum`` (<=) apply to float and int kinds.
+    ``runtime_changeable``: the node takes a new value while it runs (validated by the same rules);
+    every other parameter is read-only once declared.
     """
 
     name: str
@@ -80,12 +81,21 @@ class ParamSpec:
     strict: bool = False
     choices: tuple[str, ...] | None = None
     runtime_changeable: bool = False
+    maximum: float | None = None
+
+    def _bound(self, x: float) -> str:
+        return str(int(x)) if self.kind == "int" else f"{x:g}"
 
     def expected(self) -> str:
         """Human description of what is accepted."""
         text = KINDS[self.kind]
-        if self.minimum is not None:
-            text += f" {'>' if self.strict else '>='} {self.minimum:g}"
+        low, high = self.minimum, self.maximum
+        if low is not None and high is not None:
+            text += f" in {'(' if self.strict else '['}{self._bound(low)}, {self._bound(high)}]"
+        elif low is not None:
+            text += f" {'>' if self.strict else '>='} {self._bound(low)}"
+        elif high is not None:
+            text += f" <= {self._bound(high)}"
         if self.choices:
             text += " (one of " + ", ".join(repr(c) for c in self.choices) + ")"
         if self.optional:
@@ -133,8 +143,10 @@ class ParamSpec:
             value = [float(x) for x in value]
         else:  # pragma: no cover - programming error
             raise ValueError(f"unknown parameter kind {self.kind!r}")
-        if self.minimum is not None and self.kind in ("float", "int"):
-            if value < self.minimum or (self.strict and value == self.minimum):
+        if self.kind in ("float", "int"):
+            if self.minimum is not None and (value < self.minimum or (self.strict and value == self.minimum)):
+                raise bad
+            if self.maximum is not None and value > self.maximum:
                 raise bad
         if self.choices is not None and value not in self.choices:
             raise bad
@@ -160,20 +172,54 @@ def unknown_names(specs: Sequence[ParamSpec], given: Iterable[str]) -> list[str]
     return sorted(n for n in given if n not in known and not n.startswith("qos_overrides."))
 
 
-def declare(node: Any, specs: Sequence[ParamSpec]) -> dict[str, Any]:
-    """Declare every spec on an rclpy node (dynamic typing) and return the raw values."""
-    from rcl_interfaces.msg import ParameterDescriptor
+INT64_MAX = 2 ** 63 - 1
 
+
+def descriptor(spec: ParamSpec) -> Any:
+    """The rcl_interfaces ParameterDescriptor of ``spec``: description, what it accepts (as
+    ``additional_constraints``), read-only unless runtime-changeable, and the numeric range
+    (dynamic typing: a params file may give ``1`` for ``1.0``; the node's checks convert).
+
+    rclpy checks a range only against a value of the range's own type and treats both ends as
+    inclusive; :meth:`ParamSpec.validate` (the node's on-set check) covers the rest."""
+    from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+
+    out = ParameterDescriptor(name=spec.name, description=spec.description, additional_constraints=spec.expected(),
+                              read_only=not spec.runtime_changeable, dynamic_typing=True)
+    if spec.minimum is None and spec.maximum is None:
+        return out
+    if spec.kind == "int":
+        low = -INT64_MAX - 1 if spec.minimum is None else int(spec.minimum)
+        high = INT64_MAX if spec.maximum is None else int(spec.maximum)
+        out.integer_range = [IntegerRange(from_value=low, to_value=high, step=1)]
+    elif spec.kind == "float":
+        low = -math.inf if spec.minimum is None else float(spec.minimum)
+        high = math.inf if spec.maximum is None else float(spec.maximum)
+        out.floating_point_range = [FloatingPointRange(from_value=low, to_value=high, step=0.0)]
+    return out
+
+
+def ros_value(value: Any) -> Any:
+    """An rclpy parameter value as validate expects it (arrays as lists)."""
+    if value is not None and not isinstance(value, (str, bool, int, float)):
+        return list(value)
+    return value
+
+
+def declare(node: Any, specs: Sequence[ParamSpec], overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Declare every spec on an rclpy node (:func:`descriptor`) and return the raw values.
+
+    ``overrides`` (name -> the value the node was started with) are validated first, so that
+    a value outside a descriptor's range gets this module's one-line ParameterError instead of
+    rclpy's exception."""
+    for spec in specs:
+        if overrides and spec.name in overrides:
+            spec.validate(ros_value(overrides[spec.name]))
     raw = {}
     for spec in specs:
-        descriptor = ParameterDescriptor(description=f"{spec.description} ({spec.expected()})",
-                                         dynamic_typing=True)
         default = list(spec.default) if isinstance(spec.default, (list, tuple)) else spec.default
-        param = node.declare_parameter(spec.name, default, descriptor)
-        value = param.value
-        if value is not None and not isinstance(value, (str, bool, int, float)):
-            value = list(value)
-        raw[spec.name] = value
+        param = node.declare_parameter(spec.name, default, descriptor(spec))
+        raw[spec.name] = ros_value(param.value)
     return raw
 
 

@@ -15,10 +15,10 @@ class PFNode(EstimatorNode):
     NODE_NAME = "pf_node"
     ESTIMATOR = "pf"
     PARAMETERS = (
-        ParamSpec("particles", "int", 1000, "number of particles", minimum=2),
+        ParamSpec("particles", "int", 1000, "number of particles", minimum=2, maximum=1_000_000),
         ParamSpec("seed", "int", 0, "random seed", minimum=0),
         ParamSpec("resample_threshold", "float", 0.5,
-                  "resample when the effective sample size falls below this fraction", minimum=0.0),
+                  "resample when the effective sample size falls below this fraction", minimum=0.0, maximum=1.0),
         ParamSpec("regularisation", "float", 1.0,
                   "kernel bandwidth factor of the jitter after resampling (regularised PF; 0: off)", minimum=0.0),
         ParamSpec("proposal", "string", "optimal",

@@ -6,6 +6,7 @@ import os
 import tempfile
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
+from rclpy.qos_overriding_options import QoSOverridingOptions, QoSPolicyKind
 
 FAST_ACK_PROFILE = """<?xml version="1.0" encoding="UTF-8" ?>
 <dds xmlns="http://www.eprosima.com">
@@ -53,3 +54,12 @@ def input_qos(kind: str, depth: int) -> QoSProfile:
         qos.reliability = qos_profile_sensor_data.reliability
         qos.durability = qos_profile_sensor_data.durability
     return qos
+
+
+def qos_overrides() -> QoSOverridingOptions:
+    """The QoS policies a user may override per topic in the ROS convention, e.g.
+    ``qos_overrides./robot_arm/joint_states.subscription.reliability: reliable`` (read-only
+    parameters declared when the subscription or publisher is made; they win over ``qos`` /
+    ``qos_depth``)."""
+    return QoSOverridingOptions(policy_kinds=(QoSPolicyKind.HISTORY, QoSPolicyKind.DEPTH,
+                                              QoSPolicyKind.RELIABILITY, QoSPolicyKind.DURABILITY))
