@@ -1,8 +1,11 @@
-"""The parameters part of the nodes without ROS: spec defaults, the common rule, the params-file
-pre-check, and the one error root of the node errors."""
+"""The parameters part of the nodes: spec defaults, the common rule, the params-file pre-check and
+the one error root of the node errors (no ROS); then runtime changes through the node's own
+SetParameters / DescribeParameters services (own Context, isolated domain, bounded waits)."""
 from __future__ import annotations
 
+import numpy as np
 import pytest
+from conftest import LINSYS2, Harness, simulate_linsys2, spin_for, spin_until
 
 from kf_estimator.errors import KfEstimatorError
 from kf_estimator.nodes.common_params import COMMON, check_common
@@ -83,3 +86,171 @@ def test_precheck_leaves_good_files_and_rcls_own_errors_alone(tmp_path):
     assert _check(tmp_path, "/**:\n  ros__parameters:\n    R: [1.0, 2.0]\n    horizon: 2\n") is None
     assert _check(tmp_path, "/**:\n  ros__parameters: [unclosed\n") is None   # rcl reports YAML syntax
     assert check_params_files(["prog", "--ros-args", "--params-file", str(tmp_path / "missing.yaml")], COMMON) is None
+
+
+# -- runtime changes through the node's own parameter services (own Context, isolated domain) ----------
+BJ = LINSYS2.parent / "seed000_bj_ss.yaml"    # n = 8 (linsys2: n = 7), same input, output and Ts
+
+
+class ParamClient:
+    """rcl_interfaces SetParameters / DescribeParameters clients of the harness's node, bounded waits."""
+
+    def __init__(self, h) -> None:
+        from rcl_interfaces.srv import DescribeParameters, SetParameters
+
+        self.h = h
+        name = f"/{h.node.get_name()}"
+        self.set_client = h.tester.create_client(SetParameters, f"{name}/set_parameters")
+        self.describe_client = h.tester.create_client(DescribeParameters, f"{name}/describe_parameters")
+        assert spin_until(h.executor, lambda: self.set_client.service_is_ready()
+                          and self.describe_client.service_is_ready(), 10.0), "parameter services not ready"
+
+    def _call(self, client, request):
+        future = client.call_async(request)
+        assert spin_until(self.h.executor, future.done, 10.0), "no answer within 10 s"
+        return future.result()
+
+    def set(self, **values):
+        """The SetParametersResult of one set_parameters call per name (in order)."""
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+
+        out = []
+        for name, value in values.items():
+            request = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
+            out.append(self._call(self.set_client, request).results[0])
+        return out[0] if len(out) == 1 else out
+
+    def describe(self, *names):
+        from rcl_interfaces.srv import DescribeParameters
+
+        return self._call(self.describe_client, DescribeParameters.Request(names=list(names))).descriptors
+
+
+@pytest.fixture
+def harness(ros_context, executor):
+    pytest.importorskip("rclpy")
+    from kf_estimator.nodes.kalman_node import KalmanNode
+
+    h = Harness(ros_context, executor, KalmanNode)
+    try:
+        yield h, ParamClient(h)
+    finally:
+        h.close()
+
+
+def _feed(h, u, y, t0: float) -> None:
+    """Publish the samples at t0 + k Ts and wait until the node processed all of them."""
+    before = h.node.counters.processed
+    h.send(u, y, t0=t0)
+    assert spin_until(h.executor, lambda: h.node.counters.processed - before == 2 * len(y), 20.0), h.node.summary()
+    spin_for(h.executor, 0.3)
+
+
+def test_correction_every_set_at_runtime_changes_the_correction_cadence(harness):
+    h, client = harness
+    u, y, _ = simulate_linsys2(400, seed=1)
+    _feed(h, u[:200], y[:200], t0=100.0)
+    first = len(h.out["innovation"])
+    assert first >= 190                                    # corrections on (almost) every step
+    result = client.set(correction_every=10)
+    assert result.successful, result.reason
+    assert h.node.every == 10 and h.node.get_parameter("correction_every").value == 10
+    n0 = len(h.out["innovation"])
+    _feed(h, u[200:], y[200:], t0=101.0)
+    stamps = np.array([t for t, _ in h.out["innovation"][n0:]])
+    assert 15 <= len(stamps) <= 21, len(stamps)            # 200 steps, one correction in ten
+    assert np.all(np.diff(stamps) == 10 * 5_000_000)       # exactly every 10th step of the 5 ms grid
+
+
+def test_refused_changes_answer_why_and_change_nothing(harness, tmp_path):
+    h, client = harness
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("format: kf_estimator/model/v1\nA: [[1, 2]\n")
+    cases = {
+        "correction_every": (-1, ["correction_every", "-1"]),            # rclpy's range check (the descriptor)
+        "horizon": ("ten", ["parameter 'horizon': expected an integer in [0, 100000]", "string 'ten'"]),
+        "sensor_timeout": (0.0, ["parameter 'sensor_timeout': expected a number in (0, 86400]", "double 0.0"]),
+        "inputs": (["/a:data"], ["read-only", "inputs"]),                  # rclpy's read-only answer
+        "model_file": (str(tmp_path / "missing.yaml"), ["model_file", "missing.yaml", "no such file"]),
+        "R": ([1.0, 2.0, 3.0], ["parameter 'R'", "1 numbers (diagonal)", "array of 3"]),
+    }
+    for name, (value, words) in cases.items():
+        before = h.node.get_parameter(name).value
+        result = client.set(**{name: value})
+        assert not result.successful, name
+        for w in words:
+            assert w in result.reason, (name, result.reason)
+        after = h.node.get_parameter(name).value
+        assert (list(after) if isinstance(after, (list, tuple)) or hasattr(after, "tolist") else after) == \
+            (list(before) if hasattr(before, "__len__") and not isinstance(before, str) else before), name
+    assert h.node.every == 1 and h.node.values["correction_every"] == 1 and h.node.model_swaps == 0
+
+
+def test_model_swap_rebuilds_on_a_new_state_size_and_a_broken_model_keeps_the_old_one(harness, tmp_path):
+    from std_msgs.msg import Float64MultiArray
+
+    h, client = harness
+    sizes: list[int] = []
+    h.tester.create_subscription(Float64MultiArray, f"/{h.node.get_name()}/state",
+                                 lambda m: sizes.append(len(m.data)), 100)
+    spin_until(h.executor, lambda: h.node.pub_state.get_subscription_count() > 0, 5.0)
+    u, y, _ = simulate_linsys2(300, seed=2)
+    _feed(h, u[:100], y[:100], t0=100.0)
+    assert sizes and set(sizes) == {7}
+
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("format: kf_estimator/model/v1\nname: broken\nA: [[1.0, 2.0]]\n")
+    result = client.set(model_file=str(broken))
+    assert not result.successful and "parameter 'model_file'" in result.reason and "broken.yaml" in result.reason
+    wrong_period = tmp_path / "slow.yaml"
+    wrong_period.write_text(LINSYS2.read_text().replace("Ts: 0.005", "Ts: 0.01"))
+    result = client.set(model_file=str(wrong_period))
+    assert not result.successful and "0.01 s" in result.reason and "0.005 s" in result.reason, result.reason
+    two_outputs = LINSYS2.parent / "seed001_uav_lateral.yaml"
+    result = client.set(model_file=str(two_outputs))
+    assert not result.successful and "outputs" in result.reason, result.reason
+    _feed(h, u[100:200], y[100:200], t0=101.0)             # the old model keeps going
+    assert set(sizes) == {7} and h.node.model.n == 7 and h.node.model_swaps == 0
+
+    result = client.set(model_file=str(BJ))
+    assert result.successful, result.reason
+    assert h.node.model.n == 8 and h.node.estimator.n == 8 and h.node.model_swaps == 1
+    n_before = len(sizes)
+    _feed(h, u[200:], y[200:], t0=102.0)
+    assert set(sizes[n_before:]) == {8}
+    h.node.publish_diagnostics()
+    assert spin_until(h.executor, lambda: h.diagnostics.get("model_swaps") == "1", 5.0), h.diagnostics
+
+
+def test_R_set_at_runtime_goes_on_from_the_running_state(harness):
+    h, client = harness
+    u, y, model = simulate_linsys2(100, seed=3)
+    _feed(h, u, y, t0=100.0)
+    x, P = h.node.estimator.x.copy(), h.node.estimator.P.copy()
+    result = client.set(R=[0.5])
+    assert result.successful, result.reason
+    np.testing.assert_array_equal(h.node.estimator.system.R, [[0.5]])
+    np.testing.assert_array_equal(h.node.estimator.x, x)
+    np.testing.assert_array_equal(h.node.estimator.P, P)
+    assert h.node.model_swaps == 0
+
+
+def test_descriptors_are_the_docs_tables(harness):
+    """``ros2 param describe`` (DescribeParameters) shows the ParamSpec: description, what it accepts,
+    read-only, and the range."""
+    from rcl_interfaces.msg import ParameterType  # noqa: F401  (the message package is there)
+
+    h, client = harness
+    specs = {s.name: s for s in h.node.parameter_specs()}
+    described = client.describe(*specs)
+    for d in described:
+        spec = specs[d.name]
+        assert d.description == spec.description and d.additional_constraints == spec.expected()
+        assert d.read_only == (not spec.runtime_changeable)
+    by_name = {d.name: d for d in described}
+    r = by_name["correction_every"].integer_range[0]
+    assert (r.from_value, r.to_value) == (1, 1_000_000)
+    f = by_name["prediction_period"].floating_point_range[0]
+    assert (f.from_value, f.to_value) == (1e-6, 3600.0)
+    assert by_name["inputs"].read_only and not by_name["model_file"].read_only

@@ -39,9 +39,10 @@ def test_a_changed_spec_changes_the_table():
 
     base = ParamSpec("gain", "float", 2.0, "a gain", minimum=0.0, strict=True)
     row = table([base]).splitlines()[-1]
-    assert row == "| `gain` | `2.0` | a number > 0 | a gain |"
-    other = table([ParamSpec("gain", "int", None, "x | y", optional=True, minimum=1)]).splitlines()[-1]
-    assert other == "| `gain` | unset | an integer >= 1 or unset | x \\| y |"
+    assert row == "| `gain` | `2.0` | a number > 0 | read-only | a gain |"
+    other = table([ParamSpec("gain", "int", None, "x | y", optional=True, minimum=1, maximum=9,
+                             runtime_changeable=True)]).splitlines()[-1]
+    assert other == "| `gain` | unset | an integer in [1, 9] or unset | changeable | x \\| y |"
 
 
 @pytest.mark.parametrize("value, text", [(None, "unset"), (False, "`false`"), ("", '`""`'),

@@ -3,9 +3,10 @@
 Estimator: :mod:`kf_estimator.estimators.armax_tvkf` (factory kind ``"armax"``). Own parameters:
 ``orders`` [na, nb, nc, nk] (m inputs: [na, nb_1..nb_m, nc, nk_1..nk_m]), ``forgetting_factor``,
 ``initial_parameters`` (theta(0) in a, b, c order), ``initial_covariance`` (1, d or d*d numbers),
-``variance_window`` (samples), ``initial_noise_variance``. ``model_file: ""`` (as in
-config/armax_rls_node.yaml) runs without a model: then ``orders`` and ``prediction_period`` (the
-ARMAX sample time) are required. A model file with an ARMAX ``polynomial`` (e.g. from
+``variance_window`` (samples), ``initial_noise_variance``. ``model_file: ""`` (the default, as in
+config/armax_rls_node.yaml) runs without a model: ``orders`` and ``prediction_period`` (the
+ARMAX sample time) are then the robot-arm demo's unless given ([2, 2, 1, 1] and 0.005 s; with
+more than one input ``orders`` is required). A model file with an ARMAX ``polynomial`` (e.g. from
 ``identify`` with method armax) gives theta(0), the orders and sigma^2(0) unless the parameters
 set them; a model without one gives only Ts and the signal names. Unlike the other nodes,
 ``model_file`` defaults to ``""`` here (:attr:`ArmaxRlsNode.DEFAULTS`).
@@ -37,21 +38,29 @@ from .params import ParamSpec
 from .runner import run_node
 
 
+#: without a model file and without ``orders`` / ``prediction_period``: the robot-arm demo's
+#: (config/armax_rls_node.yaml), so that the node runs the demo with no parameters as the others do
+DEMO_ORDERS = [2, 2, 1, 1]
+DEMO_PERIOD_S = 0.005
+
+
 class ArmaxRlsNode(EstimatorNode):
     """Recursive ARMAX + time-varying Kalman filter node (module docstring)."""
 
     NODE_NAME = "armax_rls_node"
     ESTIMATOR = "armax"
-    DEFAULTS = {"model_file": ""}   # no state-space seed model: the ARMAX orders come from the parameters
+    # no state-space seed model: the ARMAX orders and sample time come from the parameters (the demo's by default)
+    DEFAULTS = {"model_file": ""}
     PARAMETERS = (
-        ParamSpec("orders", "float_list", None, "ARMAX orders [na, nb, nc, nk] (integers; default: the model file's)",
-                  optional=True),
-        ParamSpec("forgetting_factor", "float", 0.99, "RLS forgetting factor lambda in (0, 1]",
-                  minimum=0.0, strict=True),
+        ParamSpec("orders", "float_list", None, "ARMAX orders [na, nb, nc, nk] (integers; unset: the model file's; "
+                  f"without a model file the demo's {DEMO_ORDERS})", optional=True),
+        ParamSpec("forgetting_factor", "float", 0.995, "RLS forgetting factor lambda (memory about 1 / (1 - lambda) "
+                  "samples)", minimum=0.0, strict=True, maximum=1.0),
         ParamSpec("initial_parameters", "float_list", None, "theta(0) [a.., b.., c..]", optional=True),
         ParamSpec("initial_covariance", "float_list", None, "RLS P(0): 1, d or d*d numbers (default 1e4)",
                   optional=True),
-        ParamSpec("variance_window", "int", 100, "samples in the moving output-error variance", minimum=2),
+        ParamSpec("variance_window", "int", 200, "samples in the moving output-error variance", minimum=2,
+                  maximum=1_000_000),
         ParamSpec("initial_noise_variance", "float", None, "sigma^2 before the first estimate",
                   optional=True, minimum=0.0, strict=True),
     )
@@ -64,7 +73,10 @@ class ArmaxRlsNode(EstimatorNode):
         self.pub_oe_var = self.create_publisher(Float64, "~/output_error_variance", qos)
 
     def estimator_options(self, values: dict[str, Any]) -> dict[str, Any]:
-        options = {"orders": self._orders(values["orders"]), "forgetting_factor": values["forgetting_factor"],
+        orders = values["orders"]
+        if orders is None and not values["model_file"] and len(values["inputs"]) == 1:
+            orders = [float(x) for x in DEMO_ORDERS]
+        options = {"orders": self._orders(orders), "forgetting_factor": values["forgetting_factor"],
                    "initial_parameters": values["initial_parameters"],
                    "initial_covariance": values["initial_covariance"], "variance_window": values["variance_window"]}
         if values["initial_noise_variance"] is not None:
@@ -72,7 +84,7 @@ class ArmaxRlsNode(EstimatorNode):
         return options
 
     def _orders(self, flat: Sequence[float] | None) -> list[Any] | None:
-        m = len(self.values["inputs"])
+        m = len(self.values["inputs"])   # read-only: the same at start-up and later
         if flat is None:
             return None
         if len(flat) != 2 + 2 * m:
@@ -86,7 +98,9 @@ class ArmaxRlsNode(EstimatorNode):
         v = values
         source = load_model(path) if v["model_file"] else None
         try:
-            est = build_armax(source, v["prediction_period"], **self.estimator_options(v))
+            period = v["prediction_period"] if (source is not None or v["prediction_period"] is not None) \
+                else DEMO_PERIOD_S
+            est = build_armax(source, period, **self.estimator_options(v))
         except ValueError as exc:
             raise StartupError(f"armax_rls_node: {exc}") from None
         if source is not None:

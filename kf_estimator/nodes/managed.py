@@ -25,7 +25,13 @@ from typing import Any, Callable
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
 from rclpy.timer import Timer
 
+from ..data.channels import ChannelError
 from ..errors import KfEstimatorError
+from ..model.model_file import ModelFileError
+
+
+#: the user errors a set-up step raises (the model and data layers' own besides the root)
+USER_ERRORS = (KfEstimatorError, ModelFileError, ChannelError)
 
 
 class ManagedTransitions:
@@ -37,7 +43,7 @@ class ManagedTransitions:
         machine goes back to the state before the transition)."""
         try:
             fn()
-        except KfEstimatorError as exc:
+        except USER_ERRORS as exc:
             self.get_logger().error(f"{name} failed: {exc}")
             if undo is not None:
                 undo()

@@ -5,15 +5,14 @@ between ``<!-- BEGIN PARAMETERS -->`` and ``<!-- END PARAMETERS -->`` (a test ke
 """
 from __future__ import annotations
 
-import json
-from typing import Any, Sequence
+from typing import Sequence
 
 from .armax_rls_node import ArmaxRlsNode
 from .base import EstimatorNode
 from .common_params import COMMON
 from .ekf_node import EKFNode
 from .kalman_node import KalmanNode
-from .params import ParamSpec
+from .params import ParamSpec, format_value
 from .pf_node import PFNode
 from .ukf_node import UKFNode
 
@@ -21,22 +20,20 @@ NODES: tuple[type[EstimatorNode], ...] = (KalmanNode, EKFNode, UKFNode, PFNode, 
 BEGIN, END = "<!-- BEGIN PARAMETERS -->", "<!-- END PARAMETERS -->"
 
 
-def format_value(value: Any) -> str:
-    """A default as a params file writes it, in backquotes (``unset`` for None)."""
-    if value is None:
-        return "unset"
-    return f"`{json.dumps(list(value) if isinstance(value, tuple) else value)}`"
-
-
 def _cell(text: str) -> str:
     return text.replace("|", "\\|")
 
 
+def runtime(spec: ParamSpec) -> str:
+    """``changeable`` or ``read-only`` (the descriptor's read_only)."""
+    return "changeable" if spec.runtime_changeable else "read-only"
+
+
 def table(specs: Sequence[ParamSpec]) -> str:
     """A markdown table of ``specs``: parameter, default, accepted values, meaning."""
-    lines = ["| parameter | default | accepts | meaning |", "|---|---|---|---|"]
-    lines += [f"| `{s.name}` | {_cell(format_value(s.default))} | {_cell(s.expected())} | {_cell(s.description)} |"
-              for s in specs]
+    lines = ["| parameter | default | accepts | at run time | meaning |", "|---|---|---|---|---|"]
+    lines += [f"| `{s.name}` | {_cell(format_value(s.default))} | {_cell(s.expected())} | {runtime(s)} | "
+              f"{_cell(s.description)} |" for s in specs]
     return "\n".join(lines)
 
 

@@ -12,6 +12,7 @@ docs/nodes.md's tables and ``--help`` are all derived from it.
 """
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, replace
 from typing import Any, Iterable, Mapping, Sequence
@@ -151,6 +152,13 @@ class ParamSpec:
         if self.choices is not None and value not in self.choices:
             raise bad
         return value
+
+
+def format_value(value: Any) -> str:
+    """A default as a params file writes it, in backquotes (``unset`` for None)."""
+    if value is None:
+        return "unset"
+    return f"`{json.dumps(list(value) if isinstance(value, tuple) else value)}`"
 
 
 def with_defaults(specs: Sequence[ParamSpec], defaults: Mapping[str, Any], owner: str = "") -> tuple[ParamSpec, ...]:

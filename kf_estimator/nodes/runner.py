@@ -19,6 +19,7 @@ from rclpy.signals import SignalHandlerOptions
 from ..errors import KfEstimatorError
 from .errors import StartupError
 from .executor import make_executor
+from .help import help_text, wants_help
 from .params_file import check_params_files
 from .transport import fast_acknowledgements
 
@@ -83,10 +84,15 @@ def run_node(cls: type[EstimatorNode], argv: Sequence[str] | None = None) -> int
 
     On SIGINT/SIGTERM the node processes its reorder buffer, publishes /diagnostics, waits up to
     EXIT_DELIVERY_S for its reliable subscribers' acknowledgements and prints its accounting.
-    Start-up errors (bad parameter, params file, model file) print one line and return 2.
+    Start-up errors (bad parameter, params file, model file) print one line and return 2;
+    ``-h`` / ``--help`` (before ``--ros-args``) prints the parameters and returns 0 without ROS.
     """
     args = list(sys.argv if argv is None else argv)
     prog = cls.NODE_NAME
+    if wants_help(args):
+        summary = (sys.modules[cls.__module__].__doc__ or cls.__doc__ or "").strip().split("\n\n")[0]
+        print(help_text(prog, " ".join(summary.replace("``", "").split()), cls.parameter_specs()), end="")
+        return 0
     problem = check_params_files(args, cls.parameter_specs())
     if problem:
         print(f"{prog}: error: {problem}", file=sys.stderr)

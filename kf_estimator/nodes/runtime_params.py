@@ -31,6 +31,7 @@ from rclpy.parameter import Parameter
 from ..errors import KfEstimatorError
 from ..estimators.guard import MahalanobisGate
 from .common_params import check_common
+from .managed import USER_ERRORS
 from .params import ParameterError, ros_value
 from .scheduler import seconds_to_ns
 
@@ -57,7 +58,7 @@ class RuntimeParameters:
             values = {**self.values, **changed}
             check_common(values)
             apply = self._prepare_change(values, changed)
-        except KfEstimatorError as exc:
+        except USER_ERRORS as exc:
             self.get_logger().warning(f"parameter change refused: {exc}")
             return SetParametersResult(successful=False, reason=str(exc))
         with self._lock:
@@ -73,7 +74,7 @@ class RuntimeParameters:
         if any(name in changed for name in REBUILD):
             try:
                 built = self._build(values)
-            except KfEstimatorError as exc:
+            except USER_ERRORS as exc:
                 name = "model_file" if "model_file" in changed else next(n for n in REBUILD if n in changed)
                 prefix = f"parameter '{name}': " if not str(exc).startswith(f"parameter '{name}'") else ""
                 raise _Refused(f"{prefix}{exc}") from None
