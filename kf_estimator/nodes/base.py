@@ -72,7 +72,7 @@ from ..estimators.multirate import is_correction_step
 from ..model.model_file import ModelFileError, load_model
 from ..model.statespace import StateSpaceModel
 from ..share import share_path
-from .common_params import COMMON, check_common, check_period
+from .common_params import COMMON, check_common, check_period, check_qos_overrides
 from .diagnostics import Counters, NISWindow, RateMeter, StatusReport, StepTimer, status_values, summary_line
 from .errors import StartupError
 from .intake import Arrivals, Payload, Rejected, TopicGroup, read_message, subscribe, topic_groups, type_mismatches
@@ -217,7 +217,9 @@ class EstimatorNode(RuntimeParameters, ManagedTransitions, LifecycleNodeMixin, N
             raise StartupError(
                 f"unknown parameter{'s' if len(unknown) > 1 else ''} {', '.join(repr(u) for u in unknown)} "
                 f"(known: {', '.join(s.name for s in specs)})")
-        raw = declare(self, specs, {name: p.value for name, p in self._parameter_overrides.items()})
+        given = {name: p.value for name, p in self._parameter_overrides.items()}
+        check_qos_overrides(given)
+        raw = declare(self, specs, given)
         values = validate_all(specs, raw)
         check_common(values)
         return values
