@@ -254,3 +254,75 @@ def test_descriptors_are_the_docs_tables(harness):
     f = by_name["prediction_period"].floating_point_range[0]
     assert (f.from_value, f.to_value) == (1e-6, 3600.0)
     assert by_name["inputs"].read_only and not by_name["model_file"].read_only
+
+
+# -- reliability: hostile parameter values give one named line (exit 2), never a crash or a huge allocation ---
+@pytest.mark.parametrize("node, arg, words", [
+    ("kalman_node", "qos_depth:=100000000000000000000000", ["'qos_depth'", "in [0, 100000]", "1e+23"]),
+    ("pf_node", "particles:=2e9", ["'particles'", "in [2, 1000000]", "2000000000.0"]),
+    ("kalman_node", "prediction_period:=1e-12", ["'prediction_period'", "in [1e-06, 3600]", "1e-12"]),
+    ("kalman_node", "diagnostics_period:=0.0000000001", ["'diagnostics_period'", "in [0.001, 3600]", "1e-10"]),
+    ("kalman_node", "qos_overrides./robot_arm/joint_states.subscription.reliability:=sure",
+     ["qos_overrides./robot_arm/joint_states.subscription.reliability", "'best_effort'", "string 'sure'"]),
+])
+def test_out_of_range_values_are_one_named_line(node, arg, words, capfd):
+    import importlib
+
+    main = importlib.import_module(f"kf_estimator.nodes.{node}").main
+    assert main([node, "--ros-args", "-p", arg]) == 2
+    err = capfd.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith(f"{node}: error: ")]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    for w in words:
+        assert w in lines[0], lines[0]
+
+
+def test_a_model_period_that_rounds_to_nothing_is_refused_by_name(ros_context, tmp_path):
+    from kf_estimator.nodes.common_params import check_period
+    from kf_estimator.nodes.kalman_node import KalmanNode
+    from rclpy.parameter import Parameter
+
+    assert check_period(0.005, "x") == 5_000_000
+    for bad in (1e-10, 4e-7, 7200.0):
+        with pytest.raises(ParameterError, match=r"parameter 'prediction_period': expected a period in \[1e-06"):
+            check_period(bad, "the model's Ts")
+    tiny = tmp_path / "tiny.yaml"
+    tiny.write_text(LINSYS2.read_text().replace("Ts: 0.005", "Ts: 4.0e-7"))
+    try:
+        node = KalmanNode(context=ros_context, parameter_overrides=[Parameter("model_file", value=str(tiny))])
+    except ValueError as exc:   # the model loader's own check or the node's, both named and one line
+        assert "Ts" in str(exc) and "\n" not in str(exc), exc
+    else:  # pragma: no cover - the node must not start on it
+        node.destroy_node()
+        pytest.fail("a 400 ns model period was taken")
+
+
+def test_armax_rls_node_runs_the_demo_with_no_parameters(ros_context):
+    from kf_estimator.nodes.armax_rls_node import ArmaxRlsNode
+
+    node = ArmaxRlsNode(context=ros_context)
+    try:
+        assert node.estimator.Ts == 0.005 and node.model.m == 1 and node.model.p == 1
+        assert list(node.estimator.parameter_names) == ["a1", "a2", "b1", "b2", "c1"]   # orders [2, 2, 1, 1]
+        assert node.values["forgetting_factor"] == 0.995 and node.values["variance_window"] == 200
+    finally:
+        node.destroy_node()
+
+
+def test_qos_overrides_in_the_ros_convention_win_over_qos(ros_context):
+    from kf_estimator.nodes.kalman_node import KalmanNode
+    from rclpy.parameter import Parameter
+    from rclpy.qos import ReliabilityPolicy
+
+    node = KalmanNode(context=ros_context, parameter_overrides=[
+        Parameter("model_file", value=str(LINSYS2)), Parameter("qos", value="reliable"),
+        Parameter("qos_overrides./robot_arm/joint_states.subscription.reliability", value="best_effort"),
+        Parameter("qos_overrides./robot_arm/joint_states.subscription.depth", value=7)])
+    try:
+        subs = {s.topic_name: s.qos_profile for s in node.input_subscriptions}
+        assert subs["/robot_arm/joint_states"].reliability == ReliabilityPolicy.BEST_EFFORT
+        assert subs["/robot_arm/joint_states"].depth == 7
+        assert subs["/robot_arm/motor_torque"].reliability == ReliabilityPolicy.RELIABLE
+        assert node.describe_parameter("qos_overrides./robot_arm/joint_states.subscription.depth").read_only
+    finally:
+        node.destroy_node()

@@ -186,11 +186,10 @@ class EstimatorNode(RuntimeParameters, ManagedTransitions, LifecycleNodeMixin, N
     def _activate(self) -> None:
         """Subscriptions and timers: the node steps and publishes from now on."""
         v = self.values
-        qos_in = input_qos(v["qos"], v["qos_depth"])
         self.input_subscriptions = []
-        for g in self.groups.values():
-            self.input_subscriptions.append(subscribe(self, g, qos_in, self._on_raw, self._on_incompatible_qos,
-                                                      overrides=qos_overrides()))
+        for g in self.groups.values():   # a profile each: rclpy writes a topic's qos_overrides into it
+            self.input_subscriptions.append(subscribe(self, g, input_qos(v["qos"], v["qos_depth"]), self._on_raw,
+                                                      self._on_incompatible_qos, overrides=qos_overrides()))
             self._activity.append(self.input_subscriptions[-1])
         self._diagnostics_timer = self.create_timer(v["diagnostics_period"], self.publish_diagnostics)
         self._activity.append(self._diagnostics_timer)

@@ -9,6 +9,7 @@ so a later subscriber gets only the messages published after it matched either w
 from __future__ import annotations
 
 import array
+import copy
 import math
 from typing import Any, Callable, Sequence
 
@@ -92,7 +93,8 @@ class StepOutputs:
 
     def _step_publisher(self, cls: type, topic: str, qos: QoSProfile) -> Publisher:
         """A publisher whose matched-subscription count :meth:`count_subscribers` reads each step."""
-        pub = self._node.create_publisher(cls, topic, qos, qos_overriding_options=qos_overrides())
+        # a copy: rclpy writes the topic's qos_overrides.* parameters into the profile it is given
+        pub = self._node.create_publisher(cls, topic, copy.copy(qos), qos_overriding_options=qos_overrides())
         self.step_publishers.append(pub)
         self._counts.append((id(pub), pub.handle.get_subscription_count))
         self.subscribers[id(pub)] = 0
