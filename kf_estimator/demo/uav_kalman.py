@@ -41,6 +41,7 @@ from scipy.optimize import minimize_scalar
 
 from ..data.bag_reader import read_bag
 from ..data.dataset import IOData
+from ..data.errors import DataError
 from ..estimators.kalman import KalmanFilter
 from ..estimators.multirate import Trace, run
 from ..identification.metrics import fit_energy_percent, fit_percent
@@ -75,13 +76,13 @@ def read_uav(path: str | Path, seconds: float | None = None) -> IOData:
 
 def quiet_segment(data: IOData, margin: float = QUIET_MARGIN) -> slice:
     """Samples before the excitation: from the start until ``margin`` s before the set point first
-    changes. Raises ValueError when that leaves fewer than 10 samples."""
+    changes. Raises DataError when that leaves fewer than 10 samples."""
     u = data.u[:, 0]
     moved = np.flatnonzero(np.abs(u - u[0]) > 0.0)
     first = int(moved[0]) if moved.size else data.N
     stop = first - int(round(margin / data.Ts))
     if stop < 10:
-        raise ValueError(
+        raise DataError(
             f"data '{data.name}': the set point changes after {first * data.Ts:.3g} s; a quiet segment of at "
             f"least 10 samples (+{margin} s margin) is needed to measure V"
         )
@@ -216,11 +217,6 @@ class UavStudy:
     true_velocity: np.ndarray | None = None
 
 
-def _mean_fits(rows: Sequence[Fits]) -> Fits:
-    keys = Fits.__dataclass_fields__
-    return Fits(**{k: float(np.mean([getattr(r, k) for r in rows])) for k in keys})
-
-
 def averaged_run(model: StateSpaceModel, data: IOData, W: np.ndarray, V: np.ndarray,
                  rand: np.ndarray) -> Trace:
     """The average of the time-varying KF runs from the initial states of ``rand`` (count, n):
@@ -327,13 +323,13 @@ def report_tables(s: UavStudy) -> str:
     """The study as plain-text / markdown tables (what the demo prints and the summary embeds)."""
     lines = [
         f"Seed 001 - Kalman filter on model '{s.model_name}', bag {s.bag} ({len(s.t) * s.Ts:.1f} s at {1 / s.Ts:g} Hz)",
-        f"V from the quiet segment (first {s.quiet_seconds:.2f} s): diag({s.V[0, 0]:.4g} m^2, {s.V[1, 1]:.4g} (m/s^2)^2)"
-        f"   [seed: diag(1.83e-07, 6.83e-03)]",
+        f"V from the quiet segment (first {s.quiet_seconds:.2f} s): "
+        f"diag({s.V[0, 0]:.4g} m^2, {s.V[1, 1]:.4g} (m/s^2)^2)   [seed: diag(1.83e-07, 6.83e-03)]",
         f"observability rank of (A, C): {s.observability_rank}/{s.n};  reachability rank of (A, W^1/2): "
         f"{s.reachability_rank}/{s.n}",
         "",
-        f"Q sweep (W = B Q B', time-varying KF averaged over {s.initial_count} random initial states per Q; FIT % of the "
-        f"filtered output C x(N|N); log-likelihood of the innovations after the quiet segment):",
+        f"Q sweep (W = B Q B', time-varying KF averaged over {s.initial_count} random initial states per Q; "
+        "FIT % of the filtered output C x(N|N); log-likelihood of the innovations after the quiet segment):",
         "",
         "| Q | FIT position % | FIT acceleration % | FIT velocity % | 1-step pred. acc. % | log-likelihood |",
         "|---:|---:|---:|---:|---:|---:|",
@@ -362,7 +358,8 @@ def report_tables(s: UavStudy) -> str:
     lines += ["", f"time-varying diag P(N|N) reaches the steady-state (DARE) value within 0.1 % after {conv}"]
     if s.other_bags:
         lines += ["", "Same filters on the other bags (time-varying KF, filtered output):", "",
-                  "| bag | Q choice | FIT position % | FIT acceleration % | FIT velocity % |", "|---|---|---:|---:|---:|"]
+                  "| bag | Q choice | FIT position % | FIT acceleration % | FIT velocity % |",
+                  "|---|---|---:|---:|---:|"]
         for name, rows in s.other_bags.items():
             for label, f in rows.items():
                 lines.append(f"| {name} | {label} | {_fmt(f.position, 4)} | {_fmt(f.acceleration)} | "
