@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import JOINTS, TORQUE, spin_until, write_arm_bag
 
 rclpy = pytest.importorskip("rclpy")
@@ -42,9 +41,9 @@ def params(**values: object) -> list[Parameter]:
 
 
 def test_node_replays_bag_and_publishes_parameters_and_variance(tmp_path: Path, ros_context, executor) -> None:
+    from geometry_msgs.msg import WrenchStamped
     from rosbags.rosbag2 import Reader
     from sensor_msgs.msg import JointState
-    from geometry_msgs.msg import WrenchStamped
     from std_msgs.msg import Float64, Float64MultiArray
 
     from kf_estimator.estimators.armax_tvkf import ArmaxTVKF
@@ -104,13 +103,13 @@ def test_node_replays_bag_and_publishes_parameters_and_variance(tmp_path: Path, 
     ({"orders": [2.0, 2.0, 1.0, -1.0]}, "orders.nk"),
     ({"forgetting_factor": 1.5}, "forgetting_factor"),
     ({"forgetting_factor": 0.0}, "forgetting_factor"),
-    ({"prediction_period": None}, "prediction_period"),
+    ({"prediction_period": 1e-9}, "prediction_period"),
     ({"variance_window": 1}, "variance_window"),
     ({"initial_parameters": [0.0, 0.0]}, "initial_parameters"),
 ])
 def test_bad_parameters_are_named_startup_errors(ros_context, overrides, key) -> None:
-    from kf_estimator.nodes.armax_rls_node import ArmaxRlsNode
     from kf_estimator.errors import KfEstimatorError
+    from kf_estimator.nodes.armax_rls_node import ArmaxRlsNode
 
     given = params(**overrides)
     given = [p for p in given if p.value is not None]
@@ -119,10 +118,12 @@ def test_bad_parameters_are_named_startup_errors(ros_context, overrides, key) ->
 
 
 def test_missing_orders_without_model_file_is_a_named_error(ros_context) -> None:
-    from kf_estimator.nodes.armax_rls_node import ArmaxRlsNode
+    """One input takes the demo's orders (test_node_params.py); two inputs need them given."""
     from kf_estimator.errors import KfEstimatorError
+    from kf_estimator.nodes.armax_rls_node import ArmaxRlsNode
 
-    given = [p for p in params() if p.name != "orders"]
+    given = [p for p in params(inputs=[f"{TORQUE}:wrench.torque.z", f"{TORQUE}:wrench.torque.y"])
+             if p.name != "orders"]
     with pytest.raises(KfEstimatorError, match="orders"):
         ArmaxRlsNode(context=ros_context, parameter_overrides=given)
 
@@ -151,9 +152,9 @@ def test_node_initialises_from_a_batch_armax_model_file(tmp_path: Path, ros_cont
 
 
 def test_shipped_config_file_starts_the_node() -> None:
+    from conftest import REPO
     from rclpy.context import Context
 
-    from conftest import REPO
     from kf_estimator.nodes.armax_rls_node import ArmaxRlsNode
 
     ctx = Context()

@@ -38,6 +38,10 @@ class Driver:
         self.peer.create_subscription(JointState, "/kalman_node/predicted/joint_states_velocity_0",
                                       self.predicted.append, qos)
 
+    def matched(self) -> bool:
+        """Both arm publishers matched the node's subscriptions."""
+        return self.pub_u.get_subscription_count() == 1 and self.pub_y.get_subscription_count() == 1
+
     def _call(self, client, request):
         future = client.call_async(request)
         assert spin_until(self.executor, future.done, 10.0), "no answer within 10 s"
@@ -55,10 +59,9 @@ class Driver:
         return self._call(self.change, ChangeState.Request(transition=Transition(label=label))).success
 
     def feed(self, n: int, t0: float) -> None:
+        from conftest import stamp_of
         from geometry_msgs.msg import WrenchStamped
         from sensor_msgs.msg import JointState
-
-        from conftest import stamp_of
 
         u, y, _ = simulate_linsys2(n, seed=4)
         for k in range(n):
@@ -95,10 +98,8 @@ def test_transitions_in_order_step_only_while_active(driver):
     assert d.peer.count_publishers("/kalman_node/predicted/joint_states_velocity_0") == 0
     assert d.transition("configure") and d.state() == "inactive"
     assert d.node.estimator is not None and d.peer.count_subscribers("/robot_arm/joint_states") == 0
-    assert spin_until(d.executor, lambda: d.pub_y.get_subscription_count() == 0, 1.0)
     assert d.transition("activate") and d.state() == "active"
-    assert spin_until(d.executor, lambda: d.pub_y.get_subscription_count() == 1
-                      and d.node.pub_predicted[0].get_subscription_count() == 1, 10.0)
+    assert spin_until(d.executor, lambda: d.matched() and d.node.pub_predicted[0].get_subscription_count() == 1, 10.0)
     d.feed(100, t0=100.0)
     assert spin_until(d.executor, lambda: d.node.counters.steps >= 100, 10.0), d.node.summary()
     steps, x = d.node.counters.steps, d.node.estimator.x.copy()
@@ -108,7 +109,7 @@ def test_transitions_in_order_step_only_while_active(driver):
     assert d.node.counters.steps == steps and d.node.counters.received == 200
     assert (d.node.estimator.x == x).all()                 # the state is kept
     assert d.transition("activate") and d.state() == "active"
-    assert spin_until(d.executor, lambda: d.pub_y.get_subscription_count() == 1, 10.0)
+    assert spin_until(d.executor, d.matched, 10.0)
     d.feed(60, t0=102.0)
     assert spin_until(d.executor, lambda: d.node.counters.steps >= steps + 55, 10.0), d.node.summary()
     assert d.node.counters.resets == 0                     # the new timeline started without a reset

@@ -9,7 +9,7 @@ from conftest import LINSYS2, Harness, simulate_linsys2, spin_for, spin_until
 
 from kf_estimator.errors import KfEstimatorError
 from kf_estimator.nodes.common_params import COMMON, check_common
-from kf_estimator.nodes.params import ParameterError, ParamSpec, validate_all, with_defaults
+from kf_estimator.nodes.params import ParameterError, validate_all, with_defaults
 from kf_estimator.nodes.params_file import check_params_files, params_files, ros_parameters, yaml_kind
 
 
@@ -278,9 +278,10 @@ def test_out_of_range_values_are_one_named_line(node, arg, words, capfd):
 
 
 def test_a_model_period_that_rounds_to_nothing_is_refused_by_name(ros_context, tmp_path):
+    from rclpy.parameter import Parameter
+
     from kf_estimator.nodes.common_params import check_period
     from kf_estimator.nodes.kalman_node import KalmanNode
-    from rclpy.parameter import Parameter
 
     assert check_period(0.005, "x") == 5_000_000
     for bad in (1e-10, 4e-7, 7200.0):
@@ -310,9 +311,10 @@ def test_armax_rls_node_runs_the_demo_with_no_parameters(ros_context):
 
 
 def test_qos_overrides_in_the_ros_convention_win_over_qos(ros_context):
-    from kf_estimator.nodes.kalman_node import KalmanNode
     from rclpy.parameter import Parameter
     from rclpy.qos import ReliabilityPolicy
+
+    from kf_estimator.nodes.kalman_node import KalmanNode
 
     node = KalmanNode(context=ros_context, parameter_overrides=[
         Parameter("model_file", value=str(LINSYS2)), Parameter("qos", value="reliable"),

@@ -376,12 +376,12 @@ def test_uav_two_outputs_on_point_and_imu_world_frame(ros_context, executor):
     """Seed-001 UAV model: PointStamped input, PointStamped + Imu (@world) outputs, each predicted in
     its own message type; the IMU is yawed 90 deg so its world-y acceleration is the body x value."""
     import rclpy
+    from conftest import stamp_of, to_ns
     from geometry_msgs.msg import PointStamped
     from rclpy.parameter import Parameter
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Imu
 
-    from conftest import stamp_of, to_ns
     from kf_estimator.model.model_file import load_model
 
     uav = REPO / "config/models/seed001_uav_lateral.yaml"

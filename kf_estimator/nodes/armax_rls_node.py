@@ -37,7 +37,6 @@ from .errors import StartupError
 from .params import ParamSpec
 from .runner import run_node
 
-
 #: without a model file and without ``orders`` / ``prediction_period``: the robot-arm demo's
 #: (config/armax_rls_node.yaml), so that the node runs the demo with no parameters as the others do
 DEMO_ORDERS = [2, 2, 1, 1]

@@ -29,7 +29,6 @@ from ..data.channels import ChannelError
 from ..errors import KfEstimatorError
 from ..model.model_file import ModelFileError
 
-
 #: the user errors a set-up step raises (the model and data layers' own besides the root)
 USER_ERRORS = (KfEstimatorError, ModelFileError, ChannelError)
 

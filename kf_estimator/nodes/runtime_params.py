@@ -84,10 +84,11 @@ class RuntimeParameters:
             raise _Refused(f"parameter 'model_file': the estimator's period on {values['model_file']!r} is "
                            f"{built[3].Ts:g} s, the running one {self.period_ns * 1e-9:g} s (prediction_period is "
                            "read-only: restart the node for another period)")
-        if "horizon" in changed and (changed["horizon"] > 0) != (self.outputs.horizon > 0):
-            raise _Refused(f"parameter 'horizon': expected a value {'> 0' if self.outputs.horizon else '0'} (the node "
-                           f"started with horizon {self.outputs.horizon}: the ~/forecast publishers "
-                           f"{'exist' if self.outputs.horizon else 'do not exist'}), found integer {changed['horizon']}")
+        started = self.outputs.horizon
+        if "horizon" in changed and (changed["horizon"] > 0) != (started > 0):
+            raise _Refused(f"parameter 'horizon': expected {'an integer > 0' if started else '0'} (the node started "
+                           f"with horizon {started}: the ~/forecast publishers {'exist' if started else 'do not exist'}"
+                           f"), found integer {changed['horizon']}")
 
         def apply() -> None:
             if built is not None:
