@@ -83,13 +83,21 @@ class Driver:
             n.destroy_node()
 
 
-@pytest.fixture
-def driver(ros_context, executor):
+@pytest.fixture(params=["single_threaded", "events"])
+def driver(request, ros_context):
+    """The runner's two executors: entities made by a transition must join the spinning one."""
+    from kf_estimator.nodes.executor import ExecutorChoiceError, make_executor
+
+    try:
+        executor, _ = make_executor(ros_context, request.param)
+    except ExecutorChoiceError as exc:
+        pytest.skip(str(exc))
     d = Driver(ros_context, executor)
     try:
         yield d
     finally:
         d.close()
+        executor.shutdown(timeout_sec=1.0)
 
 
 def test_transitions_in_order_step_only_while_active(driver):
