@@ -39,8 +39,15 @@ class Driver:
                                       self.predicted.append, qos)
 
     def matched(self) -> bool:
-        """Both arm publishers matched the node's subscriptions."""
-        return self.pub_u.get_subscription_count() == 1 and self.pub_y.get_subscription_count() == 1
+        """The node's subscriptions and the arm publishers matched (counted on the node's own
+        subscriptions: a node of an earlier test in this process may linger on the graph)."""
+        subs = self.node.input_subscriptions
+        return len(subs) == 2 and all(s.get_publisher_count() >= 1 for s in subs) \
+            and self.pub_u.get_subscription_count() >= 1 and self.pub_y.get_subscription_count() >= 1
+
+    def own_topics(self) -> set[str]:
+        """The topics the node itself publishes or subscribes now."""
+        return {p.topic_name for p in self.node.publishers} | {s.topic_name for s in self.node.subscriptions}
 
     def _call(self, client, request):
         future = client.call_async(request)
@@ -103,11 +110,12 @@ def driver(request, ros_context):
 def test_transitions_in_order_step_only_while_active(driver):
     d = driver
     assert d.state() == "unconfigured" and not d.node.configured
-    assert d.peer.count_publishers("/kalman_node/predicted/joint_states_velocity_0") == 0
+    predicted, joints = "/kalman_node/predicted/joint_states_velocity_0", "/robot_arm/joint_states"
+    assert predicted not in d.own_topics() and joints not in d.own_topics()
     assert d.transition("configure") and d.state() == "inactive"
-    assert d.node.estimator is not None and d.peer.count_subscribers("/robot_arm/joint_states") == 0
+    assert d.node.estimator is not None and predicted in d.own_topics() and joints not in d.own_topics()
     assert d.transition("activate") and d.state() == "active"
-    assert spin_until(d.executor, lambda: d.matched() and d.node.pub_predicted[0].get_subscription_count() == 1, 10.0)
+    assert spin_until(d.executor, lambda: d.matched() and d.node.pub_predicted[0].get_subscription_count() >= 1, 10.0)
     d.feed(100, t0=100.0)
     assert spin_until(d.executor, lambda: d.node.counters.steps >= 100, 10.0), d.node.summary()
     steps, x = d.node.counters.steps, d.node.estimator.x.copy()
@@ -124,7 +132,7 @@ def test_transitions_in_order_step_only_while_active(driver):
 
     assert d.transition("deactivate") and d.transition("cleanup") and d.state() == "unconfigured"
     assert d.node.estimator is None and not d.node.configured
-    assert d.peer.count_publishers("/kalman_node/predicted/joint_states_velocity_0") == 0
+    assert predicted not in d.own_topics() and joints not in d.own_topics()
     assert d.transition("shutdown") and d.state() == "finalized"
 
 
