@@ -328,3 +328,24 @@ def test_qos_overrides_in_the_ros_convention_win_over_qos(ros_context):
         assert node.describe_parameter("qos_overrides./robot_arm/joint_states.subscription.depth").read_only
     finally:
         node.destroy_node()
+
+
+def test_shipped_params_files_hold_the_built_in_defaults():
+    """config/<node>.yaml say "every value shown is the built-in default": the node started
+    without them does the same (armax_rls_node's orders / prediction_period: its demo values,
+    built in when there is no model file)."""
+    import yaml
+    from conftest import REPO
+
+    from kf_estimator.nodes.armax_rls_node import DEMO_ORDERS, DEMO_PERIOD_S
+    from kf_estimator.nodes.param_table import NODES
+
+    for cls in NODES:
+        doc = yaml.safe_load((REPO / "config" / f"{cls.NODE_NAME}.yaml").read_text())
+        given = dict(ros_parameters(doc))
+        defaults = {s.name: s.default for s in cls.parameter_specs()}
+        if cls.NODE_NAME == "armax_rls_node":
+            defaults.update(orders=DEMO_ORDERS, prediction_period=DEMO_PERIOD_S, initial_covariance=[1e4])
+        for name, value in given.items():
+            assert name in defaults, (cls.NODE_NAME, name)
+            assert value == defaults[name], (cls.NODE_NAME, name, value, defaults[name])

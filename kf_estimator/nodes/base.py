@@ -21,7 +21,7 @@ declares that estimator's own parameters. Extension point (a complete node)::
     def main(argv=None):
         return run_node(UKFNode, argv)
 
-Override :meth:`EstimatorNode.load_model` (model file -> model) or
+Override :meth:`EstimatorNode.load_model` (model file and parameter values -> model) or
 :meth:`EstimatorNode.build_estimator` (model -> Estimator) when the default
 ``build_estimator(ESTIMATOR, model, prediction_period, Q=, R=, x0=, P0=, **options)`` does
 not fit (e.g. an ARMAX estimator built from the model's polynomial).
@@ -30,14 +30,17 @@ The node's parts, each in its own module:
 
     parameters   :mod:`~kf_estimator.nodes.params` (ParamSpec, validation),
                  :mod:`~kf_estimator.nodes.common_params` (the common table),
-                 :mod:`~kf_estimator.nodes.params_file` (the pre-check before ROS starts)
+                 :mod:`~kf_estimator.nodes.params_file` (the pre-check before ROS starts),
+                 :mod:`~kf_estimator.nodes.runtime_params` (changes while the node runs)
+    lifecycle    :mod:`~kf_estimator.nodes.managed` (``managed: true``: the transitions)
     intake       :mod:`~kf_estimator.nodes.intake` (topic groups, subscriptions, message checks)
     time order   :mod:`~kf_estimator.nodes.scheduler` (reorder buffer, grid, input hold)
     outputs      :mod:`~kf_estimator.nodes.outputs` (step publishers)
     diagnostics  :mod:`~kf_estimator.nodes.diagnostics` (counters, status values and problems)
     process      :mod:`~kf_estimator.nodes.runner` (start, spin, stop)
 
-This module joins them: set-up, the message callback, the hand-off of messages to the reorder
+This module joins them: set-up (configure: model, estimator, time ordering, publishers;
+activate: subscriptions and timers), the message callback, the hand-off of messages to the reorder
 buffer (``mode: data``) or the input hold (``mode: timer``), the step, reset and the
 /diagnostics status. Parameters, topics and diagnostics are documented in docs/nodes.md.
 
