@@ -6,6 +6,7 @@ from typing import Any, Sequence
 from ..data.dataset import IOData
 from ..data.preprocess import check_excitation
 from ..model.statespace import Signal, StateSpaceModel
+from ..yamlio import YamlFileError, load_yaml_text
 from .errors import IdentificationError
 from .identify_data import Records
 from .identify_options import POLY_ORDERS, IdentifyOptions, Progress
@@ -29,17 +30,15 @@ def _precheck_polynomial(method: str, orders: list[int], data: IOData) -> None:
 
 def structure_options(items: Sequence[str] | None) -> dict[str, Any]:
     """``KEY=VALUE`` strings -> keyword options (values parsed as YAML: 2, [0, 2], 0.01, seed)."""
-    import yaml
-
     out: dict[str, Any] = {}
     for item in items or []:
         key, sep, value = item.partition("=")
         if not sep or not key.strip().isidentifier():
             raise IdentificationError(f"--structure-option: expected KEY=VALUE (e.g. den_order=2), found {item!r}")
         try:
-            out[key.strip()] = yaml.safe_load(value)
-        except yaml.YAMLError:
-            raise IdentificationError(f"--structure-option {key}: cannot parse the value {value!r}") from None
+            out[key.strip()] = load_yaml_text(value, f"--structure-option {key}")
+        except YamlFileError as exc:
+            raise IdentificationError(str(exc)) from None
     return out
 
 
