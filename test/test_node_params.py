@@ -82,10 +82,12 @@ def test_precheck_names_an_empty_list_and_a_mixed_list(tmp_path):
     assert other is not None and "expected a list of one type" in other and "e.g. 1.0" not in other
 
 
-def test_precheck_leaves_good_files_and_rcls_own_errors_alone(tmp_path):
+def test_precheck_leaves_good_files_alone_and_names_unreadable_ones(tmp_path):
     assert _check(tmp_path, "/**:\n  ros__parameters:\n    R: [1.0, 2.0]\n    horizon: 2\n") is None
-    assert _check(tmp_path, "/**:\n  ros__parameters: [unclosed\n") is None   # rcl reports YAML syntax
-    assert check_params_files(["prog", "--ros-args", "--params-file", str(tmp_path / "missing.yaml")], COMMON) is None
+    syntax = _check(tmp_path, "/**:\n  ros__parameters: [unclosed\n")   # the bounded loader names file and line
+    assert syntax.startswith(f"params file {tmp_path / 'p.yaml'}: not valid YAML") and "line" in syntax
+    missing = check_params_files(["prog", "--ros-args", "--params-file", str(tmp_path / "missing.yaml")], COMMON)
+    assert missing == f"params file {tmp_path / 'missing.yaml'}: no such file"
 
 
 # -- runtime changes through the node's own parameter services (own Context, isolated domain) ----------
@@ -349,3 +351,35 @@ def test_shipped_params_files_hold_the_built_in_defaults():
         for name, value in given.items():
             assert name in defaults, (cls.NODE_NAME, name)
             assert value == defaults[name], (cls.NODE_NAME, name, value, defaults[name])
+
+
+def _bomb(levels: int) -> str:
+    """A params file whose value is a YAML alias bomb: 9 ** levels numbers from a few hundred bytes."""
+    lines = ["/**:", "  ros__parameters:", "    frame_id: x", f"    Q: &a0 [{', '.join(['1.0'] * 9)}]"]
+    lines += [f"    R{i}: &a{i} [{', '.join([f'*a{i - 1}'] * 9)}]" for i in range(1, levels + 1)]
+    return "\n".join(lines) + "\n"
+
+
+@pytest.mark.parametrize("name, body, words", [
+    ("bomb.yaml", _bomb(6).encode(), ["params file", "bomb.yaml", "alias"]),
+    ("latin1.yaml", b"/**:\n  ros__parameters:\n    frame_id: \"caf\xe9\"\n", ["params file", "latin1.yaml", "UTF-8",
+                                                                              "line 3"]),
+    ("deep.yaml", b"/**:\n  ros__parameters:\n    Q: " + b"[" * 20000 + b"]" * 20000 + b"\n",
+     ["params file", "deep.yaml", "nest"]),
+    ("broken.yaml", b"/**:\n  ros__parameters:\n    Q: [1, 2.5]\n   broken: [\n", ["params file", "broken.yaml",
+                                                                               "line"]),
+])
+def test_hostile_params_files_are_one_line_before_ros_starts(tmp_path, capfd, monkeypatch, name, body, words):
+    """The node's own pre-check reads params files with the bounded YAML loader: no alias is
+    expanded, no recursion runs away, bytes that are not UTF-8 are named; rcl never sees them."""
+    from kf_estimator.nodes import runner
+    from kf_estimator.nodes.kalman_node import KalmanNode
+
+    monkeypatch.setattr(runner.rclpy, "init", lambda *a, **k: pytest.fail("rclpy.init called"))
+    path = tmp_path / name
+    path.write_bytes(body)
+    assert runner.run_node(KalmanNode, ["kalman_node", "--ros-args", "--params-file", str(path)]) == 2
+    err = capfd.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("kalman_node: error: ") and "Traceback" not in err, err
+    for w in words:
+        assert w in err, err

@@ -339,7 +339,8 @@ BAD_FILES = [
      ["model file /nonexistent/model.yaml: no such file"]),
     ("/**:\n  ros__parameters:\n    outputs: [\"/robot_arm/joint_states:velocity[0]@moon\"]\n",
      ["parameter 'outputs[0]'", "unknown frame '@moon'"]),
-    ("/**:\n  ros__parameters:\n    Q: [1, 2.5]\n   broken: [\n", ["cannot start ROS"]),
+    ("/**:\n  ros__parameters:\n    Q: [1, 2.5]\n   broken: [\n", ["params file", "not valid YAML", "line"]),
+    ("[1, 2]\n", ["cannot start ROS"]),     # valid YAML that rcl refuses: rcl's own first line
 ]
 
 

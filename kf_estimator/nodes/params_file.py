@@ -1,14 +1,19 @@
 """The params-file pre-check made before ROS starts (no rclpy).
 
-rcl's YAML parser refuses a list mixing element types without naming the parameter, and drops
-an empty list (the parameter silently keeps its default). :func:`check_params_files` reports
-both by parameter name; every other problem (types, shapes, ranges) is left to
-:func:`~kf_estimator.nodes.params.validate_all` after rclpy.init.
+Every ``--params-file`` is first read with the package's bounded YAML loader
+(:mod:`kf_estimator.yamlio`): a file that is missing, not UTF-8, too large, nested too deeply,
+holding anchors / aliases (an alias bomb would expand in rcl's parser) or not valid YAML is
+reported in one line before rcl sees it. Then rcl's own gaps: its parser refuses a list mixing
+element types without naming the parameter, and drops an empty list (the parameter silently
+keeps its default); :func:`check_params_files` reports both by parameter name. Every other
+problem (types, shapes, ranges) is left to :func:`~kf_estimator.nodes.params.validate_all`
+after rclpy.init.
 """
 from __future__ import annotations
 
 from typing import Any, Sequence
 
+from ..yamlio import YamlFileError, load_yaml_file
 from .params import ParamSpec, describe
 
 
@@ -26,8 +31,9 @@ def params_files(args: Sequence[str]) -> list[str]:
 
 
 def check_params_files(args: Sequence[str], specs: Sequence[ParamSpec]) -> str | None:
-    """One line naming the first parameter of a ``--params-file`` of ``args`` that rcl would refuse
-    without naming it (a list mixing types) or silently drop (an empty list); None when fine.
+    """One line naming the first ``--params-file`` of ``args`` the bounded loader refuses, or the
+    first parameter rcl would refuse without naming it (a list mixing types) or silently drop
+    (an empty list); None when fine.
 
     Parameters
     ----------
@@ -36,17 +42,12 @@ def check_params_files(args: Sequence[str], specs: Sequence[ParamSpec]) -> str |
     specs
         The node's parameter specifications (they name what is expected).
     """
-    import yaml
-
     known = {s.name: s for s in specs}
     for path in params_files(args):
         try:
-            with open(path, encoding="utf-8") as f:
-                doc = yaml.safe_load(f)
-        except OSError:
-            continue  # rcl reports a missing / unreadable file itself
-        except yaml.YAMLError:
-            continue  # rcl reports a YAML syntax error itself, with its line
+            doc = load_yaml_file(path, "params file")
+        except YamlFileError as exc:
+            return str(exc)
         for name, value in ros_parameters(doc):
             if not isinstance(value, list):
                 continue
