@@ -238,6 +238,27 @@ def test_R_set_at_runtime_goes_on_from_the_running_state(harness):
     assert h.node.model_swaps == 0
 
 
+def test_the_other_changeable_parameters_are_taken_by_the_next_steps(harness):
+    from sensor_msgs.msg import JointState
+
+    h, client = harness
+    frames: list[str] = []
+    h.tester.create_subscription(JointState, f"/{h.node.get_name()}/predicted/joint_states_velocity_0",
+                                 lambda m: frames.append(m.header.frame_id), 100)
+    results = client.set(frame_id="map", diagnostics_period=0.05, mahalanobis_gate=25.0, sensor_timeout=2.0,
+                         horizon=0)
+    assert all(r.successful for r in results), [r.reason for r in results]
+    assert h.node._diagnostics_timer.timer_period_ns == 50_000_000
+    assert h.node.gate is not None and h.node.gate.threshold == 25.0
+    assert h.node.watch.timeout == 2_000_000_000
+    refused = client.set(horizon=5)   # started without ~/forecast publishers
+    assert not refused.successful and "parameter 'horizon': expected 0" in refused.reason, refused.reason
+    u, y, _ = simulate_linsys2(60, seed=5)
+    _feed(h, u, y, t0=100.0)
+    assert frames and set(frames) == {"map"}
+    assert client.set(mahalanobis_gate=0.0).successful and h.node.gate is None
+
+
 def test_descriptors_are_the_docs_tables(harness):
     """``ros2 param describe`` (DescribeParameters) shows the ParamSpec: description, what it accepts,
     read-only, and the range."""
