@@ -161,3 +161,27 @@ def test_a_configure_that_fails_returns_failure_and_the_node_stays_usable(ros_co
         assert d.transition("configure") and d.state() == "inactive" and d.node.model.n == 8
     finally:
         d.close()
+
+
+def test_a_managed_console_script_waits_unconfigured_and_shuts_down_on_sigint():
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-m", "kf_estimator.nodes.kalman_node", "--ros-args", "-p",
+                             "managed:=true"], stderr=subprocess.PIPE, text=True)
+    try:
+        lines = []
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and not any("spinning" in ln for ln in lines):
+            lines.append(proc.stderr.readline())
+        assert any("managed node, unconfigured" in ln for ln in lines), lines
+        os.kill(proc.pid, signal.SIGINT)
+        rest = proc.communicate(timeout=30)[1]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, rest
+    assert "not configured (managed node)" in rest and "shutdown: done" in rest and "Traceback" not in rest, rest

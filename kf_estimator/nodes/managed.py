@@ -83,6 +83,11 @@ class ManagedTransitions:
             return "active" if self.active else "unconfigured"
         return self._state_machine.current_state[1]
 
+    def finish(self: Any) -> None:
+        """At the process's end: a managed node not yet finalized takes the shutdown transition."""
+        if self.managed and self.lifecycle_state() in ("unconfigured", "inactive", "active"):
+            self.trigger_shutdown()
+
     # -- the parts ---------------------------------------------------------------------
     def _reactivate(self: Any) -> None:
         """Activation after an inactive spell: the estimator keeps its state, the grid starts anew

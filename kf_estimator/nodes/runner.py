@@ -126,6 +126,7 @@ def run_node(cls: type[EstimatorNode], argv: Sequence[str] | None = None) -> int
             node.get_logger().warning(f"reliable subscribers did not acknowledge every output within "
                                       f"{EXIT_DELIVERY_S:g} s of the stop")
         print(f"{prog}: {node.summary()}", file=sys.stderr, flush=True)
+        node.finish()
         return 0
     finally:
         stop_node(node, executor)
