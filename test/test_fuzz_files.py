@@ -331,8 +331,9 @@ def test_identify_on_a_fuzzed_csv_succeeds_or_gives_one_error_line(tmp_path_fact
 ], ids=["200kB-field", "2GiB-sparse", "duplicate-header", "input-is-output", "non-utf8"])
 def test_identify_on_a_csv_beyond_the_bounds_gives_one_error_line(tmp_path, capfd, content, args, words):
     f = tmp_path / "data.csv"
-    if content is None:
+    if content is None:   # a CSV header, then a 2 GiB hole: the reader refuses it before reading
         with f.open("wb") as fh:
+            fh.write(b"torque,speed\n" + b"1,2\n" * 2000)   # text past the first bytes the format check reads
             fh.truncate(2 * 2**30)
     else:
         f.write_bytes(content)
