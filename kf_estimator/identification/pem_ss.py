@@ -1,11 +1,15 @@
 """Prediction-error (PEM) refinement of a state-space innovations model, discrete or continuous.
 
-Criterion: the sum of squares of the one-step prediction errors, whitened by the current
-innovation covariance (for several outputs the covariance is re-estimated and the fit repeated
-once, which approaches MATLAB's det(E'E/N) criterion). Minimised by
-``scipy.optimize.least_squares`` (trust-region reflective, finite-difference Jacobian), until
-an iteration lowers the loss by less than ``TOLERANCE`` (MATLAB's default 0.01 %) or after
-``MAX_ITERATIONS``.
+Criterion: for one output the sum of squares of the one-step prediction errors; for several
+outputs the determinant criterion det(E'E/N) (MATLAB ``ssest``'s for p > 1, Ljung 1999 sec. 7.3),
+reached by re-weighting: the errors are whitened by the innovation covariance of the previous
+pass and the weighted least-squares fit repeated (at most ``PemOptions.max_passes`` passes),
+until a pass lowers det(E'E/N) by less than ``TOLERANCE``; at that fixed point the weighted and
+the determinant criteria share their minimiser. Signals are scaled to unit standard deviation
+inside (outputs of very different scales weigh alike), the result is in the user's units.
+Each pass is ``scipy.optimize.least_squares`` (trust-region reflective, finite-difference
+Jacobian), until an iteration lowers the loss by less than ``TOLERANCE`` (MATLAB's default
+0.01 %) or after ``max_iterations`` iterations.
 
 Parameterisation: all entries of (A, B, C, K[, D]) -- the full parameterisation -- in
 a well-conditioned realisation (signals scaled to unit standard deviation, states scaled to
@@ -20,14 +24,15 @@ units of the sample time, i.e. A_c Ts) and the predictor is the discrete Kalman 
 their ZOH / Van Loan sampling, the same as :func:`kf_estimator.model.discretise.discretise`
 followed by the DARE, but from one matrix exponential per evaluation (:func:`sample_innovations`).
 
-Budget: every call has a wall-clock budget (``budget_seconds``); when it runs out the best
-parameters evaluated so far are kept, the covariance is computed there, and ``budget_hit``
-is set (noted "stopped at budget").
+Search bound: iterations (``max_iterations`` per pass, ``max_passes`` passes), so the same data
+give the same model whatever the machine's load. A wall-clock budget (``budget_seconds``) is
+applied only when asked for; when it runs out the best parameters evaluated so far are kept,
+the covariance is computed there, and ``budget_hit`` is set (noted "stopped at budget").
 
 The predictor A - K C is kept stable (parameter sets outside are rejected by the trust region)
 and its spectral radius below max(``F_MAX``, the start's) by a penalty; when the start model is
-stable, A is kept stable by a penalty on a spectral radius above ``MAX_RADIUS``. The initial state is zero or estimated by linear least squares inside every
-evaluation (variable projection).
+stable, A is kept stable by a penalty on a spectral radius above ``MAX_RADIUS``. The initial
+state is zero or estimated by linear least squares inside every evaluation (variable projection).
 """
 from __future__ import annotations
 
@@ -46,11 +51,10 @@ from .subspace import MAX_RADIUS
 
 #: predictor spectral radius allowed without penalty (or the start model's, if larger)
 F_MAX = 0.995
-#: default cap on trust-region iterations (each costs one Jacobian of d evaluations)
+#: default cap on trust-region iterations per pass (each costs one Jacobian of d evaluations)
 MAX_ITERATIONS = 60
-METHOD = "trf"  # or "lm" (MINPACK)
-#: default wall-clock budget of one PEM call (seconds); the best parameters so far are kept
-BUDGET_SECONDS = 20.0
+#: default cap on the re-weighting passes of the determinant criterion (several outputs)
+MAX_PASSES = 4
 #: stop when an iteration lowers the loss by less than this fraction: MATLAB's default
 #: SearchOptions.Tolerance of 0.01 %
 TOLERANCE = 1e-4
@@ -87,6 +91,7 @@ class PemFit:
     notes: list[str] = field(default_factory=list)
     budget_hit: bool = False
     evaluations: int = 0
+    passes: int = 0
 
 
 class _BudgetExhausted(Exception):
@@ -211,114 +216,182 @@ def sample_innovations(A: np.ndarray, B: np.ndarray, C: np.ndarray, K: np.ndarra
     return Ad, Bd, design.predictor_gain
 
 
+@dataclass(frozen=True)
+class PemOptions:
+    """Options of one :func:`pem` call.
+
+    domain          "discrete" or "continuous" (the model's own time domain)
+    feedthrough     whether D is estimated
+    initial_state   "zero" or "estimate" (least squares inside every evaluation)
+    fixed           names among "A", "B", "C", "D", "K" held at their start values, e.g. ("K",)
+                    with K = 0 for an output-error fit (the predictor is the simulator:
+                    simulation focus), or ("A", "B", "C", "D") to fit only the noise model K
+    max_iterations  trust-region iterations per pass
+    max_passes      re-weighting passes of the determinant criterion (several outputs)
+    budget_seconds  wall-clock limit of the whole search, or None (the default: no limit)
+    """
+
+    domain: str = "discrete"
+    feedthrough: bool = False
+    initial_state: str = "zero"
+    fixed: tuple[str, ...] = ()
+    max_iterations: int = MAX_ITERATIONS
+    max_passes: int = MAX_PASSES
+    budget_seconds: float | None = None
+
+    def check(self) -> None:
+        """Raise IdentificationError naming the first invalid option."""
+        if self.domain not in ("discrete", "continuous"):
+            raise IdentificationError(f"domain must be 'discrete' or 'continuous', found {self.domain!r}")
+        if self.initial_state not in ("zero", "estimate"):
+            raise IdentificationError(f"initial_state must be 'zero' or 'estimate', found {self.initial_state!r}")
+        if not set(self.fixed) <= set("ABCDK"):
+            raise IdentificationError(f"fixed: matrix names must be among A, B, C, D, K, found {self.fixed!r}")
+        if int(self.max_iterations) < 1 or int(self.max_passes) < 1:
+            raise IdentificationError(f"max_iterations and max_passes must be >= 1, found "
+                                      f"{self.max_iterations} and {self.max_passes}")
+        if self.budget_seconds is not None and not self.budget_seconds > 0:
+            raise IdentificationError(f"budget_seconds must be > 0 or None, found {self.budget_seconds!r}")
+
+
 def _whitener(Lam: np.ndarray) -> np.ndarray:
     w, V = np.linalg.eigh(0.5 * (Lam + Lam.T))
     w = np.maximum(w, 1e-12 * max(w.max(), 1e-300))
     return (V / np.sqrt(w)) @ V.T
 
 
-def pem(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, K: np.ndarray,
-        u: np.ndarray, y: np.ndarray, Ts: float, domain: str = "discrete", feedthrough: bool = False,
-        initial_state: str = "zero", max_nfev: int | None = None, noise_variance: np.ndarray | None = None,
-        budget_seconds: float | None = BUDGET_SECONDS, fixed: tuple[str, ...] = ()) -> PemFit:
-    """Refine (A, B, C, D, K) (in the domain's own time; continuous per second) on u (N, m), y (N, p).
+class _Problem:
+    """The scaled prediction-error problem: data and start model scaled (signals to unit std,
+    states to unit covariance, continuous time to sample-time units) and the error function."""
 
-    ``fixed``: names among "A", "B", "C", "D", "K" held at their start values, e.g. ("K",) with
-    K = 0 for an output-error fit (the predictor is then the simulator: simulation focus), or
-    ("A", "B", "C", "D") to fit only the noise model K of a given deterministic part.
+    def __init__(self, mats: Matrices, u: np.ndarray, y: np.ndarray, Ts: float, opts: PemOptions,
+                 noise_variance: np.ndarray | None) -> None:
+        A, B, C, D, K = mats
+        self.cont = opts.domain == "continuous"
+        self.N, self.m = u.shape
+        self.p, self.n = y.shape[1], A.shape[0]
+        self.Ts, self.opts = Ts, opts
+        m = self.m
+        self.su = np.where(u.std(axis=0) > 0, u.std(axis=0), 1.0) if m else np.ones(0)
+        self.sy = np.where(y.std(axis=0) > 0, y.std(axis=0), 1.0)
+        self.us, self.ys = u / self.su, y / self.sy
+        self.tscale = Ts if self.cont else 1.0  # continuous parameters in units of the sample time
+        su, sy, ts = self.su, self.sy, self.tscale
+        As, Bs = A * ts, B * su[None, :] * ts
+        Cs, Ds, Ks = C / sy[:, None], D * su[None, :] / sy[:, None], K * sy[None, :] * ts
+        self.z = np.hstack([self.us, self.ys])
+        self.noise_given = noise_variance is not None
+        self.Lam_c = np.eye(self.p) if noise_variance is None else (
+            noise_variance / sy[:, None] / sy[None, :] / (Ts if self.cont else 1.0))
+        # state scaling: unit covariance of the one-step predicted states of the start model
+        Ad0, Bd0, Cd0, Dd0, Kd0 = self.predictor((As, Bs, Cs, Ds, Ks))
+        F0 = Ad0 - Kd0 @ Cd0
+        if self.n and np.max(np.abs(np.linalg.eigvals(F0))) >= 1.0:
+            raise IdentificationError("PEM start model has an unstable predictor A - K C")
+        X0 = filter_states(F0, np.hstack([Bd0 - Kd0 @ Dd0, Kd0]), self.z)
+        P = X0.T @ X0 / self.N
+        w, V = np.linalg.eigh(0.5 * (P + P.T))
+        w = np.maximum(w, 1e-10 * max(w.max(), 1e-300))
+        T, Ti = (V / np.sqrt(w)).T, V * np.sqrt(w)  # x_new = T x
+        self.layout = _layout(self.n, m, self.p, opts.feedthrough)
+        self.unpack = unpacker(self.n, m, self.p, opts.feedthrough)
+        self.theta0 = _pack({"A": T @ As @ Ti, "B": T @ Bs, "C": Cs @ Ti, "K": T @ Ks, "D": Ds}, self.layout)
+        self.free = np.concatenate([np.full(r * c, k not in opts.fixed) for k, (r, c) in self.layout])
+        self.stable_start = _radius(T @ As @ Ti, self.cont) < 1.0
 
-    Ts (s) is the data sample time. ``noise_variance`` (p, p) is the start innovation covariance
-    in the domain's own convention (only used to whiten several outputs; estimated if None).
-    ``budget_seconds``: wall-clock limit of the search (None: no limit; see module docstring).
-    """
-    if domain not in ("discrete", "continuous"):
-        raise IdentificationError(f"domain must be 'discrete' or 'continuous', found {domain!r}")
-    if initial_state not in ("zero", "estimate"):
-        raise IdentificationError(f"initial_state must be 'zero' or 'estimate', found {initial_state!r}")
-    if not set(fixed) <= set("ABCDK"):
-        raise IdentificationError(f"fixed: matrix names must be among A, B, C, D, K, found {fixed!r}")
-    cont = domain == "continuous"
-    N, m = u.shape
-    p, n = y.shape[1], A.shape[0]
-    su = np.where(u.std(axis=0) > 0, u.std(axis=0), 1.0) if m else np.ones(0)
-    sy = np.where(y.std(axis=0) > 0, y.std(axis=0), 1.0)
-    us, ys = u / su, y / sy
-    tscale = Ts if cont else 1.0  # continuous parameters in units of the sample time
-    As, Bs = A * tscale, B * su[None, :] * tscale
-    Cs, Ds, Ks = C / sy[:, None], D * su[None, :] / sy[:, None], K * sy[None, :] * tscale
-    z = np.hstack([us, ys])
-    estimate_x0 = initial_state == "estimate"
-
-    def predictor(Am, Bm, Cm, Dm, Km):
-        if not cont:
-            return Am, Bm, Cm, Dm, Km
-        Ad, Bd, Kd = sample_innovations(Am, Bm, Cm, Km, Lam_c, 1.0)
+    def predictor(self, mats: Matrices) -> Matrices:
+        """(A, B, C, D, K) of the discrete predictor of scaled matrices ``mats``."""
+        if not self.cont:
+            return mats
+        Am, Bm, Cm, Dm, Km = mats
+        Ad, Bd, Kd = sample_innovations(Am, Bm, Cm, Km, self.Lam_c, 1.0)
         return Ad, Bd, Cm, Dm, Kd
 
-    def errors(mats):
-        Ad, Bd, Cd, Dd, Kd = predictor(*mats)
+    def errors(self, mats: Matrices):
+        """(E (N, p) or None when the predictor is unstable, x0 (n,), sampled A, predictor radius)."""
+        Ad, Bd, Cd, Dd, Kd = self.predictor(mats)
         F = Ad - Kd @ Cd
+        n, N, p = self.n, self.N, self.p
         rho_F = np.max(np.abs(np.linalg.eigvals(F))) if n else 0.0
         if not rho_F < 1.0 - 1e-9:
             return None, None, Ad, rho_F
-        X = filter_states(F, np.hstack([Bd - Kd @ Dd, Kd]), z)
-        E = ys - X @ Cd.T - us @ Dd.T
+        X = filter_states(F, np.hstack([Bd - Kd @ Dd, Kd]), self.z)
+        E = self.ys - X @ Cd.T - self.us @ Dd.T
         x0 = np.zeros(n)
-        if estimate_x0 and n:
+        if self.opts.initial_state == "estimate" and n:
             Phi = free_response(F, Cd, N).reshape(N * p, n)
             x0 = np.linalg.lstsq(Phi, E.ravel(), rcond=None)[0]
             E = E - (Phi @ x0).reshape(N, p)
         return E, x0, Ad, rho_F
 
-    # state scaling: unit covariance of the one-step predicted states of the start model
-    Lam_c = np.eye(p) if noise_variance is None else (
-        noise_variance / sy[:, None] / sy[None, :] / (Ts if cont else 1.0))
-    Ad0, Bd0, Cd0, Dd0, Kd0 = predictor(As, Bs, Cs, Ds, Ks)
-    F0 = Ad0 - Kd0 @ Cd0
-    if n and np.max(np.abs(np.linalg.eigvals(F0))) >= 1.0:
-        raise IdentificationError("PEM start model has an unstable predictor A - K C")
-    X0 = filter_states(F0, np.hstack([Bd0 - Kd0 @ Dd0, Kd0]), z)
-    P = X0.T @ X0 / N
-    w, V = np.linalg.eigh(0.5 * (P + P.T))
-    w = np.maximum(w, 1e-10 * max(w.max(), 1e-300))
-    T, Ti = (V / np.sqrt(w)).T, V * np.sqrt(w)  # x_new = T x
-    As, Bs, Cs, Ks = T @ As @ Ti, T @ Bs, Cs @ Ti, T @ Ks
+    def to_user_units(self, theta_s: np.ndarray, cov_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(theta, covariance) of scaled parameters back in the user's units (per second if continuous)."""
+        n, su, sy, ts = self.n, self.su, self.sy, self.tscale
+        scale = {"A": np.full((n, n), 1.0 / ts), "B": np.ones((n, 1)) / su[None, :] / ts,
+                 "C": sy[:, None] * np.ones((1, n)), "K": np.ones((n, 1)) / sy[None, :] / ts,
+                 "D": sy[:, None] / su[None, :]}
+        svec = np.concatenate([np.broadcast_to(scale[k], shape).ravel() for k, shape in self.layout])
+        return svec * theta_s, cov_s * np.outer(svec, svec)
 
-    layout = _layout(n, m, p, feedthrough)
-    unpack = unpacker(n, m, p, feedthrough)
-    stable_start = _radius(As, cont) < 1.0
-    notes: list[str] = []
-    theta0 = _pack({"A": As, "B": Bs, "C": Cs, "K": Ks, "D": Ds}, layout)
-    free = np.concatenate([np.full(r * c, k not in fixed) for k, (r, c) in layout])
-    E0, _, _, rho_F0 = errors(unpack(theta0))
-    Lam_d = E0.T @ E0 / N
-    if noise_variance is None and cont:
-        Lam_c = Lam_d
+
+@dataclass
+class _Search:
+    """State of the search over the passes (scaled parameters and counters)."""
+
+    theta: np.ndarray
+    nfev: int = 0
+    iterations: int = 0
+    evaluations: int = 0
+    passes: int = 0
+    message: str = ""
+    budget_hit: bool = False
+    notes: list[str] = field(default_factory=list)
+    jac: np.ndarray | None = None
+    fun: np.ndarray | None = None
+    basis: np.ndarray | None = None
+
+
+def _residual_function(prob: _Problem, search: _Search, Lam_d: np.ndarray, F_max: float):
+    """(residual(zeta), basis): whitened, penalised errors along the search directions at search.theta."""
+    theta0 = search.theta
+    mats0 = prob.unpack(theta0)
+    M = similarity_directions(mats0[0], mats0[1], mats0[2], mats0[4], prob.opts.feedthrough)
+    Qb = search_basis(M, prob.free)
+    Wh = _whitener(Lam_d)
+    N = prob.N
+    bad = np.full(N * prob.p + 1, 1e3)
+
+    def residual(zeta: np.ndarray) -> np.ndarray:
+        search.evaluations += 1
+        mats = prob.unpack(theta0 + Qb @ zeta)
+        E, _, _, rho_F = prob.errors(mats)
+        if E is None or not np.all(np.isfinite(E)):
+            return bad
+        r = (E @ Wh.T).ravel()
+        excess = max(0.0, _radius(mats[0], prob.cont) - MAX_RADIUS) if prob.stable_start else 0.0
+        excess += max(0.0, rho_F - F_max)
+        return np.append(r, 1e3 * np.sqrt(N) * excess)
+
+    return residual, Qb
+
+
+def _run_passes(prob: _Problem, max_nfev: int | None) -> _Search:
+    """Weighted least-squares passes until det(E'E/N) settles (see module docstring)."""
+    opts = prob.opts
+    search = _Search(theta=prob.theta0.copy())
+    E0, _, _, rho_F0 = prob.errors(prob.unpack(search.theta))
+    Lam_d = E0.T @ E0 / prob.N
+    if not prob.noise_given and prob.cont:
+        prob.Lam_c = Lam_d
     # predictor poles may not creep towards the unit circle beyond the start (an estimated x0
     # would otherwise absorb the slow free response of a nearly unstable predictor)
     F_max = max(F_MAX, rho_F0)
-    total_nfev, total_iter, message, sol, Qb = 0, 0, "", None, None
-    passes = 2 if p > 1 else 1
-    deadline = None if budget_seconds is None else time.perf_counter() + float(budget_seconds)
-    budget_hit, count = False, [0]
-    J_final = r_final = None
+    passes = int(opts.max_passes) if prob.p > 1 else 1
+    deadline = None if opts.budget_seconds is None else time.perf_counter() + float(opts.budget_seconds)
+    loss = float(np.linalg.det(Lam_d))
     for _ in range(passes):
-        Wh = _whitener(Lam_d)
-        M = similarity_directions(*unpack(theta0)[:3], unpack(theta0)[4], feedthrough)
-        Qb = search_basis(M, free)
-        bad = np.full(N * p + 1, 1e3)
-
-        def residual(zeta, theta0=theta0, Qb=Qb, Wh=Wh):
-            count[0] += 1
-            mats = unpack(theta0 + Qb @ zeta)
-            E, _, Ad, rho_F = errors(mats)
-            if E is None or not np.all(np.isfinite(E)):
-                return bad
-            r = (E @ Wh.T).ravel()
-            excess = max(0.0, _radius(mats[0], cont) - MAX_RADIUS) if stable_start else 0.0
-            excess += max(0.0, rho_F - F_max)
-            return np.append(r, 1e3 * np.sqrt(N) * excess)
-
+        residual, Qb = _residual_function(prob, search, Lam_d, F_max)
+        search.basis = Qb
         dz = Qb.shape[1]
         best = {"cost": float(np.sum(residual(np.zeros(dz)) ** 2)), "zeta": np.zeros(dz)}
 
@@ -331,63 +404,87 @@ def pem(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, K: np.ndarra
                 best["cost"], best["zeta"] = cost, np.array(zeta, dtype=float)
             return r
 
+        search.passes += 1
         try:
-            if METHOD == "lm":  # MINPACK: own QR (no threaded BLAS); its nfev counts Jacobian columns
-                sol = least_squares(fun, np.zeros(dz), method="lm", ftol=TOLERANCE, xtol=1e-9, gtol=1e-9,
-                                    max_nfev=(max_nfev or MAX_ITERATIONS) * (dz + 1))
-            else:
-                sol = least_squares(fun, np.zeros(dz), method="trf", ftol=TOLERANCE, xtol=1e-9, gtol=1e-9,
-                                    max_nfev=max_nfev or MAX_ITERATIONS)
+            sol = least_squares(fun, np.zeros(dz), method="trf", ftol=TOLERANCE, xtol=1e-9, gtol=1e-9,
+                                max_nfev=max_nfev or int(opts.max_iterations))
         except _BudgetExhausted:
-            budget_hit = True
             zeta = best["zeta"]
+            search.budget_hit, search.message = True, "stopped at budget"
             # the covariance needs the Jacobian at the kept point (outside the budget: d + 1 evaluations)
-            J_final = np.atleast_2d(approx_fprime(zeta, residual, 1.49e-8 * np.maximum(1.0, np.abs(zeta))))
-            r_final = residual(zeta)
-            notes.append(f"PEM stopped at budget ({budget_seconds:g} s wall clock, {count[0]} evaluations): "
-                         "the best parameters evaluated so far are kept")
-            message = "stopped at budget"
-            theta0 = theta0 + Qb @ zeta
-            E, _, _, _ = errors(unpack(theta0))
+            search.jac = np.atleast_2d(approx_fprime(zeta, residual, 1.49e-8 * np.maximum(1.0, np.abs(zeta))))
+            search.fun = residual(zeta)
+            search.notes.append(f"PEM stopped at budget ({opts.budget_seconds:g} s wall clock, "
+                                f"{search.evaluations} evaluations): the best parameters evaluated so far are kept")
+            search.theta = search.theta + Qb @ zeta
             break
-        total_nfev += sol.nfev
+        search.nfev += sol.nfev
         if sol.status == 0:
-            notes.append(f"PEM stopped at the iteration limit ({sol.nfev} evaluations) before converging")
-        total_iter += getattr(sol, "njev", 0) or 0
-        message = sol.message
-        J_final, r_final = sol.jac, sol.fun
-        theta0 = theta0 + Qb @ sol.x
-        E, _, _, _ = errors(unpack(theta0))
-        Lam_d = E.T @ E / N
-        if cont and noise_variance is None:
-            Lam_c = Lam_d
-    # covariance of the scaled full parameter vector
-    J = J_final[:-1]
+            search.notes.append(f"PEM stopped at the iteration limit ({sol.nfev} iterations) before converging")
+        search.iterations += getattr(sol, "njev", 0) or 0
+        search.message = str(sol.message)
+        search.jac, search.fun = sol.jac, sol.fun
+        search.theta = search.theta + Qb @ sol.x
+        E, _, _, _ = prob.errors(prob.unpack(search.theta))
+        Lam_d = E.T @ E / prob.N
+        if prob.cont and not prob.noise_given:
+            prob.Lam_c = Lam_d
+        new_loss = float(np.linalg.det(Lam_d))
+        if loss - new_loss <= TOLERANCE * abs(loss):
+            break
+        loss = new_loss
+    return search
+
+
+def pem(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, K: np.ndarray,
+        u: np.ndarray, y: np.ndarray, Ts: float, options: PemOptions | None = None,
+        noise_variance: np.ndarray | None = None, max_nfev: int | None = None) -> PemFit:
+    """Refine (A, B, C, D, K) (in the domain's own time; continuous per second) on u (N, m), y (N, p).
+
+    Parameters
+    ----------
+    A, B, C, D, K : start matrices, shapes (n, n), (n, m), (p, n), (p, m), (n, p)
+    u, y : inputs (N, m) and outputs (N, p), sampled every Ts seconds
+    options : :class:`PemOptions` (domain, fixed matrices, iteration bounds, ...)
+    noise_variance : (p, p) start innovation covariance in the domain's own convention (used for
+        the continuous model's sampling; estimated if None)
+    max_nfev : override of ``options.max_iterations`` (kept for callers that count iterations)
+
+    Returns
+    -------
+    PemFit in the user's units.
+    """
+    opts = options or PemOptions()
+    opts.check()
+    prob = _Problem((A, B, C, D, K), u, y, Ts, opts, noise_variance)
+    search = _run_passes(prob, max_nfev)
+    return _finish(prob, search)
+
+
+def _finish(prob: _Problem, search: _Search) -> PemFit:
+    """Covariance at the optimum, the model back in the user's units, and the search figures."""
+    n, N, p = prob.n, prob.N, prob.p
+    J, r = search.jac[:-1], search.fun[:-1]
     dz = J.shape[1]
-    r = r_final[:-1]
     s2 = float(r @ r) / max(N * p - dz, 1)
-    cov_z = s2 * np.linalg.pinv(J.T @ J)
-    cov_s = Qb @ cov_z @ Qb.T
-    As, Bs, Cs, Ds, Ks = unpack(theta0)
-    E, x0, Ad, _ = errors((As, Bs, Cs, Ds, Ks))
-    if _radius(As, cont) >= 1.0:
-        notes.append(f"PEM model is unstable (spectral radius of the sampled A {np.max(np.abs(np.linalg.eigvals(Ad))):.4f})")
-    # back to original units (and per-second time for continuous models)
-    scale = {"A": np.full((n, n), 1.0 / tscale), "B": np.ones((n, 1)) / su[None, :] / tscale,
-             "C": sy[:, None] * np.ones((1, n)), "K": np.ones((n, 1)) / sy[None, :] / tscale,
-             "D": sy[:, None] / su[None, :]}
-    svec = np.concatenate([np.broadcast_to(scale[k], shape).ravel() for k, shape in layout])
-    theta = svec * theta0
-    cov = cov_s * np.outer(svec, svec)
-    A_, B_, C_, D_, K_ = unpack(theta)
+    cov_s = search.basis @ (s2 * np.linalg.pinv(J.T @ J)) @ search.basis.T
+    mats = prob.unpack(search.theta)
+    E, x0, Ad, _ = prob.errors(mats)
+    notes = list(search.notes)
+    if _radius(mats[0], prob.cont) >= 1.0:
+        notes.append(f"PEM model is unstable (spectral radius of the sampled A "
+                     f"{np.max(np.abs(np.linalg.eigvals(Ad))):.4f})")
+    theta, cov = prob.to_user_units(search.theta, cov_s)
+    A_, B_, C_, D_, K_ = prob.unpack(theta)
+    sy = prob.sy
     Lam = sy[:, None] * (E.T @ E / N) * sy[None, :]
-    if cont:
-        Lam = Lam * Ts
+    if prob.cont:
+        Lam = Lam * prob.Ts
     return PemFit(A=A_, B=B_, C=C_, D=D_, K=K_, noise_variance=Lam, theta=theta,
-                  theta_names=theta_names(n, m, p, feedthrough), covariance=0.5 * (cov + cov.T),
-                  residuals=E * sy[None, :], x0=x0, unpack=unpack, nfev=total_nfev,
-                  iterations=total_iter, message=str(message), notes=notes, budget_hit=budget_hit,
-                  evaluations=count[0])
+                  theta_names=theta_names(n, prob.m, p, prob.opts.feedthrough), covariance=0.5 * (cov + cov.T),
+                  residuals=E * sy[None, :], x0=x0, unpack=prob.unpack, nfev=search.nfev,
+                  iterations=search.iterations, message=search.message, notes=notes,
+                  budget_hit=search.budget_hit, evaluations=search.evaluations, passes=search.passes)
 
 
 def _radius(A: np.ndarray, cont: bool) -> float:

@@ -1,35 +1,39 @@
-"""``ssest``: black-box state-space identification with order selection (MATLAB ``ssest`` workflow).
+"""``ssest``: black-box state-space identification with order and candidate selection (MATLAB ``ssest`` workflow).
 
-1. checks the record (finite values, enough samples for every order, persistently exciting input);
-2. CVA subspace estimate (:mod:`.subspace`) for every order in ``orders``; each is scored on the
-   estimation data by its one-step prediction errors: loss det(E'E/N), FPE, AIC with
-   d = n (m + 2 p) [+ p m with feedthrough] [+ n estimated initial states] free parameters.
-   ``initial_state="auto"`` (the default, as MATLAB's 'auto') scores each order both ways and
-   estimates x0 where that lowers the AIC, i.e. where the n extra parameters pay for
-   themselves (a record that starts in motion); the chosen order's choice goes to the PEM;
-3. order choice (non-interactive): the minimum AIC over the stable candidates, then the smallest
-   order whose AIC is within one order's worth of AIC penalty (2 (m + 2 p [+ 1 with x0])) of that minimum
-   (parsimony rule against the flat AIC tail of over-fitted orders);
-4. PEM refinement of the chosen order (:mod:`.pem_ss`) with MATLAB's ``Focus``:
-   ``"prediction"`` (default) minimises the one-step prediction errors over all of
-   (A, B, C, D, K); ``"simulation"`` minimises the simulation errors (output error: K held at
-   0, so the predictor is the simulator), then fits the noise model K with (A, B, C, D) held
-   (the initial-state 'auto' choice then compares the AIC of the start's simulation errors).
-   The refinement runs in discrete time or, for
-   ``domain="continuous"``, first in discrete time (cheap evaluations) and then in continuous
-   time from the inverse-ZOH image of that fit (a warm start: few of the costly sampled
-   evaluations); the whole refinement shares one wall-clock budget (``pem_budget``) and the
-   refined model is kept only if it lowers the focus criterion of the subspace start.
+Named steps of :func:`ssest`:
 
-The returned model is in innovations form: K (n, p) and noise_variance = innovation covariance
-(discrete) or innovation spectral density = discrete innovation covariance x Ts (continuous,
-consistent with :func:`kf_estimator.model.discretise.discretise`'s R_d = R / Ts).
+1. options check (:meth:`SsestOptions.check`) and data check (finite values, enough samples for
+   every order, persistently exciting input; channels whose mean is far from zero relative to
+   their spread are warned about, naming the channel and suggesting ``--detrend``: the model
+   has no offset term, so such a record needs its means removed);
+2. order scan: CVA subspace estimate (:mod:`.subspace`) of every order in ``orders``, each
+   scored on the estimation data by its one-step prediction errors: loss det(E'E/N), FPE, AIC
+   with d = n (m + 2 p) [+ p m with feedthrough] [+ n estimated initial states] free
+   parameters, and its initial-state choice (``initial_state="auto"``, as MATLAB's 'auto':
+   x0 estimated where the n extra parameters lower the AIC -- a record that starts in motion);
+3. candidate choice: ``selection="cross-validation"`` (the default) scores order x kind
+   (subspace, PEM with prediction focus, PEM with simulation focus plus a noise model; see
+   :mod:`.refine`) on a held-out tail of the estimation record by simulation and k-step
+   prediction together (:mod:`.candidates`); ``selection="aic"`` takes the AIC order (the
+   smallest order within one order's worth of AIC penalty of the minimum) and the ``focus``;
+4. initial state of the chosen order (the order scan's choice);
+5. refinement of the chosen candidate on the whole estimation record (:mod:`.refine`), in
+   discrete time or, for ``domain="continuous"``, from a discrete warm start;
+6. provenance: every figure that led to the model, with no wall-clock time in the model
+   (timings go to ``criteria["seconds"]``), so the same data give the same model file.
+
+The PEM search is bounded by iterations (``max_iterations``); a wall-clock budget applies only
+when ``budget_seconds`` is given. The returned model is in innovations form: K (n, p) and
+noise_variance = innovation covariance (discrete) or innovation spectral density = discrete
+innovation covariance x Ts (continuous, consistent with
+:func:`kf_estimator.model.discretise.discretise`'s R_d = R / Ts).
 """
 from __future__ import annotations
 
 import time
 import warnings
 from contextlib import nullcontext
+from dataclasses import dataclass, replace
 from typing import Callable, Sequence
 
 import numpy as np
@@ -37,17 +41,75 @@ import numpy as np
 from ..data.dataset import IOData
 from ..model.statespace import Signal, StateSpaceModel
 from . import metrics
+from .candidates import cross_validate
 from .errors import IdentificationError
-from .pem_ss import BUDGET_SECONDS, unpacker, d2c, theta_names
-from .pem_ss import pem as pem_refine
+from .pem_ss import MAX_ITERATIONS, MAX_PASSES, PemOptions, theta_names, unpacker
+from .refine import KINDS, Fitted, fit_candidate, one_step
 from .result import IdentResult
-from .simulate import free_response, predictor_matrices, residuals
 from .subspace import Subspace, SubspaceModel, hankel_rows
 
 try:  # optional: single-threaded BLAS (thin matrices; threads only contend on a loaded machine)
     from threadpoolctl import threadpool_limits
 except ImportError:  # pragma: no cover - depends on the environment
     threadpool_limits = None
+
+#: a channel whose |mean| exceeds this many standard deviations gets the offset warning
+OFFSET_STDS = 3.0
+FOCUSES = ("auto", "prediction", "simulation")
+SELECTIONS = ("cross-validation", "aic")
+
+
+@dataclass(frozen=True)
+class SsestOptions:
+    """Options of :func:`ssest`.
+
+    orders          candidate model orders
+    domain          "discrete" (model Ts = data Ts) or "continuous"
+    horizons        (r, sy, su) as MATLAB's N4Horizon, None: :func:`default_horizons`
+    feedthrough     estimate D
+    initial_state   "auto", "zero" or "estimate" (initial state of the estimation record)
+    pem             refine by PEM (False: subspace candidates only)
+    focus           "auto" (prediction and simulation candidates), "prediction" or "simulation"
+    selection       "cross-validation" or "aic" (module docstring, step 3)
+    k_step          prediction horizon of the cross-validation score, samples
+    max_iterations  PEM iterations per pass; max_passes: re-weighting passes (several outputs)
+    budget_seconds  wall-clock limit of each PEM search, None (default): none
+    """
+
+    orders: tuple[int, ...] = tuple(range(1, 11))
+    domain: str = "discrete"
+    horizons: tuple[int, int, int] | None = None
+    feedthrough: bool = False
+    initial_state: str = "auto"
+    pem: bool = True
+    focus: str = "auto"
+    selection: str = "cross-validation"
+    k_step: int = 10
+    max_iterations: int = MAX_ITERATIONS
+    max_passes: int = MAX_PASSES
+    budget_seconds: float | None = None
+
+    def check(self) -> None:
+        """Raise IdentificationError naming the first invalid option."""
+        for name, value, allowed in (("domain", self.domain, ("discrete", "continuous")),
+                                     ("initial_state", self.initial_state, ("auto", "zero", "estimate")),
+                                     ("focus", self.focus, FOCUSES), ("selection", self.selection, SELECTIONS)):
+            if value not in allowed:
+                raise IdentificationError(f"{name} must be one of {', '.join(map(repr, allowed))}, found {value!r}")
+        if not self.orders:
+            raise IdentificationError("orders is empty: give one order or a range such as 1:10")
+        if self.horizons is not None and len(self.horizons) != 3:
+            raise IdentificationError(f"horizons must be (r, sy, su), found {self.horizons!r}")
+        if int(self.k_step) < 1:
+            raise IdentificationError(f"k_step must be >= 1 sample, found {self.k_step!r}")
+        PemOptions(max_iterations=self.max_iterations, max_passes=self.max_passes,
+                   budget_seconds=self.budget_seconds).check()
+
+    def kinds(self) -> tuple[str, ...]:
+        """Candidate kinds the options allow."""
+        if not self.pem:
+            return ("subspace",)
+        return KINDS if self.focus == "auto" else (self.focus,)
 
 #: at least this many samples per free parameter (times the number of outputs)
 MIN_SAMPLES_PER_PARAMETER = 2
@@ -113,7 +175,8 @@ def default_horizons(N: int, m: int, p: int, n_max: int) -> tuple[int, int, int]
     return r, past, past
 
 
-def _model(A, B, C, D, K, Lam, Ts, data: IOData, name: str) -> StateSpaceModel:
+def _model(mats: tuple, Ts: float | None, data: IOData, name: str) -> StateSpaceModel:
+    A, B, C, D, K, Lam = mats
     return StateSpaceModel(
         A=A, B=B, C=C, D=D, Ts=Ts, K=K, noise_variance=0.5 * (Lam + Lam.T),
         inputs=[Signal(nm, un) for nm, un in zip(data.input_names, data.input_units)],
@@ -126,75 +189,99 @@ def _stable(A: np.ndarray, continuous: bool) -> bool:
     return bool(np.all(lam.real < 0)) if continuous else bool(np.all(np.abs(lam) < 1))
 
 
-def _score(model: StateSpaceModel, data: IOData, estimate_x0: bool, Ts: float | None):
-    """(residuals, x0) of one-step prediction on data, x0 by least squares when asked."""
-    x0 = np.zeros(model.n)
-    if estimate_x0:
-        A, B, C, D, K = predictor_matrices(model, Ts)
-        E = residuals(model, data.u, data.y, x0=x0, Ts=Ts)
-        Phi = free_response(A - K @ C, C, data.N).reshape(-1, model.n)
-        x0 = np.linalg.lstsq(Phi, E.ravel(), rcond=None)[0]
-    return residuals(model, data.u, data.y, x0=x0, Ts=Ts), x0
+def offset_warnings(data: IOData) -> list[str]:
+    """One message per channel whose |mean| exceeds ``OFFSET_STDS`` standard deviations."""
+    msgs = []
+    for kind, names, x in (("input", data.input_names, data.u), ("output", data.output_names, data.y)):
+        for name, col in zip(names, x.T):
+            mu, sd = float(np.mean(col)), float(np.std(col))
+            if abs(mu) > OFFSET_STDS * sd:
+                msgs.append(f"{kind} '{name}' of data '{data.name}' has mean {mu:.6g} = "
+                            f"{abs(mu) / sd if sd > 0 else float('inf'):.3g} standard deviations from zero: the "
+                            "linear model has no offset term and spends poles near 1 on it; remove the means "
+                            "(identify --detrend)")
+    return msgs
 
 
-def ssest(data: IOData, orders: int | Sequence[int], domain: str = "discrete",
-          horizons: tuple[int, int, int] | None = None, feedthrough: bool = False,
-          initial_state: str = "auto", pem: bool = True,
-          progress: Callable[[str], None] | None = None,
-          pem_budget: float | None = BUDGET_SECONDS, focus: str = "prediction") -> IdentResult:
-    """Identify an innovations state-space model of the best order in ``orders`` from ``data``.
+def ssest(data: IOData, orders: int | Sequence[int] | None = None, *, options: SsestOptions | None = None,
+          progress: Callable[[str], None] | None = None, **overrides) -> IdentResult:
+    """Identify an innovations state-space model from ``data`` (see the module docstring).
 
-    domain "discrete" (model Ts = data.Ts) or "continuous"; horizons (r, sy, su) as MATLAB's
-    N4Horizon (default :func:`default_horizons`); initial_state "auto" (see module docstring),
-    "zero" or "estimate"; pem_budget: wall-clock seconds of the PEM search (None: unlimited);
-    focus "prediction" or "simulation" (MATLAB ssestOptions Focus; see module docstring).
-    Returns an :class:`IdentResult` whose ``criteria["orders"]`` has one row per order tried.
+    Parameters
+    ----------
+    data : estimation record
+    orders : candidate orders (overrides ``options.orders``)
+    options : :class:`SsestOptions` (default: all defaults)
+    progress : callable receiving one-line progress messages
+    **overrides : fields of :class:`SsestOptions` replacing those of ``options`` (``pem_budget``
+        is accepted as ``budget_seconds``)
+
+    Returns
+    -------
+    IdentResult whose ``criteria`` hold the order scan (``"orders"``: one row per order), the
+    candidates (``"candidates"``) and the rules that chose the model.
     BLAS runs single-threaded meanwhile when ``threadpoolctl`` is installed.
     """
+    if "pem_budget" in overrides:
+        overrides["budget_seconds"] = overrides.pop("pem_budget")
+    if orders is not None:
+        overrides["orders"] = orders
+    if "orders" in overrides:
+        o = overrides["orders"]
+        overrides["orders"] = tuple(sorted({int(o)} if np.isscalar(o) else {int(v) for v in o}))
+    if overrides.get("horizons") is not None:
+        overrides["horizons"] = tuple(int(h) for h in overrides["horizons"])
+    opts = replace(options or SsestOptions(), **overrides)
     with threadpool_limits(1, user_api="blas") if threadpool_limits else nullcontext():
-        return _ssest(data, orders, domain, horizons, feedthrough, initial_state, pem, progress, pem_budget, focus)
+        return _ssest(data, opts, progress or (lambda _msg: None))
 
 
-def _ssest(data: IOData, orders, domain: str, horizons, feedthrough: bool, initial_state: str,
-           pem: bool, progress: Callable[[str], None] | None, pem_budget: float | None,
-           focus: str = "prediction") -> IdentResult:
+def _ssest(data: IOData, opts: SsestOptions, say: Callable[[str], None]) -> IdentResult:
     t_start = time.perf_counter()
-    say = progress or (lambda _msg: None)
-    if domain not in ("discrete", "continuous"):
-        raise IdentificationError(f"domain must be 'discrete' or 'continuous', found {domain!r}")
-    if initial_state not in ("auto", "zero", "estimate"):
-        raise IdentificationError(f"initial_state must be 'auto', 'zero' or 'estimate', found {initial_state!r}")
-    if focus not in ("prediction", "simulation"):
-        raise IdentificationError(f"focus must be 'prediction' or 'simulation', found {focus!r}")
-    order_list = sorted({int(orders)} if np.isscalar(orders) else {int(o) for o in orders})
-    if not order_list:
-        raise IdentificationError("orders is empty: give one order or a range such as 1:10")
-    _check_data(data, order_list, feedthrough, initial_state == "estimate")
-    m, p, Ts = data.m, data.p, data.Ts
-    hz = tuple(int(h) for h in horizons) if horizons is not None else default_horizons(
-        data.N, m, p, max(order_list))
-    if len(hz) != 3:
-        raise IdentificationError(f"horizons must be (r, sy, su), found {horizons!r}")
+    opts.check()
+    order_list = list(opts.orders)
+    _check_data(data, order_list, opts.feedthrough, opts.initial_state == "estimate")
+    notes = offset_warnings(data)
+    for msg in notes:
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)
+    hz = opts.horizons or default_horizons(data.N, data.m, data.p, max(order_list))
+    sub, rows, models = _order_scan(data, opts, hz, say)
+    aic_order, aic_rule = _choose(rows, data.m, data.p)
+    x0_choice = {r["order"]: r["initial_state"] for r in rows}
+    sel = _select(data, opts, hz, aic_order, aic_rule, x0_choice, say)
+    chosen, kind = sel["order"], sel["kind"]
+    for r in rows:
+        r["chosen"] = r["order"] == chosen
+    resolved = _initial_state(data, opts, models[chosen], chosen, kind, x0_choice[chosen], say)
+    final = _final(data, opts, models[chosen], kind, resolved, say)
+    result = _assemble(data, opts, final, sel, rows, sub, hz, resolved, notes)
+    result.criteria["seconds"] = time.perf_counter() - t_start
+    return result
+
+
+def _order_scan(data: IOData, opts: SsestOptions, hz: tuple, say: Callable[[str], None]
+                ) -> tuple[Subspace, list[dict], dict[int, SubspaceModel]]:
+    """Step 2: the subspace estimate of every order and its one-step criteria on the whole record."""
+    m, p = data.m, data.p
     sub = Subspace(data.u, data.y, hz)
-    if max(order_list) > sub.max_order:
+    if max(opts.orders) > sub.max_order:
         raise IdentificationError(
-            f"order {max(order_list)} needs a future horizon r > {max(order_list) // p}; "
+            f"order {max(opts.orders)} needs a future horizon r > {max(opts.orders) // p}; "
             f"horizons are {hz} (raise r)")
     say(f"subspace (CVA) with horizons r, sy, su = {hz}; canonical correlations "
-        + " ".join(f"{s:.3f}" for s in sub.singular_values[: max(order_list) + 1]))
-
+        + " ".join(f"{s:.3f}" for s in sub.singular_values[: max(opts.orders) + 1]))
     rows: list[dict] = []
-    cands: dict[int, tuple[SubspaceModel, np.ndarray, np.ndarray]] = {}
-    for n in order_list:
-        sm = sub.model(n, feedthrough)
-        mod = _model(sm.A, sm.B, sm.C, sm.D, sm.K, sm.noise_variance, Ts, data, f"n4sid{n}")
-        options = {"zero": [False], "estimate": [True], "auto": [False, True]}[initial_state]
+    models: dict[int, SubspaceModel] = {}
+    x0_options = {"zero": [False], "estimate": [True], "auto": [False, True]}[opts.initial_state]
+    for n in opts.orders:
+        sm = sub.model(n, opts.feedthrough)
+        mats = (sm.A, sm.B, sm.C, sm.D, sm.K, sm.noise_variance)
         scored = []
-        for est_x0 in options:
-            d = n_parameters(n, m, p, feedthrough, est_x0)
-            E, x0 = _score(mod, data, est_x0, None)
-            scored.append((metrics.aic(E, d), est_x0, d, E, x0))
-        _, est_x0, d, E, x0 = min(scored, key=lambda s_: s_[0])
+        for est_x0 in x0_options:
+            d = n_parameters(n, m, p, opts.feedthrough, est_x0)
+            E, _ = one_step(mats, data.Ts, data, est_x0)
+            scored.append((metrics.aic(E, d), est_x0, d, E))
+        _, est_x0, d, E = min(scored, key=lambda s_: s_[0])
         row = {
             "order": n, "hankel_sv": float(sub.singular_values[n - 1]),
             "loss": metrics.loss_function(E), "aic": metrics.aic(E, d), "fpe": metrics.fpe(E, d),
@@ -205,166 +292,127 @@ def _ssest(data: IOData, orders, domain: str, horizons, feedthrough: bool, initi
         if len(scored) == 2:
             row["aic_zero_x0"], row["aic_estimated_x0"] = float(scored[0][0]), float(scored[1][0])
         rows.append(row)
-        cands[n] = (sm, E, x0)
+        models[n] = sm
         say(f"order {n}: AIC {row['aic']:.1f}, FPE {row['fpe']:.4g}, loss {row['loss']:.4g}"
             + (" (stabilised)" if sm.stabilised else ""))
-    chosen, rule = _choose(rows, m, p)
-    for r in rows:
-        r["chosen"] = r["order"] == chosen
-    say(f"chosen order {chosen} ({rule})")
+    return sub, rows, models
 
-    sm, E_sub, x0_sub = cands[chosen]
-    resolved = next(r["initial_state"] for r in rows if r["order"] == chosen)
-    if initial_state == "auto" and focus == "simulation":
-        # decided by the criterion that is minimised: the simulation errors (K = 0) of the start
-        sim = _model(sm.A, sm.B, sm.C, sm.D, np.zeros_like(sm.K), sm.noise_variance, Ts, data, "oe")
-        aic_sim = {est_x0: metrics.aic(_score(sim, data, est_x0, None)[0],
-                                       n_parameters(chosen, m, p, feedthrough, est_x0)) for est_x0 in (False, True)}
-        resolved = "estimate" if aic_sim[True] < aic_sim[False] else "zero"
-    estimate_x0 = resolved == "estimate"
-    if initial_state == "auto":
-        say(f"initial state (auto): {'estimated' if estimate_x0 else 'zero'} at order {chosen} "
-            f"(lower AIC of the {'simulation' if focus == 'simulation' else 'one-step prediction'} errors)")
-    notes = list(sm.notes)
-    theta = cov = rebuild = None
-    names: list[str] = []
-    pem_info: dict = {}
-    cont = domain == "continuous"
-    if cont:
-        Ac, Bc, Kc, dnotes = d2c(sm.A, sm.B, sm.K, Ts)
-        notes += dnotes
-        start = (Ac, Bc, sm.C, sm.D, Kc, sm.noise_variance * Ts)
-        model_ts = None
+
+def _pem_options(opts: SsestOptions, domain: str, initial_state: str) -> PemOptions:
+    return PemOptions(domain=domain, feedthrough=opts.feedthrough, initial_state=initial_state,
+                      max_iterations=opts.max_iterations, max_passes=opts.max_passes,
+                      budget_seconds=opts.budget_seconds)
+
+
+def _select(data: IOData, opts: SsestOptions, hz: tuple, aic_order: int, aic_rule: str, x0_choice: dict[int, str],
+            say: Callable[[str], None]) -> dict:
+    """Step 3: the chosen order and kind, with the candidate table and the rule."""
+    kinds = opts.kinds()
+    if opts.selection == "aic" or (len(opts.orders) == 1 and len(kinds) == 1):
+        rule = aic_rule if len(opts.orders) > 1 else f"order {aic_order} given"
+        say(f"chosen order {aic_order} ({rule}), {kinds[0] if len(kinds) == 1 else 'prediction'}")
+        return {"order": aic_order, "kind": kinds[0] if len(kinds) == 1 else "prediction", "rule": rule,
+                "candidates": [], "aic_order": aic_order}
+    cands, chosen, rule = cross_validate(
+        data, hz, list(opts.orders), kinds, aic_order, x0_choice, _pem_options(opts, "discrete", "zero"),
+        int(opts.k_step), max(opts.orders), say)
+    say(f"chosen: order {chosen.order}, {chosen.kind} ({rule})")
+    return {"order": chosen.order, "kind": chosen.kind, "rule": rule, "aic_order": aic_order,
+            "aic_rule": aic_rule, "candidates": [c.as_dict() for c in cands]}
+
+
+def _initial_state(data: IOData, opts: SsestOptions, sm: SubspaceModel, n: int, kind: str, scan_choice: str,
+                   say: Callable[[str], None]) -> str:
+    """Step 4: "zero" or "estimate" for the final refinement.
+
+    'auto' with the simulation kind compares the AIC of the start's simulation errors (the
+    criterion that is minimised); otherwise the order scan's one-step AIC decides.
+    """
+    if opts.initial_state != "auto":
+        return opts.initial_state
+    resolved = scan_choice
+    if kind == "simulation":
+        sim = (sm.A, sm.B, sm.C, sm.D, np.zeros_like(sm.K), sm.noise_variance)
+        aic = {x: metrics.aic(one_step(sim, data.Ts, data, x)[0],
+                              n_parameters(n, data.m, data.p, opts.feedthrough, x)) for x in (False, True)}
+        resolved = "estimate" if aic[True] < aic[False] else "zero"
+    say(f"initial state (auto): {'estimated' if resolved == 'estimate' else 'zero'} at order {n} "
+        f"(lower AIC of the {'simulation' if kind == 'simulation' else 'one-step prediction'} errors)")
+    return resolved
+
+
+def _final(data: IOData, opts: SsestOptions, sm: SubspaceModel, kind: str, initial_state: str,
+           say: Callable[[str], None]) -> Fitted:
+    """Step 5: the chosen candidate estimated on the whole record, in the asked domain."""
+    t0 = time.perf_counter()
+    fitted = fit_candidate(data, sm, kind, _pem_options(opts, opts.domain, initial_state), max(opts.orders))
+    if fitted.pem:
+        info = fitted.pem
+        say(f"PEM ({kind} focus): {info['iterations']} iterations, {info['evaluations']} evaluations, "
+            f"{time.perf_counter() - t0:.2f} s, kept={fitted.method != 'CVA subspace'}"
+            + (f" (stopped at budget {opts.budget_seconds:g} s)" if info["stopped_at_budget"] else ""))
+    return fitted
+
+
+def _assemble(data: IOData, opts: SsestOptions, final: Fitted, sel: dict, rows: list[dict], sub: Subspace,
+              hz: tuple, resolved: str, notes: list[str]) -> IdentResult:
+    """Step 6: model with provenance, parameter vector and covariance, and the criteria."""
+    m, p = data.m, data.p
+    cont = opts.domain == "continuous"
+    chosen = sel["order"]
+    model = _model(final.mats, final.Ts, data, "ssest")
+    notes = notes + list(final.notes)
+    E, x0 = final.residuals, final.x0
+    fit = final.fit
+    n_det = model.n - final.noise_order
+    if fit is not None and fit.A.shape[0] == n_det:
+        theta, cov, names, unpack = fit.theta, fit.covariance, fit.theta_names, fit.unpack
     else:
-        start = (sm.A, sm.B, sm.C, sm.D, sm.K, sm.noise_variance)
-        model_ts = Ts
-    model = _model(*start, model_ts, data, "ssest")
-    E, x0 = _score(model, data, estimate_x0, Ts) if cont else (E_sub, x0_sub)
-    E_pred, x0_pred = E, x0
-    method = "CVA subspace"
-    if pem:
-        t0 = time.perf_counter()
+        unpack = unpacker(n_det, m, p, opts.feedthrough)
+        G = (final.A[:n_det, :n_det], final.B[:n_det], final.C[:, :n_det], final.K[:n_det])
+        theta = np.concatenate([a.ravel() for a in G] + ([final.D.ravel()] if opts.feedthrough else []))
+        cov, names = (fit.covariance if fit is not None and fit.theta.shape == theta.shape else None), \
+            theta_names(n_det, m, p, opts.feedthrough)
 
-        def left() -> float | None:
-            return None if pem_budget is None else max(pem_budget - (time.perf_counter() - t0), 0.0)
-
-        if focus == "simulation":
-            # output error: K held at 0, so the predictor is the simulator; the subspace start is
-            # scored the same way (its simulation errors) for the keep rule
-            sim_start = start[:4] + (np.zeros_like(start[4]), start[5])
-            E, x0 = _score(_model(*sim_start, model_ts, data, "ssest"), data, estimate_x0, Ts if cont else None)
-            fit, warm = _refine(sim_start, (sm.A, sm.B, sm.C, sm.D, np.zeros_like(sm.K), sm.noise_variance), data,
-                                domain, feedthrough, resolved, left, ("K",))
-        else:
-            fit, warm = _refine(start, (sm.A, sm.B, sm.C, sm.D, sm.K, sm.noise_variance), data, domain,
-                                feedthrough, resolved, left, ())
-        pem_info = {"nfev": fit.nfev, "evaluations": fit.evaluations, "message": fit.message,
-                    "seconds": time.perf_counter() - t0, "budget_seconds": pem_budget,
-                    "stopped_at_budget": fit.budget_hit or bool(warm is not None and warm.budget_hit),
-                    "discrete_warm_start_evaluations": None if warm is None else warm.evaluations}
-        budget_notes = [nt for nt in (warm.notes if warm is not None else []) + fit.notes if "stopped at budget" in nt]
-        notes += budget_notes  # said whether or not the refined model is kept
-        keep = metrics.loss_function(fit.residuals) <= metrics.loss_function(E) * (1 + 1e-9)
-        if keep and not _stable(fit.A, cont) and _stable(model.A, cont):
-            keep = False
-            notes.append("PEM optimum unstable: the stable subspace estimate is kept")
-        if keep:
-            method = "CVA subspace + PEM" + (" (simulation focus)" if focus == "simulation" else "")
-            notes += [nt for nt in fit.notes if nt not in budget_notes]
-            deterministic = (fit.A, fit.B, fit.C, fit.D)
-        else:
-            notes.append("PEM did not improve the " + ("simulation" if focus == "simulation" else "prediction")
-                         + " error: subspace estimate kept")
-            deterministic = start[:4]
-        if focus == "simulation":
-            # noise model: K (and the innovation covariance) for the kept A, B, C, D
-            nfit = pem_refine(*deterministic, np.zeros_like(start[4]), data.u, data.y, Ts, domain=domain,
-                              feedthrough=feedthrough, initial_state=resolved, noise_variance=start[5],
-                              budget_seconds=left(), fixed=("A", "B", "C", "D"))
-            pem_info["noise_model_evaluations"] = nfit.evaluations
-            notes += [nt for nt in nfit.notes if "stopped at budget" in nt]
-            if keep or metrics.loss_function(nfit.residuals) <= metrics.loss_function(E_pred) * (1 + 1e-9):
-                fit, keep, method = nfit, True, method if keep else "CVA subspace + PEM noise model"
-            pem_info["seconds"] = time.perf_counter() - t0
-        if keep:
-            model = _model(fit.A, fit.B, fit.C, fit.D, fit.K, fit.noise_variance, model_ts, data, "ssest")
-            E, x0 = fit.residuals, fit.x0
-            theta, cov, names = fit.theta, fit.covariance, fit.theta_names
-        else:
-            E, x0 = E_pred, x0_pred
-        say(f"PEM ({focus} focus): {fit.nfev} iterations, {fit.evaluations} evaluations, "
-            f"{pem_info['seconds']:.2f} s, kept={keep}"
-            + (f" (stopped at budget {pem_budget:g} s)" if pem_info["stopped_at_budget"] else ""))
-    base = model
-    unpack = unpacker(base.n, m, p, feedthrough)
-    if theta is None:
-        theta = np.concatenate([base.A.ravel(), base.B.ravel(), base.C.ravel(), base.K.ravel()]
-                               + ([base.D.ravel()] if feedthrough else []))
-        names = theta_names(base.n, m, p, feedthrough)
-
-    def rebuild(th: np.ndarray, base=base, unpack=unpack) -> StateSpaceModel:
+    def rebuild(th: np.ndarray, base=model, unpack=unpack, n_det=n_det) -> StateSpaceModel:
         A, B, C, D, K = unpack(np.asarray(th, dtype=float))
-        return base.with_changes(A=A, B=B, C=C, D=D, K=K, provenance=dict(base.provenance))
+        Aj, Bj, Cj, Kj = base.A.copy(), base.B.copy(), base.C.copy(), base.K.copy()
+        Aj[:n_det, :n_det], Bj[:n_det], Cj[:, :n_det] = A, B, C
+        if n_det == base.n:
+            Kj = K
+        return base.with_changes(A=Aj, B=Bj, C=Cj, D=D, K=Kj, provenance=dict(base.provenance))
 
     stable = _stable(model.A, cont)
     if not stable:
         msg = (f"ssest: the identified order-{chosen} model is unstable "
                f"(poles {np.round(np.linalg.eigvals(model.A), 4).tolist()})")
         notes.append(msg)
-        warnings.warn(msg, RuntimeWarning, stacklevel=2)
-    d = n_parameters(chosen, m, p, feedthrough, estimate_x0)
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)
+    estimate_x0 = resolved == "estimate"
+    d = n_parameters(model.n, m, p, opts.feedthrough, estimate_x0)
     yhat = data.y - E
+    pem_info = {k: v for k, v in final.pem.items() if k != "noise_model_aic"}
     model.provenance = {
-        "method": f"ssest ({method})", "domain": domain, "data": data.name,
-        "chosen_order": chosen, "order_rule": rule, "horizons": list(hz),
+        "method": f"ssest ({final.method})", "domain": opts.domain, "data": data.name,
+        "chosen_order": chosen, "candidate_kind": final.kind, "noise_model_order": final.noise_order,
+        "order_rule": sel["rule"], "selection": opts.selection if sel["candidates"] else "aic",
+        "horizons": list(hz),
         "fit_estimation_percent": [float(f) for f in metrics.fit_percent(data.y, yhat)],
-        "fit_focus": focus, "fpe": metrics.fpe(E, d), "mse": [float(v) for v in metrics.mse(data.y, yhat)],
+        "fit_focus": final.kind if final.kind != "subspace" else opts.focus,
+        "fpe": metrics.fpe(E, d), "mse": [float(v) for v in metrics.mse(data.y, yhat)],
         "loss": metrics.loss_function(E), "aic": metrics.aic(E, d), "n_parameters": d,
-        "initial_state": resolved, "initial_state_option": initial_state, "feedthrough": feedthrough,
-        "stable": stable, "pem": pem_info,
-        "warnings": notes, "seconds": time.perf_counter() - t_start,
+        "initial_state": resolved, "initial_state_option": opts.initial_state, "feedthrough": opts.feedthrough,
+        "stable": stable, "pem": pem_info, "warnings": notes,
     }
     if estimate_x0:
         model.provenance["x0_estimation"] = [float(v) for v in x0]
     return IdentResult(
         model=model, theta=theta, theta_names=names, covariance=cov, rebuild=rebuild, residuals=E,
-        criteria={"orders": rows, "chosen_order": chosen, "order_rule": rule,
-                  "canonical_correlations": [float(s) for s in sub.singular_values],
-                  "horizons": list(hz), "x0": [float(v) for v in x0], "pem": pem_info})
-
-
-def _refine(start: tuple, discrete_start: tuple, data: IOData, domain: str, feedthrough: bool,
-            initial_state: str, left: Callable[[], float | None], fixed: tuple[str, ...]):
-    """(fit, warm): PEM of ``start`` = (A, B, C, D, K, noise_variance) in ``domain`` with the
-    matrices ``fixed`` held, budget ``left()`` seconds; continuous models from a discrete warm
-    start (``warm``: the PEM of ``discrete_start``, the same model in discrete time; None when
-    not used or when its inverse-ZOH image fails)."""
-    Ts, warm, pem_start = data.Ts, None, start
-    if domain == "continuous":
-        # warm start: the discrete PEM (no sampling, no Riccati equation per evaluation) first,
-        # its inverse-ZOH image then starts the continuous PEM near its optimum (few iterations)
-        budget = left()
-        warm = pem_refine(*discrete_start[:5], data.u, data.y, Ts, domain="discrete",
-                          feedthrough=feedthrough, initial_state=initial_state, noise_variance=discrete_start[5],
-                          budget_seconds=None if budget is None else 0.5 * budget, fixed=fixed)
-        try:
-            wAc, wBc, wKc, _ = d2c(warm.A, warm.B, warm.K, Ts)
-        except IdentificationError:
-            warm = None
-        else:
-            pem_start = (wAc, wBc, warm.C, warm.D, wKc, warm.noise_variance * Ts)
-    try:
-        fit = pem_refine(*pem_start[:5], data.u, data.y, Ts, domain=domain, feedthrough=feedthrough,
-                         initial_state=initial_state, noise_variance=pem_start[5], budget_seconds=left(),
-                         fixed=fixed)
-    except IdentificationError:  # the warm start's sampled predictor is unstable: cold start
-        if warm is None:
-            raise
-        warm = None
-        fit = pem_refine(*start[:5], data.u, data.y, Ts, domain=domain, feedthrough=feedthrough,
-                         initial_state=initial_state, noise_variance=start[5], budget_seconds=left(),
-                         fixed=fixed)
-    return fit, warm
+        criteria={"orders": rows, "chosen_order": chosen, "order_rule": sel["rule"],
+                  "aic_order": sel["aic_order"], "candidate_kind": final.kind,
+                  "candidates": sel["candidates"], "selection_rule": sel["rule"] if sel["candidates"] else None,
+                  "k_step": int(opts.k_step), "canonical_correlations": [float(s) for s in sub.singular_values],
+                  "horizons": list(hz), "x0": [float(v) for v in x0], "pem": final.pem})
 
 
 def _choose(rows: list[dict], m: int, p: int) -> tuple[int, str]:

@@ -1,0 +1,187 @@
+"""Choice of the model order and kind by cross-validation on the estimation record.
+
+The estimation record is split into a fit part (the first ``1 - HOLDOUT_FRACTION``) and a
+held-out tail (Ljung 1999 sec. 16.5, cross-validation). Every candidate -- order n x kind
+(:data:`kf_estimator.identification.refine.KINDS`) -- is estimated on the fit part and scored
+on the tail, each of its figures from the initial state that fits the tail best (least squares,
+as MATLAB ``compare``), so the score measures the model and not its start:
+
+    J = mean over the outputs of (NMSE_sim + NMSE_k) / 2,   NMSE = ||y - yhat||^2 / ||y - mean y||^2
+
+with the simulation (NMSE_sim) and the k-step prediction (NMSE_k, k = ``k_step``): what a
+user's ``compare`` and an estimator running k steps open loop need. A model whose simulation
+drifts on a near-unit pole scores badly; unstable or non-finite candidates are rejected.
+
+Shortlist: the subspace estimate of every order is scored (cheap); the PEM kinds are fitted at
+the ``SHORTLIST`` orders whose subspace estimate scores best and at the order the AIC chooses on
+the whole record (the one-step criterion's choice).
+
+Choice (one-standard-error rule, Hastie, Tibshirani & Friedman 2009 sec. 7.10): the smallest
+order whose J is within one standard error of the best J, the standard error of a mean square of
+N_tail Gaussian errors being sqrt(2 / N_tail) of it; within that order the lowest J. The chosen
+order and kind are then estimated again on the whole estimation record. The validation data
+are never looked at.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ..data.dataset import IOData
+from ..model.statespace import StateSpaceModel
+from .errors import IdentificationError
+from .pem_ss import PemOptions
+from .refine import Fitted, fit_candidate
+from .subspace import Subspace
+from .validation import compare
+
+#: share of the estimation record held out for scoring
+HOLDOUT_FRACTION = 1.0 / 3.0
+#: orders (best subspace scores) at which the PEM kinds are fitted, besides the AIC's order
+SHORTLIST = 3
+#: PEM bounds while scoring (the ranking needs the neighbourhood of the optimum, not its last digit)
+CV_MAX_ITERATIONS = 20
+CV_MAX_PASSES = 2
+
+
+@dataclass
+class Candidate:
+    """One candidate's held-out figures: fits in % per output (p,), J (see module docstring),
+    its standard error ``se``, largest pole modulus of the discrete model, status "ok" or
+    "rejected: ..."."""
+
+    order: int
+    kind: str
+    fit_simulation: list[float]
+    fit_prediction_k: list[float]
+    fit_prediction_1: list[float]
+    score: float
+    se: float
+    max_pole: float
+    noise_order: int = 0
+    status: str = "ok"
+    chosen: bool = False
+
+    def as_dict(self) -> dict:
+        """Plain dict (JSON-ready)."""
+        return asdict(self)
+
+
+def holdout(data: IOData, fraction: float = HOLDOUT_FRACTION) -> tuple[IOData, IOData]:
+    """(fit part, held-out tail) of the estimation record."""
+    return data.split(1.0 - fraction)
+
+
+def score(fitted: Fitted, tail: IOData, k: int) -> Candidate:
+    """Held-out figures of one fitted candidate on ``tail`` (initial state by least squares)."""
+    model = StateSpaceModel(A=fitted.A, B=fitted.B, C=fitted.C, D=fitted.D, Ts=fitted.Ts, K=fitted.K,
+                            noise_variance=0.5 * (fitted.noise_variance + fitted.noise_variance.T))
+    A = fitted.A if fitted.Ts is not None else None
+    radius = float(np.max(np.abs(np.linalg.eigvals(A)))) if A is not None and A.size else 0.0
+    order = fitted.A.shape[0] - fitted.noise_order
+    nan = [float("nan")] * tail.p
+    rejected = Candidate(order, fitted.kind, nan, nan, nan, float("inf"), float("inf"), radius,
+                         fitted.noise_order)
+    if radius >= 1.0:
+        rejected.status = f"rejected: unstable (max |pole| {radius:.5f})"
+        return rejected
+    try:
+        c = compare(model, tail, k=k)
+    except (ValueError, np.linalg.LinAlgError) as exc:
+        rejected.status = f"rejected: {exc}"
+        return rejected
+    nmse = lambda fit: (1.0 - np.asarray(fit) / 100.0) ** 2  # noqa: E731
+    J = float(np.mean(0.5 * (nmse(c.fit_sim) + nmse(c.fit_k))))
+    if not np.isfinite(J):
+        rejected.status = "rejected: simulation not finite"
+        return rejected
+    return Candidate(order, fitted.kind, c.fit_sim.tolist(), c.fit_k.tolist(), c.fit_1.tolist(), J,
+                     J * math.sqrt(2.0 / tail.N), radius, fitted.noise_order)
+
+
+def cross_validate(data: IOData, horizons: tuple[int, int, int], orders: Sequence[int], kinds: Sequence[str],
+                   aic_order: int, initial_states: dict[int, str], opts: PemOptions, k: int, noise_max: int,
+                   say: Callable[[str], None]) -> tuple[list[Candidate], Candidate, str]:
+    """(candidates, chosen, rule): every candidate fitted on the fit part and scored on the tail.
+
+    ``initial_states[n]`` is "zero" or "estimate" for order n (the order scan's choice),
+    ``opts`` the PEM options (discrete; the final model's domain is applied afterwards).
+    """
+    fit_part, tail = holdout(data)
+    try:
+        sub = Subspace(fit_part.u, fit_part.y, horizons)
+    except IdentificationError as exc:
+        raise IdentificationError(f"cross-validation: the fit part ({fit_part.N} samples) is too short for "
+                                  f"the horizons {horizons}: {exc}") from exc
+    say(f"cross-validation: fit on samples 0..{fit_part.N - 1}, scored on the held-out tail of {tail.N} "
+        f"samples (simulation and {k}-step prediction)")
+    models = {n: sub.model(n) for n in orders if n <= sub.max_order}
+    cands: list[Candidate] = []
+
+    def run(n: int, kind: str, keep: bool = True) -> Candidate:
+        o = PemOptions(domain="discrete", feedthrough=opts.feedthrough, initial_state=initial_states[n],
+                       max_iterations=min(opts.max_iterations, CV_MAX_ITERATIONS),
+                       max_passes=min(opts.max_passes, CV_MAX_PASSES), budget_seconds=opts.budget_seconds)
+        try:
+            c = score(fit_candidate(fit_part, models[n], kind, o, noise_max), tail, k)
+        except IdentificationError as exc:
+            nan = [float("nan")] * data.p
+            c = Candidate(n, kind, nan, nan, nan, float("inf"), float("inf"), float("nan"), status=f"rejected: {exc}")
+        if keep:
+            cands.append(c)
+        say(f"  candidate order {n:2d} {kind:<10}: held-out fit simulation "
+            + " ".join(f"{v:6.2f}" for v in c.fit_simulation) + f" %, {k}-step "
+            + " ".join(f"{v:6.2f}" for v in c.fit_prediction_k) + f" %, J {c.score:.4g}"
+            + ("" if c.status == "ok" else f" ({c.status})") + ("" if keep else " (ranking only)"))
+        return c
+
+    # the subspace scores rank the orders for the shortlist (and are candidates when allowed)
+    sub_scores = {n: run(n, "subspace", "subspace" in kinds).score for n in models}
+    pem_kinds = [kd for kd in kinds if kd != "subspace"]
+    if pem_kinds:
+        ranked = sorted(models, key=lambda n: (sub_scores[n], n))
+        short = sorted(set(ranked[:SHORTLIST]) | ({aic_order} & set(models)))
+        for n in short:
+            for kd in pem_kinds:
+                run(n, kd)
+    chosen, rule = choose(cands)
+    chosen.chosen = True
+    return cands, chosen, rule
+
+
+def choose(cands: Sequence[Candidate]) -> tuple[Candidate, str]:
+    """The one-standard-error choice (module docstring) and the rule in words."""
+    ok = [c for c in cands if c.status == "ok"]
+    if not ok:
+        raise IdentificationError("cross-validation: every candidate was rejected (unstable or not finite): "
+                                  + "; ".join(f"order {c.order} {c.kind}: {c.status}" for c in cands))
+    best = min(ok, key=lambda c: (c.score, c.order))
+    near = [c for c in ok if c.score <= best.score + best.se]
+    n_min = min(c.order for c in near)
+    chosen = min((c for c in near if c.order == n_min), key=lambda c: c.score)
+    rule = (f"cross-validation on the held-out tail: lowest J {best.score:.4g} (order {best.order} {best.kind}); "
+            f"smallest order within one standard error ({best.se:.2g}) of it: order {chosen.order} {chosen.kind} "
+            f"(J {chosen.score:.4g})")
+    return chosen, rule
+
+
+def format_candidates(criteria: dict) -> str:
+    """The candidate table of an ``ssest`` result's criteria (empty string without one)."""
+    rows = criteria.get("candidates")
+    if not rows:
+        return ""
+    k = criteria.get("k_step", 10)
+    lines = [f"candidates (held-out tail of the estimation data; fits in %, mean over outputs; J = mean of "
+             f"simulation and {k}-step NMSE)",
+             f"{'order':>5} {'kind':<10} {'sim':>8} {f'{k}-step':>8} {'1-step':>8} {'J':>10} {'max|pole|':>10}  status"]
+    for r in rows:
+        mean = lambda v: float(np.mean(v)) if v else float("nan")  # noqa: E731
+        lines.append(f"{r['order']:>5} {r['kind']:<10} {mean(r['fit_simulation']):8.2f} "
+                     f"{mean(r['fit_prediction_k']):8.2f} {mean(r['fit_prediction_1']):8.2f} {r['score']:10.4g} "
+                     f"{r['max_pole']:10.5f}  {'CHOSEN' if r['chosen'] else r['status']}")
+    if criteria.get("selection_rule"):
+        lines.append(criteria["selection_rule"])
+    return "\n".join(lines)

@@ -1,0 +1,246 @@
+"""The refinement recipes of :func:`~kf_estimator.identification.ssest.ssest`: one candidate model
+of one order from its subspace estimate.
+
+Kinds (MATLAB ``ssestOptions`` Focus, plus the subspace estimate itself):
+
+* ``"subspace"`` -- the CVA estimate as it is;
+* ``"prediction"`` -- PEM of all of (A, B, C, D, K) on the one-step prediction errors (the
+  determinant criterion for several outputs, :mod:`.pem_ss`);
+* ``"simulation"`` -- output-error PEM (K held at 0, so the predictor is the simulator), then a
+  separate noise model (Box-Jenkins structure in state space, Ljung 1999 sec. 4.2): the
+  simulation errors v = y - G u are described by a time-series innovations model
+  (CVA without inputs, order 0..n_noise_max by AIC, Ljung sec. 16.4), and the model is the
+  block-diagonal join A = diag(A_G, A_H), B = [B_G; 0], C = [C_G C_H], K = [0; K_H]: its
+  simulation is that of G and its one-step predictor is G's plus the noise model's. Continuous
+  models keep one state vector: K is fitted with (A, B, C, D) held instead.
+
+A refined model is kept only if it lowers its focus criterion below the subspace start's, and
+an unstable optimum from a stable start is refused (both said in ``notes``).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Callable
+
+import numpy as np
+
+from ..data.dataset import IOData
+from ..model.statespace import StateSpaceModel
+from . import metrics
+from .errors import IdentificationError
+from .pem_ss import PemFit, PemOptions, d2c, pem, unpacker
+from .simulate import estimate_initial_state, free_response, predictor_matrices, residuals, simulate
+from .subspace import Subspace, SubspaceModel
+
+KINDS = ("subspace", "prediction", "simulation")
+#: future / past horizons of the noise model's time-series subspace step (at least this)
+NOISE_HORIZON = 10
+
+
+@dataclass
+class Fitted:
+    """One refined candidate: matrices in the model's own time (continuous per second, Ts None),
+    one-step residuals E (N, p) and initial state x0 (n,) on the data it was fitted to,
+    parameter vector / covariance of the PEM (None without PEM), and what was done."""
+
+    A: np.ndarray
+    B: np.ndarray
+    C: np.ndarray
+    D: np.ndarray
+    K: np.ndarray
+    noise_variance: np.ndarray
+    Ts: float | None
+    kind: str
+    method: str
+    residuals: np.ndarray
+    x0: np.ndarray
+    fit: PemFit | None = None
+    noise_order: int = 0
+    pem: dict = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def mats(self) -> tuple[np.ndarray, ...]:
+        """(A, B, C, D, K, noise_variance)."""
+        return self.A, self.B, self.C, self.D, self.K, self.noise_variance
+
+
+def _stable(A: np.ndarray, continuous: bool) -> bool:
+    lam = np.linalg.eigvals(A) if A.size else np.zeros(0)
+    return bool(np.all(lam.real < 0)) if continuous else bool(np.all(np.abs(lam) < 1))
+
+
+def _ss(mats: tuple, Ts: float | None) -> StateSpaceModel:
+    A, B, C, D, K, Lam = mats
+    return StateSpaceModel(A=A, B=B, C=C, D=D, Ts=Ts, K=K, noise_variance=0.5 * (Lam + Lam.T))
+
+
+def one_step(mats: tuple, Ts_model: float | None, data: IOData, estimate_x0: bool) -> tuple[np.ndarray, np.ndarray]:
+    """(E (N, p), x0 (n,)): one-step prediction errors on data, x0 by least squares when asked."""
+    model = _ss(mats, Ts_model)
+    Ts = None if Ts_model is not None else data.Ts
+    x0 = np.zeros(model.n)
+    if estimate_x0 and model.n:
+        A, B, C, D, K = predictor_matrices(model, Ts)
+        E = residuals(model, data.u, data.y, x0=x0, Ts=Ts)
+        Phi = free_response(A - K @ C, C, data.N).reshape(-1, model.n)
+        x0 = np.linalg.lstsq(Phi, E.ravel(), rcond=None)[0]
+    return residuals(model, data.u, data.y, x0=x0, Ts=Ts), x0
+
+
+def _pem_run(start: tuple, discrete_start: tuple, data: IOData, opts: PemOptions) -> tuple[PemFit, PemFit | None]:
+    """(fit, warm): PEM of ``start`` in ``opts.domain``; continuous models from a discrete warm
+    start (``warm``: the PEM of ``discrete_start``; None when not used or when its inverse-ZOH
+    image fails)."""
+    Ts, warm, pem_start = data.Ts, None, start
+    if opts.domain == "continuous":
+        # the discrete PEM (no sampling, no Riccati equation per evaluation) first; its
+        # inverse-ZOH image then starts the continuous PEM near its optimum (few iterations)
+        warm = pem(*discrete_start[:5], data.u, data.y, Ts, replace(opts, domain="discrete"),
+                   noise_variance=discrete_start[5])
+        try:
+            wAc, wBc, wKc, _ = d2c(warm.A, warm.B, warm.K, Ts)
+        except IdentificationError:
+            warm = None
+        else:
+            pem_start = (wAc, wBc, warm.C, warm.D, wKc, warm.noise_variance * Ts)
+    try:
+        fit = pem(*pem_start[:5], data.u, data.y, Ts, opts, noise_variance=pem_start[5])
+    except IdentificationError:  # the warm start's sampled predictor is unstable: cold start
+        if warm is None:
+            raise
+        warm = None
+        fit = pem(*start[:5], data.u, data.y, Ts, opts, noise_variance=start[5])
+    return fit, warm
+
+
+def _pem_info(fit: PemFit, warm: PemFit | None, opts: PemOptions) -> dict:
+    return {"iterations": fit.nfev, "evaluations": fit.evaluations, "passes": fit.passes,
+            "message": fit.message, "max_iterations": opts.max_iterations, "budget_seconds": opts.budget_seconds,
+            "stopped_at_budget": fit.budget_hit or bool(warm is not None and warm.budget_hit),
+            "discrete_warm_start_evaluations": None if warm is None else warm.evaluations}
+
+
+def noise_model(v: np.ndarray, n_max: int) -> tuple[tuple[np.ndarray, ...], int, list[dict]]:
+    """((A_H, C_H, K_H, Lam), order, rows): time-series innovations model of v (N, p) of order
+    0..n_max with the lowest AIC (d = 2 n p parameters); order 0 is white noise (Lam = cov v)."""
+    N, p = v.shape
+    vc = v - v.mean(axis=0)
+    lam0 = vc.T @ vc / N
+    best = (metrics.aic(vc, 0), 0, (np.zeros((0, 0)), np.zeros((p, 0)), np.zeros((0, p)), lam0))
+    rows = [{"order": 0, "aic": best[0]}]
+    r = max(NOISE_HORIZON, n_max + 1)
+    try:
+        sub = Subspace(np.zeros((N, 0)), v, (r, r, 0))
+    except IdentificationError:
+        return best[2], 0, rows
+    for n in range(1, min(n_max, sub.max_order) + 1):
+        me = sub.model(n)
+        E, _ = one_step((me.A, me.B, me.C, me.D, me.K, me.noise_variance), 1.0, IOData(u=np.zeros((N, 0)), y=v,
+                                                                                            Ts=1.0), False)
+        a = metrics.aic(E, 2 * n * p)
+        rows.append({"order": n, "aic": a})
+        if np.isfinite(a) and a < best[0] and _stable(me.A - me.K @ me.C, False):
+            best = (a, n, (me.A, me.C, me.K, me.noise_variance))
+    return best[2], best[1], rows
+
+
+def join_noise_model(G: tuple, H: tuple) -> tuple[np.ndarray, ...]:
+    """(A, B, C, D, K, Lam) of G = (A, B, C, D) with the noise model H = (A_H, C_H, K_H, Lam)
+    in block-diagonal form (see module docstring)."""
+    A, B, C, D = G
+    AH, CH, KH, Lam = H
+    n, nh, m, p = A.shape[0], AH.shape[0], B.shape[1], C.shape[0]
+    Aj = np.zeros((n + nh, n + nh))
+    Aj[:n, :n], Aj[n:, n:] = A, AH
+    Bj = np.vstack([B, np.zeros((nh, m))])
+    Cj = np.hstack([C, CH])
+    Kj = np.vstack([np.zeros((n, p)), KH])
+    return Aj, Bj, Cj, D, Kj, Lam
+
+
+def fit_candidate(data: IOData, sm: SubspaceModel, kind: str, opts: PemOptions, noise_max: int,
+                  say: Callable[[str], None] | None = None) -> Fitted:
+    """The ``kind`` candidate (see module docstring) of the subspace estimate ``sm`` on ``data``.
+
+    ``opts`` carries the domain, feedthrough, initial state ("zero" / "estimate") and the PEM's
+    iteration bounds; ``noise_max`` bounds the order of the simulation candidate's noise model.
+    """
+    if kind not in KINDS:
+        raise IdentificationError(f"candidate kind must be one of {KINDS}, found {kind!r}")
+    cont = opts.domain == "continuous"
+    Ts = data.Ts
+    notes = list(sm.notes)
+    disc = (sm.A, sm.B, sm.C, sm.D, sm.K, sm.noise_variance)
+    if cont:
+        Ac, Bc, Kc, dnotes = d2c(sm.A, sm.B, sm.K, Ts)
+        notes += dnotes
+        start, model_ts = (Ac, Bc, sm.C, sm.D, Kc, sm.noise_variance * Ts), None
+    else:
+        start, model_ts = disc, Ts
+    est_x0 = opts.initial_state == "estimate"
+    E0, x00 = one_step(start, model_ts, data, est_x0)
+    base = Fitted(*start, Ts=model_ts, kind="subspace", method="CVA subspace", residuals=E0, x0=x00, notes=notes)
+    if kind == "subspace":
+        return base
+    if kind == "prediction":
+        return _prediction(base, disc, data, opts)
+    return _simulation(base, disc, data, opts, noise_max)
+
+
+def _keep(fit: PemFit, start_A: np.ndarray, start_E: np.ndarray, cont: bool, notes: list[str]) -> bool:
+    keep = metrics.loss_function(fit.residuals) <= metrics.loss_function(start_E) * (1 + 1e-9)
+    if keep and not _stable(fit.A, cont) and _stable(start_A, cont):
+        notes.append("PEM optimum unstable: the stable subspace estimate is kept")
+        return False
+    return keep
+
+
+def _prediction(base: Fitted, disc: tuple, data: IOData, opts: PemOptions) -> Fitted:
+    cont = opts.domain == "continuous"
+    fit, warm = _pem_run(base.mats, disc, data, replace(opts, fixed=()))
+    notes = base.notes + [nt for nt in (warm.notes if warm else []) + fit.notes if "stopped at budget" in nt]
+    info = _pem_info(fit, warm, opts)
+    if not _keep(fit, base.A, base.residuals, cont, notes):
+        notes.append("PEM did not improve the prediction error: subspace estimate kept")
+        return replace(base, kind="prediction", notes=notes, pem=info)
+    notes += [nt for nt in fit.notes if "stopped at budget" not in nt]
+    return Fitted(fit.A, fit.B, fit.C, fit.D, fit.K, fit.noise_variance, base.Ts, "prediction",
+                  "CVA subspace + PEM", fit.residuals, fit.x0, fit=fit, pem=info, notes=notes)
+
+
+def _simulation(base: Fitted, disc: tuple, data: IOData, opts: PemOptions, noise_max: int) -> Fitted:
+    cont = opts.domain == "continuous"
+    Ts = data.Ts
+    est_x0 = opts.initial_state == "estimate"
+    zero_k = lambda mats: mats[:4] + (np.zeros_like(mats[4]), mats[5])  # noqa: E731
+    E_sim0, _ = one_step(zero_k(base.mats), base.Ts, data, est_x0)  # the start's simulation errors
+    fit, warm = _pem_run(zero_k(base.mats), zero_k(disc), data, replace(opts, fixed=("K",)))
+    notes = base.notes + [nt for nt in (warm.notes if warm else []) + fit.notes if "stopped at budget" in nt]
+    info = _pem_info(fit, warm, opts)
+    keep = _keep(fit, base.A, E_sim0, cont, notes)
+    if keep:
+        notes += [nt for nt in fit.notes if "stopped at budget" not in nt]
+        G, method = (fit.A, fit.B, fit.C, fit.D), "CVA subspace + PEM (simulation focus)"
+    else:
+        notes.append("PEM did not improve the simulation error: subspace estimate kept")
+        G, method = base.mats[:4], "CVA subspace"
+    if cont:
+        # one continuous state vector: K for the kept (A, B, C, D), by PEM with those held
+        nfit = pem(*G, np.zeros_like(base.K), data.u, data.y, Ts, replace(opts, fixed=("A", "B", "C", "D")),
+                   noise_variance=base.noise_variance)
+        info["noise_model_evaluations"] = nfit.evaluations
+        return Fitted(nfit.A, nfit.B, nfit.C, nfit.D, nfit.K, nfit.noise_variance, None, "simulation", method,
+                      nfit.residuals, nfit.x0, fit=nfit if keep else None, pem=info, notes=notes)
+    # noise model of the simulation errors (from the same initial-state choice as the OE fit)
+    ysim_model = _ss(G + (np.zeros((G[0].shape[0], data.p)), np.eye(data.p)), Ts)
+    x0 = estimate_initial_state(ysim_model, data.u, data.y) if est_x0 else None
+    v = data.y - simulate(ysim_model, data.u, x0=x0)
+    H, nh, rows = noise_model(v, noise_max)
+    joined = join_noise_model(G, H)
+    E, x0j = one_step(joined, Ts, data, est_x0)
+    info["noise_model_order"], info["noise_model_aic"] = nh, rows
+    lam = E.T @ E / len(E)
+    return Fitted(*joined[:5], lam, Ts, "simulation", method, E, x0j,
+                  fit=fit if keep else None, noise_order=nh, pem=info, notes=notes)
+
