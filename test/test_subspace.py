@@ -172,10 +172,11 @@ def test_pem_budget_keeps_the_best_parameters_and_says_so(monkeypatch):
     sm = Subspace(data.u, data.y, (10, 20, 20)).model(4)
     Ac, Bc, Kc, _ = pem_ss.d2c(sm.A, sm.B, sm.K, 1.0)   # continuous start (units per second, Ts = 1 s)
     args = (Ac, Bc, sm.C, sm.D, Kc, data.u, data.y, 1.0)
-    full = pem_ss.pem(*args, domain="continuous", noise_variance=sm.noise_variance, budget_seconds=None)
+    full = pem_ss.pem(*args, pem_ss.PemOptions(domain="continuous"), noise_variance=sm.noise_variance)
     clock = itertools.count(0.0, 1e-3)   # a fake wall clock: 1 ms per reading (deterministic)
     monkeypatch.setattr(pem_ss, "time", types.SimpleNamespace(perf_counter=lambda: next(clock)))
-    cut = pem_ss.pem(*args, domain="continuous", noise_variance=sm.noise_variance, budget_seconds=0.02)
+    cut = pem_ss.pem(*args, pem_ss.PemOptions(domain="continuous", budget_seconds=0.02),
+                     noise_variance=sm.noise_variance)
     assert cut.budget_hit and not full.budget_hit
     assert any("stopped at budget" in n for n in cut.notes)
     # about 20 evaluations within the budget, then one Jacobian (d + 1) for the covariance
@@ -200,18 +201,18 @@ def test_auto_initial_state_estimates_x0_only_for_a_record_that_starts_in_motion
 def test_pem_fixed_matrices_stay_at_their_start_values():
     """fixed=("K",) with K = 0 is output error (K stays 0, A, B, C move); fixed=("A", "B", "C", "D")
     moves only K, and lowers the one-step loss below that of the simulator it starts from."""
-    from kf_estimator.identification.pem_ss import pem
+    from kf_estimator.identification.pem_ss import PemOptions, pem
 
     rng = np.random.default_rng(8)
     A, B, C = random_stable_system(rng, 3, 1, 1)
     u, y, _ = oe_record(rng, A, B, C, 1500)
     sm = Subspace(u, y, (10, 20, 20)).model(3)
     K0 = np.zeros_like(sm.K)
-    oe = pem(sm.A, sm.B, sm.C, sm.D, K0, u, y, 1.0, fixed=("K",))
+    oe = pem(sm.A, sm.B, sm.C, sm.D, K0, u, y, 1.0, PemOptions(fixed=("K",)))
     assert np.all(oe.K == 0) and not np.allclose(oe.A, sm.A)
     assert np.mean(oe.residuals ** 2) < np.mean(residuals(
         StateSpaceModel(A=sm.A, B=sm.B, C=sm.C, D=sm.D, Ts=1.0, K=K0, noise_variance=np.eye(1)), u, y) ** 2)
-    nk = pem(oe.A, oe.B, oe.C, oe.D, K0, u, y, 1.0, fixed=("A", "B", "C", "D"))
+    nk = pem(oe.A, oe.B, oe.C, oe.D, K0, u, y, 1.0, PemOptions(fixed=("A", "B", "C", "D")))
 
     def markov(f):  # realisation-independent: D, C B, C A B, ... (pem returns its scaled state basis)
         return [f.D] + [f.C @ np.linalg.matrix_power(f.A, k) @ f.B for k in range(8)]
@@ -220,4 +221,4 @@ def test_pem_fixed_matrices_stay_at_their_start_values():
     assert np.any(nk.K != 0)
     assert np.mean(nk.residuals ** 2) <= np.mean(oe.residuals ** 2)
     with pytest.raises(IdentificationError, match="fixed: matrix names"):
-        pem(sm.A, sm.B, sm.C, sm.D, K0, u, y, 1.0, fixed=("Q",))
+        pem(sm.A, sm.B, sm.C, sm.D, K0, u, y, 1.0, PemOptions(fixed=("Q",)))

@@ -33,7 +33,6 @@ from ..model.model_file import ModelFileError, save_model
 from ..model.statespace import Signal, StateSpaceModel
 from . import metrics
 from .errors import IdentificationError
-from .pem_ss import BUDGET_SECONDS as PEM_BUDGET_SECONDS
 from .result import IdentResult
 from .validation import Comparison, ResidualAnalysis, coherence, compare, merge_comparisons, resid, stability
 
@@ -193,14 +192,15 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--initial-state", choices=("auto", "zero", "estimate"), default="auto",
                    help="ss only: initial state of the estimation record: estimated, zero, or auto (MATLAB's "
                         "'auto': estimated when it lowers the AIC, i.e. the record starts in motion). Default: auto")
-    g.add_argument("--focus", choices=("prediction", "simulation"), default="prediction",
+    g.add_argument("--focus", choices=("auto", "prediction", "simulation"), default="auto",
                    help="ss only: what the prediction-error refinement minimises (MATLAB ssestOptions Focus): "
-                        "one-step prediction errors, or simulation errors (K held at 0, the noise model K "
-                        "fitted afterwards with A, B, C, D held). Default: prediction")
-    g.add_argument("--pem-budget", type=_positive(float), default=PEM_BUDGET_SECONDS, metavar="SECONDS",
-                   help="ss only: wall-clock budget of the prediction-error search; when it is spent the best "
-                        f"parameters found are kept and the provenance says 'stopped at budget'. Default: "
-                        f"{PEM_BUDGET_SECONDS:g}")
+                        "one-step prediction errors, or simulation errors (K held at 0, then a separate noise "
+                        "model); auto: the order and the candidate (subspace, prediction or simulation focus) "
+                        "are chosen by cross-validation on a held-out tail of the estimation data. Default: auto")
+    g.add_argument("--pem-budget", type=_positive(float), default=None, metavar="SECONDS",
+                   help="ss only: wall-clock budget of each prediction-error search; when it is spent the best "
+                        "parameters found are kept and the provenance says 'stopped at budget' (the model then "
+                        "depends on the machine's load). Default: none, the search is bounded by iterations")
     g.add_argument("--no-pem", action="store_true",
                    help="ss only: keep the subspace estimate, skip the prediction-error refinement")
     g.add_argument("--orders", type=int, nargs="+", metavar="N",
@@ -550,6 +550,7 @@ def run(args: argparse.Namespace, say: Progress) -> dict[str, Any]:
         "n_states": model.n, "estimation_seconds": seconds, "k_step": k,
         "orders_tried": result.criteria.get("orders"),
         "order_rule": result.criteria.get("order_rule"),
+        "candidates": result.criteria.get("candidates") or None,
         "fit": {"estimation": _fits(ce), "validation": _fits(cv)},
         "outputs": [{"name": n, "unit": u,
                      "estimation": {key: v[i] for key, v in _fits(ce).items()},
@@ -580,6 +581,9 @@ def run(args: argparse.Namespace, say: Progress) -> dict[str, Any]:
         summary["figures"] = write_figures(args.report, rec, model, result, ce, cv, re_, rv, coh, extras, order,
                                            omega)
         write_summary(summary, args.report)
+    if summary["candidates"]:
+        from .candidates import format_candidates
+        print(format_candidates(result.criteria))
     print_summary(summary, ce, cv, est.output_names, k, stab)
     return summary
 

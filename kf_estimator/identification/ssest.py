@@ -44,7 +44,7 @@ from . import metrics
 from .candidates import cross_validate
 from .errors import IdentificationError
 from .pem_ss import MAX_ITERATIONS, MAX_PASSES, PemOptions, theta_names, unpacker
-from .refine import KINDS, Fitted, fit_candidate, one_step
+from .refine import Fitted, fit_candidate, one_step
 from .result import IdentResult
 from .subspace import Subspace, SubspaceModel, hankel_rows
 
@@ -70,6 +70,8 @@ class SsestOptions:
     initial_state   "auto", "zero" or "estimate" (initial state of the estimation record)
     pem             refine by PEM (False: subspace candidates only)
     focus           "auto" (prediction and simulation candidates), "prediction" or "simulation"
+                    (the subspace estimates rank the orders; a refinement that does not improve its
+                    criterion keeps the subspace estimate)
     selection       "cross-validation" or "aic" (module docstring, step 3)
     k_step          prediction horizon of the cross-validation score, samples
     max_iterations  PEM iterations per pass; max_passes: re-weighting passes (several outputs)
@@ -109,7 +111,7 @@ class SsestOptions:
         """Candidate kinds the options allow."""
         if not self.pem:
             return ("subspace",)
-        return KINDS if self.focus == "auto" else (self.focus,)
+        return ("prediction", "simulation") if self.focus == "auto" else (self.focus,)
 
 #: at least this many samples per free parameter (times the number of outputs)
 MIN_SAMPLES_PER_PARAMETER = 2
