@@ -40,11 +40,13 @@ from .validation import compare
 
 #: share of the estimation record held out for scoring
 HOLDOUT_FRACTION = 1.0 / 3.0
+#: folds: the tail held out; with 2, also the head (fitted on the rest)
+FOLDS = 2
 #: orders (best subspace scores) at which the PEM kinds are fitted, besides the AIC's order
 SHORTLIST = 3
 #: PEM bounds while scoring (the ranking needs the neighbourhood of the optimum, not its last digit)
 CV_MAX_ITERATIONS = 20
-CV_MAX_PASSES = 2
+CV_MAX_PASSES = 1
 
 
 @dataclass
@@ -70,9 +72,28 @@ class Candidate:
         return asdict(self)
 
 
-def holdout(data: IOData, fraction: float = HOLDOUT_FRACTION) -> tuple[IOData, IOData]:
-    """(fit part, held-out tail) of the estimation record."""
-    return data.split(1.0 - fraction)
+def _folds(data: IOData, count: int) -> list[tuple[IOData, IOData]]:
+    """[(fit part, held-out part)]: the tail held out, then (count 2) the head."""
+    fit_part, tail = data.split(1.0 - HOLDOUT_FRACTION)
+    out = [(fit_part, tail)]
+    if count > 1:
+        head, rest = data.split(HOLDOUT_FRACTION)
+        out.append((rest, head))
+    return out
+
+
+def _merge(parts: Sequence[Candidate], n_held: int) -> Candidate:
+    """One candidate from its folds: fits averaged, J averaged, its standard error from all held-out samples."""
+    bad = [c for c in parts if c.status != "ok"]
+    if bad:
+        return bad[0]
+    if len(parts) == 1:
+        return parts[0]
+    mean = lambda key: np.mean([getattr(c, key) for c in parts], axis=0).tolist()  # noqa: E731
+    J = float(np.mean([c.score for c in parts]))
+    c0 = parts[0]
+    return Candidate(c0.order, c0.kind, mean("fit_simulation"), mean("fit_prediction_k"), mean("fit_prediction_1"),
+                     J, J * math.sqrt(2.0 / n_held), max(c.max_pole for c in parts), c0.noise_order)
 
 
 def score(fitted: Fitted, tail: IOData, k: int) -> Candidate:
@@ -104,32 +125,46 @@ def score(fitted: Fitted, tail: IOData, k: int) -> Candidate:
 
 def cross_validate(data: IOData, horizons: tuple[int, int, int], orders: Sequence[int], kinds: Sequence[str],
                    aic_order: int, initial_states: dict[int, str], opts: PemOptions, k: int, noise_max: int,
-                   say: Callable[[str], None]) -> tuple[list[Candidate], Candidate, str]:
-    """(candidates, chosen, rule): every candidate fitted on the fit part and scored on the tail.
+                   say: Callable[[str], None]) -> tuple[list[Candidate], Candidate, str, Fitted | None]:
+    """(candidates, chosen, rule, fitted): every candidate fitted on the fit part and scored on the
+    tail; ``fitted`` is the chosen candidate's fit on the fit part (a warm start for the final one).
 
     ``initial_states[n]`` is "zero" or "estimate" for order n (the order scan's choice),
     ``opts`` the PEM options (discrete; the final model's domain is applied afterwards).
     """
-    fit_part, tail = holdout(data)
-    try:
-        sub = Subspace(fit_part.u, fit_part.y, horizons)
-    except IdentificationError as exc:
-        raise IdentificationError(f"cross-validation: the fit part ({fit_part.N} samples) is too short for "
-                                  f"the horizons {horizons}: {exc}") from exc
-    say(f"cross-validation: fit on samples 0..{fit_part.N - 1}, scored on the held-out tail of {tail.N} "
-        f"samples (simulation and {k}-step prediction)")
-    models = {n: sub.model(n) for n in orders if n <= sub.max_order}
+    folds = _folds(data, FOLDS)
+    subs = []
+    for fit_part, _tail in folds:
+        try:
+            subs.append(Subspace(fit_part.u, fit_part.y, horizons))
+        except IdentificationError as exc:
+            raise IdentificationError(f"cross-validation: the fit part ({fit_part.N} samples) is too short for "
+                                      f"the horizons {horizons}: {exc}") from exc
+    say(f"cross-validation: {len(folds)} fold(s), each fitted on {folds[0][0].N} samples and scored on the "
+        f"{folds[0][1].N} held-out samples (simulation and {k}-step prediction)")
+    usable = [n for n in orders if all(n <= sb.max_order for sb in subs)]
+    models = [{n: sb.model(n) for n in usable} for sb in subs]
     cands: list[Candidate] = []
+    fits: dict[tuple[int, str], Fitted] = {}
 
     def run(n: int, kind: str, keep: bool = True) -> Candidate:
-        o = PemOptions(domain="discrete", feedthrough=opts.feedthrough, initial_state=initial_states[n],
-                       max_iterations=min(opts.max_iterations, CV_MAX_ITERATIONS),
-                       max_passes=min(opts.max_passes, CV_MAX_PASSES), budget_seconds=opts.budget_seconds)
-        try:
-            c = score(fit_candidate(fit_part, models[n], kind, o, noise_max), tail, k)
-        except IdentificationError as exc:
-            nan = [float("nan")] * data.p
-            c = Candidate(n, kind, nan, nan, nan, float("inf"), float("inf"), float("nan"), status=f"rejected: {exc}")
+        parts = []
+        for i, (fit_part, tail) in enumerate(folds):
+            # a fit part that does not start the record starts in motion: its x0 is estimated
+            x0 = initial_states[n] if i == 0 else "estimate"
+            o = PemOptions(domain="discrete", feedthrough=opts.feedthrough, initial_state=x0,
+                           max_iterations=min(opts.max_iterations, CV_MAX_ITERATIONS),
+                           max_passes=min(opts.max_passes, CV_MAX_PASSES), budget_seconds=opts.budget_seconds)
+            try:
+                fitted = fit_candidate(fit_part, models[i][n], kind, o, noise_max)
+                if i == 0:
+                    fits[n, kind] = fitted
+                parts.append(score(fitted, tail, k))
+            except IdentificationError as exc:
+                nan = [float("nan")] * data.p
+                parts.append(Candidate(n, kind, nan, nan, nan, float("inf"), float("inf"), float("nan"),
+                                       status=f"rejected: {exc}"))
+        c = _merge(parts, sum(t.N for _, t in folds))
         if keep:
             cands.append(c)
         say(f"  candidate order {n:2d} {kind:<10}: held-out fit simulation "
@@ -139,17 +174,17 @@ def cross_validate(data: IOData, horizons: tuple[int, int, int], orders: Sequenc
         return c
 
     # the subspace scores rank the orders for the shortlist (and are candidates when allowed)
-    sub_scores = {n: run(n, "subspace", "subspace" in kinds).score for n in models}
+    sub_scores = {n: run(n, "subspace", "subspace" in kinds).score for n in usable}
     pem_kinds = [kd for kd in kinds if kd != "subspace"]
     if pem_kinds:
-        ranked = sorted(models, key=lambda n: (sub_scores[n], n))
-        short = sorted(set(ranked[:SHORTLIST]) | ({aic_order} & set(models)))
+        ranked = sorted(usable, key=lambda n: (sub_scores[n], n))
+        short = sorted(set(ranked[:SHORTLIST]) | ({aic_order} & set(usable)))
         for n in short:
             for kd in pem_kinds:
                 run(n, kd)
     chosen, rule = choose(cands)
     chosen.chosen = True
-    return cands, chosen, rule
+    return cands, chosen, rule, fits.get((chosen.order, chosen.kind))
 
 
 def choose(cands: Sequence[Candidate]) -> tuple[Candidate, str]:

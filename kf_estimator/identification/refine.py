@@ -121,10 +121,9 @@ def _pem_info(fit: PemFit, warm: PemFit | None, opts: PemOptions) -> dict:
             "discrete_warm_start_evaluations": None if warm is None else warm.evaluations}
 
 
-def noise_model(v: np.ndarray, n_max: int, opts: PemOptions) -> tuple[tuple[np.ndarray, ...], int, list[dict]]:
+def noise_model(v: np.ndarray, n_max: int) -> tuple[tuple[np.ndarray, ...], int, list[dict]]:
     """((A_H, C_H, K_H, Lam), order, rows): time-series innovations model of v (N, p) of order
-    0..n_max with the lowest AIC (d = 2 n p parameters; order 0 is white noise, Lam = cov v),
-    its subspace estimate then refined by PEM on the one-step errors (``opts``' iteration bounds)."""
+    0..n_max with the lowest AIC (d = 2 n p parameters; order 0 is white noise, Lam = cov v)."""
     N, p = v.shape
     vc = v - v.mean(axis=0)
     lam0 = vc.T @ vc / N
@@ -143,19 +142,6 @@ def noise_model(v: np.ndarray, n_max: int, opts: PemOptions) -> tuple[tuple[np.n
         rows.append({"order": n, "aic": a})
         if np.isfinite(a) and a < best[0] and _stable(me.A - me.K @ me.C, False):
             best = (a, n, (me.A, me.C, me.K, me.noise_variance))
-    if best[1]:
-        AH, CH, KH, lam = best[2]
-        nh = best[1]
-        try:
-            f = pem(AH, np.zeros((nh, 0)), CH, np.zeros((p, 0)), KH, np.zeros((N, 0)), v, 1.0,
-                    replace(opts, domain="discrete", feedthrough=False, initial_state="zero", fixed=()),
-                    noise_variance=lam)
-        except IdentificationError:
-            return best[2], best[1], rows
-        if metrics.loss_function(f.residuals) < metrics.loss_function(
-                one_step((AH, np.zeros((nh, 0)), CH, np.zeros((p, 0)), KH, lam), 1.0,
-                         IOData(u=np.zeros((N, 0)), y=v, Ts=1.0), False)[0]):
-            return (f.A, f.C, f.K, f.noise_variance), nh, rows
     return best[2], best[1], rows
 
 
@@ -250,7 +236,7 @@ def _simulation(base: Fitted, disc: tuple, data: IOData, opts: PemOptions, noise
     ysim_model = _ss(G + (np.zeros((G[0].shape[0], data.p)), np.eye(data.p)), Ts)
     x0 = estimate_initial_state(ysim_model, data.u, data.y) if est_x0 else None
     v = data.y - simulate(ysim_model, data.u, x0=x0)
-    H, nh, rows = noise_model(v, noise_max, opts)
+    H, nh, rows = noise_model(v, noise_max)
     joined = join_noise_model(G, H)
     E, x0j = one_step(joined, Ts, data, est_x0)
     info["noise_model_order"], info["noise_model_aic"] = nh, rows

@@ -255,7 +255,7 @@ def _ssest(data: IOData, opts: SsestOptions, say: Callable[[str], None]) -> Iden
     for r in rows:
         r["chosen"] = r["order"] == chosen
     resolved = _initial_state(data, opts, models[chosen], chosen, kind, x0_choice[chosen], say)
-    final = _final(data, opts, models[chosen], kind, resolved, say)
+    final = _final(data, opts, _start(models[chosen], sel.get("fitted")), kind, resolved, say)
     result = _assemble(data, opts, final, sel, rows, sub, hz, resolved, notes)
     result.criteria["seconds"] = time.perf_counter() - t_start
     return result
@@ -315,12 +315,12 @@ def _select(data: IOData, opts: SsestOptions, hz: tuple, aic_order: int, aic_rul
         say(f"chosen order {aic_order} ({rule}), {kinds[0] if len(kinds) == 1 else 'prediction'}")
         return {"order": aic_order, "kind": kinds[0] if len(kinds) == 1 else "prediction", "rule": rule,
                 "candidates": [], "aic_order": aic_order}
-    cands, chosen, rule = cross_validate(
+    cands, chosen, rule, fitted = cross_validate(
         data, hz, list(opts.orders), kinds, aic_order, x0_choice, _pem_options(opts, "discrete", "zero"),
         int(opts.k_step), max(opts.orders), say)
     say(f"chosen: order {chosen.order}, {chosen.kind} ({rule})")
     return {"order": chosen.order, "kind": chosen.kind, "rule": rule, "aic_order": aic_order,
-            "aic_rule": aic_rule, "candidates": [c.as_dict() for c in cands]}
+            "aic_rule": aic_rule, "candidates": [c.as_dict() for c in cands], "fitted": fitted}
 
 
 def _initial_state(data: IOData, opts: SsestOptions, sm: SubspaceModel, n: int, kind: str, scan_choice: str,
@@ -341,6 +341,17 @@ def _initial_state(data: IOData, opts: SsestOptions, sm: SubspaceModel, n: int, 
     say(f"initial state (auto): {'estimated' if resolved == 'estimate' else 'zero'} at order {n} "
         f"(lower AIC of the {'simulation' if kind == 'simulation' else 'one-step prediction'} errors)")
     return resolved
+
+
+def _start(sm: SubspaceModel, fitted: Fitted | None) -> SubspaceModel:
+    """The final refinement's start: the chosen candidate's PEM fit on the cross-validation's fit
+    part when there is one (near the optimum on the whole record: few iterations), else the
+    subspace estimate of the whole record."""
+    if fitted is None or fitted.fit is None:
+        return sm
+    f = fitted.fit
+    return SubspaceModel(A=f.A, B=f.B, C=f.C, D=f.D, K=f.K, noise_variance=f.noise_variance,
+                         notes=[nt for nt in sm.notes if "stopped at budget" not in nt])
 
 
 def _final(data: IOData, opts: SsestOptions, sm: SubspaceModel, kind: str, initial_state: str,
