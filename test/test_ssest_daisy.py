@@ -1,4 +1,8 @@
-"""ssest on the DaISy flexible robot arm (96-009): real data, first half estimation, second half validation.
+"""ssest on measured DaISy data: first half estimation, second half validation.
+
+Flexible robot arm (96-009), and the sets where the one-step AIC choice ruins the simulation
+(CD-player arm 96-007, 2 in / 2 out; heat exchanger 97-002): the default (cross-validated
+candidates) against the former default (AIC order, prediction focus) in the same run.
 
 The record is one period of a periodic excitation in steady state, so the estimation data
 start from a non-zero state: the default ``initial_state="auto"`` estimates x0 (as MATLAB's 'auto'
@@ -23,6 +27,42 @@ ROBOT_ARM = DAISY / "robot_arm.csv"
 
 pytestmark = pytest.mark.skipif(not ROBOT_ARM.is_file(),
                                 reason=f"DaISy robot-arm data not found at {ROBOT_ARM} (kept outside the repo)")
+
+
+def _halves(file: str, ins: list[str], outs: list[str]) -> tuple[IOData, IOData]:
+    path = DAISY / file
+    if not path.is_file():
+        pytest.skip(f"DaISy data not found at {path} (kept outside the repo)")
+    from kf_estimator.data.csv_reader import read_csv
+    return read_csv(path, ins, outs, ts=1.0).split(0.5)
+
+
+def _fits(model, val: IOData) -> tuple[float, float]:
+    """(simulation, one-step) validation fit, mean over the outputs (x0 by least squares)."""
+    from kf_estimator.identification.validation import compare
+    c = compare(model, val, k=10)
+    return float(np.mean(c.fit_sim)), float(np.mean(c.fit_1))
+
+
+@pytest.mark.parametrize("file,ins,outs,one_step", [
+    ("cd_player_arm.csv", ["u1", "u2"], ["y1", "y2"], True),
+    ("heat_exchanger.csv", ["flow"], ["temperature"], False),
+])
+def test_default_simulates_far_better_than_the_one_step_aic_choice(file, ins, outs, one_step):
+    """The former default's simulation fits are 15 % (CD player, a pole at 0.99987) and -15 %
+    (heat exchanger); the cross-validated default must not be ruined by such poles, and on the
+    CD player keep the one-step fit (within 1 point)."""
+    import warnings
+    est, val = _halves(file, ins, outs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # the heat exchanger's offset warning
+        new = ssest(est, range(1, 11))
+        old = ssest(est, range(1, 11), selection="aic", focus="prediction")
+    (sim_new, one_new), (sim_old, one_old) = _fits(new.model, val), _fits(old.model, val)
+    assert sim_new >= sim_old + 20.0, (sim_new, sim_old, new.criteria["selection_rule"])
+    assert _stable(new.model.A)
+    if one_step:
+        assert one_new >= one_old - 1.0, (one_new, one_old)
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +92,10 @@ def test_robot_arm_order_sweep_is_stable_and_fits_validation(robot_arm):
     assert all(r["stable"] for r in rows), [(r["order"], r["stable"]) for r in rows]
     assert _stable(model.A) and model.provenance["stable"]
     fit = _validation_fit(model, val)
-    assert fit >= 97.5, f"validation simulation fit {fit:.2f} % at chosen order {res.criteria['chosen_order']}"
+    old = _validation_fit(ssest(est, range(1, 11), selection="aic", focus="prediction").model, val)
+    assert fit >= 97.0 and fit >= old - 0.5, (
+        f"validation simulation fit {fit:.2f} % (former default {old:.2f} %) at chosen order "
+        f"{res.criteria['chosen_order']}")
 
 
 @pytest.mark.parametrize("order", [7, 8])

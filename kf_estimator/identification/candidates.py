@@ -6,10 +6,11 @@ held-out tail (Ljung 1999 sec. 16.5, cross-validation). Every candidate -- order
 on the tail, each of its figures from the initial state that fits the tail best (least squares,
 as MATLAB ``compare``), so the score measures the model and not its start:
 
-    J = mean over the outputs of (NMSE_sim + NMSE_k) / 2,   NMSE = ||y - yhat||^2 / ||y - mean y||^2
+    J = mean over the outputs of (NMSE_sim + NMSE_1 + NMSE_k) / 3,   NMSE = ||y - yhat||^2 / ||y - mean y||^2
 
-with the simulation (NMSE_sim) and the k-step prediction (NMSE_k, k = ``k_step``): what a
-user's ``compare`` and an estimator running k steps open loop need. A model whose simulation
+with the simulation (NMSE_sim), the one-step and the k-step prediction (NMSE_1, NMSE_k, k =
+``k_step``): what a user's ``compare``, a Kalman filter and an estimator running k steps open
+loop need. A model whose simulation
 drifts on a near-unit pole scores badly; unstable or non-finite candidates are rejected.
 
 Shortlist: the subspace estimate of every order is scored (cheap); the PEM kinds are fitted at
@@ -115,7 +116,7 @@ def score(fitted: Fitted, tail: IOData, k: int) -> Candidate:
         rejected.status = f"rejected: {exc}"
         return rejected
     nmse = lambda fit: (1.0 - np.asarray(fit) / 100.0) ** 2  # noqa: E731
-    J = float(np.mean(0.5 * (nmse(c.fit_sim) + nmse(c.fit_k))))
+    J = float(np.mean((nmse(c.fit_sim) + nmse(c.fit_k) + nmse(c.fit_1)) / 3.0))
     if not np.isfinite(J):
         rejected.status = "rejected: simulation not finite"
         return rejected
@@ -141,7 +142,7 @@ def cross_validate(data: IOData, horizons: tuple[int, int, int], orders: Sequenc
             raise IdentificationError(f"cross-validation: the fit part ({fit_part.N} samples) is too short for "
                                       f"the horizons {horizons}: {exc}") from exc
     say(f"cross-validation: {len(folds)} fold(s), each fitted on {folds[0][0].N} samples and scored on the "
-        f"{folds[0][1].N} held-out samples (simulation and {k}-step prediction)")
+        f"{folds[0][1].N} held-out samples (simulation, 1-step and {k}-step prediction)")
     usable = [n for n in orders if all(n <= sb.max_order for sb in subs)]
     models = [{n: sb.model(n) for n in usable} for sb in subs]
     cands: list[Candidate] = []
@@ -197,7 +198,7 @@ def choose(cands: Sequence[Candidate]) -> tuple[Candidate, str]:
     near = [c for c in ok if c.score <= best.score + best.se]
     n_min = min(c.order for c in near)
     chosen = min((c for c in near if c.order == n_min), key=lambda c: c.score)
-    rule = (f"cross-validation on the held-out tail: lowest J {best.score:.4g} (order {best.order} {best.kind}); "
+    rule = (f"cross-validation on held-out parts of the estimation data: lowest J {best.score:.4g} (order {best.order} {best.kind}); "
             f"smallest order within one standard error ({best.se:.2g}) of it: order {chosen.order} {chosen.kind} "
             f"(J {chosen.score:.4g})")
     return chosen, rule
@@ -209,8 +210,8 @@ def format_candidates(criteria: dict) -> str:
     if not rows:
         return ""
     k = criteria.get("k_step", 10)
-    lines = [f"candidates (held-out tail of the estimation data; fits in %, mean over outputs; J = mean of "
-             f"simulation and {k}-step NMSE)",
+    lines = [f"candidates (held-out parts of the estimation data; fits in %, mean over outputs and folds; J = mean "
+             f"of the simulation, 1-step and {k}-step NMSE)",
              f"{'order':>5} {'kind':<10} {'sim':>8} {f'{k}-step':>8} {'1-step':>8} {'J':>10} {'max|pole|':>10}  status"]
     for r in rows:
         mean = lambda v: float(np.mean(v)) if v else float("nan")  # noqa: E731

@@ -310,14 +310,21 @@ def _select(data: IOData, opts: SsestOptions, hz: tuple, aic_order: int, aic_rul
             say: Callable[[str], None]) -> dict:
     """Step 3: the chosen order and kind, with the candidate table and the rule."""
     kinds = opts.kinds()
+
+    def by_aic(why: str = "") -> dict:
+        rule = (aic_rule if len(opts.orders) > 1 else f"order {aic_order} given") + why
+        kind = kinds[0] if len(kinds) == 1 else "prediction"
+        say(f"chosen order {aic_order} ({rule}), {kind}")
+        return {"order": aic_order, "kind": kind, "rule": rule, "candidates": [], "aic_order": aic_order}
+
     if opts.selection == "aic" or (len(opts.orders) == 1 and len(kinds) == 1):
-        rule = aic_rule if len(opts.orders) > 1 else f"order {aic_order} given"
-        say(f"chosen order {aic_order} ({rule}), {kinds[0] if len(kinds) == 1 else 'prediction'}")
-        return {"order": aic_order, "kind": kinds[0] if len(kinds) == 1 else "prediction", "rule": rule,
-                "candidates": [], "aic_order": aic_order}
-    cands, chosen, rule, fitted = cross_validate(
-        data, hz, list(opts.orders), kinds, aic_order, x0_choice, _pem_options(opts, "discrete", "zero"),
-        int(opts.k_step), max(opts.orders), say)
+        return by_aic()
+    try:
+        cands, chosen, rule, fitted = cross_validate(
+            data, hz, list(opts.orders), kinds, aic_order, x0_choice, _pem_options(opts, "discrete", "zero"),
+            int(opts.k_step), max(opts.orders), say)
+    except IdentificationError as exc:  # a record too short to hold a part out: the one-step AIC decides
+        return by_aic(f" (no cross-validation: {exc})")
     say(f"chosen: order {chosen.order}, {chosen.kind} ({rule})")
     return {"order": chosen.order, "kind": chosen.kind, "rule": rule, "aic_order": aic_order,
             "aic_rule": aic_rule, "candidates": [c.as_dict() for c in cands], "fitted": fitted}

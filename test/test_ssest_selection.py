@@ -1,0 +1,150 @@
+"""ssest's candidate choice (cross-validation on the estimation record), reproducibility under load,
+the determinant criterion across output scales, the offset warning and the PEM's iteration bound.
+
+Oracles: the true system of each known-truth record (its validation simulation fit and its
+frequency response), and byte equality of model files written under different machine load.
+"""
+from __future__ import annotations
+
+import multiprocessing as mp
+import warnings
+
+import numpy as np
+import pytest
+from scipy.signal import lfilter
+
+from kf_estimator.data.dataset import IOData
+from kf_estimator.identification.candidates import format_candidates
+from kf_estimator.identification.metrics import fit_percent
+from kf_estimator.identification.pem_ss import PemOptions, pem
+from kf_estimator.identification.simulate import estimate_initial_state, filter_states, simulate
+from kf_estimator.identification.ssest import SsestOptions, offset_warnings, ssest
+from kf_estimator.identification.subspace import Subspace
+from kf_estimator.model.model_file import save_model
+from kf_estimator.model.statespace import StateSpaceModel
+
+from ss_truth import frf, frf_error, oe_record, random_stable_system
+
+W = np.linspace(0.0, np.pi, 256)
+
+
+def _sim_fit(model: StateSpaceModel, data: IOData) -> float:
+    x0 = estimate_initial_state(model, data.u, data.y)
+    return float(np.mean(fit_percent(data.y, simulate(model, data.u, x0=x0))))
+
+
+def _drifting_record(seed: int, N: int) -> tuple[IOData, np.ndarray, np.ndarray, np.ndarray]:
+    """Order-2 plant plus a slowly drifting output disturbance (AR(1), pole 0.995): the one-step
+    criterion likes a near-unit pole for it, which the simulation does not."""
+    rng = np.random.default_rng(seed)
+    A, B, C = random_stable_system(rng, 2, 1, 1, rmin=0.5, rmax=0.85)
+    u = rng.choice([-1.0, 1.0], size=(N, 1))
+    yc = filter_states(A, B, u) @ C.T
+    v = lfilter([1.0], [1.0, -0.995], rng.normal(size=N))
+    y = yc + (0.4 * yc.std() / v.std() * v)[:, None] + 0.05 * yc.std() * rng.normal(size=(N, 1))
+    return IOData(u=u, y=y, Ts=1.0, name=f"drift{seed}"), A, B, C
+
+
+def test_near_unit_disturbance_pole_does_not_win_the_simulation():
+    data, A, B, C = _drifting_record(3, 3000)
+    est, val = data.split(0.5)
+    truth = StateSpaceModel(A=A, B=B, C=C, D=np.zeros((1, 1)), Ts=1.0, K=np.zeros((2, 1)), noise_variance=np.eye(1))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        res = ssest(est, range(1, 8))
+        former = ssest(est, range(1, 8), selection="aic", focus="prediction")
+    fit_true, fit_new, fit_old = (_sim_fit(m, val) for m in (truth, res.model, former.model))
+    # not ruined: within a few points of the true plant's own simulation fit on fresh data
+    assert fit_new >= fit_true - 5.0, (fit_new, fit_true, fit_old, res.criteria["selection_rule"])
+    # the table carries every candidate and marks the one chosen
+    rows = res.criteria["candidates"]
+    assert sum(r["chosen"] for r in rows) == 1 and {r["kind"] for r in rows} == {"prediction", "simulation"}
+    text = format_candidates(res.criteria)
+    assert "CHOSEN" in text and len(text.splitlines()) == len(rows) + 3
+    assert res.model.provenance["candidate_kind"] in ("prediction", "simulation")
+
+
+def _burn(stop) -> None:  # pragma: no cover - runs in a child process
+    x = 0.0
+    while not stop.is_set():
+        x = (x + 1.0) * 0.5
+
+
+def test_same_data_same_model_file_whatever_the_load(tmp_path):
+    """The PEM search is bounded by iterations: a run next to CPU-burning processes writes the
+    byte-identical model file."""
+    rng = np.random.default_rng(21)
+    A, B, C = random_stable_system(rng, 3, 2, 2)
+    u, y, _ = oe_record(rng, A, B, C, 1200)
+    data = IOData(u=u, y=y, Ts=0.1, name="load")
+    opts = SsestOptions(orders=(2, 3, 4))
+    save_model(ssest(data, options=opts).model, tmp_path / "quiet.yaml")
+    ctx = mp.get_context("spawn")
+    stop = ctx.Event()
+    burners = [ctx.Process(target=_burn, args=(stop,), daemon=True) for _ in range(3)]
+    for b in burners:
+        b.start()
+    try:
+        save_model(ssest(data, options=opts).model, tmp_path / "loaded.yaml")
+    finally:
+        stop.set()
+        for b in burners:
+            b.join(timeout=10)
+    assert (tmp_path / "quiet.yaml").read_bytes() == (tmp_path / "loaded.yaml").read_bytes()
+
+
+def test_outputs_of_very_different_scales_give_the_same_model_in_user_units():
+    """Two outputs in units 1e3 and 1e-3 apart: the determinant criterion is scale-invariant, so
+    the model of the rescaled data is the rescaled model (frequency responses within 1 %)."""
+    rng = np.random.default_rng(31)
+    A, B, C = random_stable_system(rng, 3, 1, 2)
+    u, y, _ = oe_record(rng, A, B, C, 2000)
+    S = np.diag([1e3, 1e-3])
+    opts = dict(orders=3, focus="prediction")
+    M1 = ssest(IOData(u=u, y=y, Ts=1.0), **opts).model
+    M2 = ssest(IOData(u=u, y=y @ S, Ts=1.0), **opts).model
+    G1 = frf(M1.A, M1.B, S @ M1.C, S @ M1.D, W)
+    G2 = frf(M2.A, M2.B, M2.C, M2.D, W)
+    assert frf_error(G2, G1) < 0.01
+    assert frf_error(G2, frf(A, B, S @ C, np.zeros((2, 1)), W)) < 0.03
+
+
+def test_multi_output_pem_minimises_the_determinant_criterion():
+    """At the PEM optimum no re-weighting lowers det(E'E/N): a further pass from the result
+    changes the determinant by less than the tolerance."""
+    rng = np.random.default_rng(41)
+    A, B, C = random_stable_system(rng, 2, 1, 2)
+    u, y, _ = oe_record(rng, A, B, C, 1500)
+    y = y + np.column_stack([0.3 * rng.normal(size=1500), 0.01 * rng.normal(size=1500)])
+    sm = Subspace(u, y, (10, 20, 20)).model(2)
+    f = pem(sm.A, sm.B, sm.C, sm.D, sm.K, u, y, 1.0, PemOptions(max_passes=8))
+    g = pem(f.A, f.B, f.C, f.D, f.K, u, y, 1.0, PemOptions(max_passes=1))
+    det = lambda fit: float(np.linalg.det(fit.residuals.T @ fit.residuals / len(fit.residuals)))  # noqa: E731
+    assert f.passes >= 2
+    assert det(g) >= det(f) * (1 - 1e-3)
+
+
+def test_pem_search_is_bounded_by_iterations_not_time():
+    rng = np.random.default_rng(51)
+    A, B, C = random_stable_system(rng, 3, 1, 1)
+    u, y, _ = oe_record(rng, A, B, C, 800)
+    sm = Subspace(u, y, (10, 20, 20)).model(3)
+    f = pem(sm.A, sm.B, sm.C, sm.D, sm.K, u, y, 1.0, PemOptions(max_iterations=2))
+    assert f.nfev <= 2 and not f.budget_hit
+    assert any("iteration limit" in n for n in f.notes)
+    with pytest.raises(ValueError, match="max_iterations"):
+        pem(sm.A, sm.B, sm.C, sm.D, sm.K, u, y, 1.0, PemOptions(max_iterations=0))
+
+
+def test_offset_far_from_zero_is_warned_naming_the_channel():
+    rng = np.random.default_rng(61)
+    A, B, C = random_stable_system(rng, 2, 1, 1)
+    u, y, _ = oe_record(rng, A, B, C, 600)
+    data = IOData(u=u, y=y + 50.0 * y.std(), Ts=1.0, input_names=["flow"], output_names=["temperature"],
+                  name="hx")
+    msgs = offset_warnings(data)
+    assert len(msgs) == 1 and "output 'temperature'" in msgs[0] and "--detrend" in msgs[0]
+    assert offset_warnings(IOData(u=u, y=y, Ts=1.0)) == []
+    with pytest.warns(RuntimeWarning, match="temperature.*--detrend"):
+        res = ssest(data, 2, focus="prediction")
+    assert any("temperature" in w for w in res.model.provenance["warnings"])
