@@ -46,7 +46,7 @@ FOLDS = 2
 #: orders (best subspace scores) at which the PEM kinds are fitted, besides the AIC's order
 SHORTLIST = 3
 #: PEM bounds while scoring (the ranking needs the neighbourhood of the optimum, not its last digit)
-CV_MAX_ITERATIONS = 20
+CV_MAX_ITERATIONS = 10
 CV_MAX_PASSES = 1
 
 
@@ -198,7 +198,8 @@ def choose(cands: Sequence[Candidate]) -> tuple[Candidate, str]:
     near = [c for c in ok if c.score <= best.score + best.se]
     n_min = min(c.order for c in near)
     chosen = min((c for c in near if c.order == n_min), key=lambda c: c.score)
-    rule = (f"cross-validation on held-out parts of the estimation data: lowest J {best.score:.4g} (order {best.order} {best.kind}); "
+    rule = (f"cross-validation on held-out parts of the estimation data: lowest J {best.score:.4g} "
+            f"(order {best.order} {best.kind}); "
             f"smallest order within one standard error ({best.se:.2g}) of it: order {chosen.order} {chosen.kind} "
             f"(J {chosen.score:.4g})")
     return chosen, rule
