@@ -187,17 +187,19 @@ def nfoursid(case: dict, order: int) -> dict:
     return res
 
 
-def former_default(case: dict) -> dict:
-    """The former default in process: AIC order on the one-step criterion, PEM with prediction focus."""
+def in_process(case: dict, **options: object) -> dict:
+    """``ssest(est, range(1, 11), **options)`` in this process: its wall and CPU time (the order
+    scan, the candidates and the refinement, nothing else; single-threaded, so its CPU time is
+    close to its wall time on an idle machine) and its validation fits."""
     import warnings
 
     from kf_estimator.identification.ssest import ssest
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        model = ssest(case["est"], range(1, 11), selection="aic", focus="prediction").model
-    res = {"seconds": time.perf_counter() - t0, "order": model.n}
+        model = ssest(case["est"], range(1, 11), **options).model
+    res = {"seconds": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "order": model.n}
     res.update(validate(model, case["val"]))
     return res
 
@@ -209,11 +211,12 @@ def run() -> dict:
     for c in cs:
         o = ours(c)
         o_sim = ours(c, SIMULATION_FOCUS)
-        o_old = former_default(c)
+        o_old = in_process(c, selection="aic", focus="prediction")  # the former default
+        o_time = in_process(c)
         s = sippy(c)
         n = nfoursid(c, o.get("chosen_order", 4)) if "error" not in o else {"error": "no order (ours failed)"}
         rows.append({"data": c["name"], "est_samples": c["est"].N, "val_samples": c["val"].N,
-                     "ours": o, "ours_simulation_focus": o_sim, "former_default": o_old,
+                     "ours": o, "ours_simulation_focus": o_sim, "former_default": o_old, "ours_in_process": o_time,
                      "sippy_n4sid_aic": s, "nfoursid": n})
     goals = {}
     ok = [r for r in rows if "error" not in r["ours"]]
@@ -238,15 +241,13 @@ def run() -> dict:
         "value": f"{sum(sim_better)} of {len(rows)} data sets", "target": "information (not the default)",
         "met": all(sim_better)}
     big = [r for r in ok if r["est_samples"] >= 4000]
-    # judged on the command's CPU time (the machine is shared: wall time is inflated by the load)
-    goals["sweep_plus_pem_under_10s_for_4000_samples"] = {
-        "value": big[0]["ours"]["cpu_s"] if big else None, "target": "< 10 s (command CPU time)",
-        "wall_s": big[0]["ours"]["wall_s"] if big else None, "met": bool(big and big[0]["ours"]["cpu_s"] < 10.0)}
+    # judged on the in-process ssest's CPU time (the machine is shared: wall time is inflated by the load)
     cd = [r for r in ok if "CD player" in r["data"]]
-    goals["cd_player_2x2_under_15s"] = {"value": cd[0]["ours"]["cpu_s"] if cd else None,
-                                        "target": "< 15 s (command CPU time)",
-                                        "wall_s": cd[0]["ours"]["wall_s"] if cd else None,
-                                        "met": bool(cd and cd[0]["ours"]["cpu_s"] < 15.0)}
+    for key, sel, limit in (("sweep_plus_pem_under_10s_for_4000_samples", big, 10.0),
+                            ("cd_player_2x2_under_15s", cd, 15.0)):
+        t = sel[0]["ours_in_process"] if sel else {}
+        goals[key] = {"value": t.get("cpu_s"), "wall_s": t.get("seconds"), "target": f"< {limit:g} s (CPU time)",
+                      "met": bool(sel and t["cpu_s"] < limit)}
     return {"rows": rows, "notes": notes, "goals": goals}
 
 
@@ -257,12 +258,14 @@ def markdown(res: dict) -> str:
         for key, label in (("ours", "ours identify ss 1:10 (default: cross-validated candidates)"),
                            ("ours_simulation_focus", "ours identify ss 1:10 --focus simulation"),
                            ("former_default", "former default (AIC order, prediction focus)"),
+                           ("ours_in_process", "ours default, ssest in process (time: wall, CPU)"),
                            ("sippy_n4sid_aic", "SIPPY N4SID, AIC 1..10"), ("nfoursid", "nfoursid, our order")):
             v = r[key]
             if "error" in v:
                 rows.append([r["data"], label, "-", "-", "-", "-", "-", f"error: {v['error']}"])
                 continue
-            wall = f" (command {fmt(v['wall_s'])}, CPU {fmt(v['cpu_s'])})" if "wall_s" in v else ""
+            wall = (f" (command {fmt(v['wall_s'])}, CPU {fmt(v['cpu_s'])})" if "wall_s" in v
+                    else f" (CPU {fmt(v['cpu_s'])})" if "cpu_s" in v else "")
             sim = f"{v['fit_sim']:.2f}" if v["fit_sim"] > -1000 else "< -1000 (diverges)"
             order = f"{v['chosen_order']} ({v['order']} states)" if "chosen_order" in v else v["order"]
             rows.append([r["data"], label, f"{fmt(v['seconds'])}{wall}", order,

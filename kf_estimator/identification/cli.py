@@ -195,8 +195,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--focus", choices=("auto", "prediction", "simulation"), default="auto",
                    help="ss only: what the prediction-error refinement minimises (MATLAB ssestOptions Focus): "
                         "one-step prediction errors, or simulation errors (K held at 0, then a separate noise "
-                        "model); auto: the order and the candidate (subspace, prediction or simulation focus) "
-                        "are chosen by cross-validation on a held-out tail of the estimation data. Default: auto")
+                        "model); auto: the order and the focus are chosen by cross-validation on held-out parts "
+                        "of the estimation data (simulation, 1-step and k-step fits). Default: auto")
     g.add_argument("--pem-budget", type=_positive(float), default=None, metavar="SECONDS",
                    help="ss only: wall-clock budget of each prediction-error search; when it is spent the best "
                         "parameters found are kept and the provenance says 'stopped at budget' (the model then "

@@ -86,16 +86,16 @@ def filter_states(F: np.ndarray, G: np.ndarray, z: np.ndarray, x0: np.ndarray | 
     if n == 0:
         return np.zeros((N, 0))
     lam, V = np.linalg.eig(F)
-    # (einsum, not BLAS, for the long products: multithreaded BLAS on these thin matrices is
-    # many times slower on a loaded machine)
+    # (matrix products through BLAS: ssest runs them single-threaded, see its threadpool limit;
+    # complex einsum here is about ten times slower)
     if np.all(np.isfinite(lam)) and np.linalg.cond(V) < _MODAL_COND_LIMIT:
-        W = np.einsum("iq,tq->it", np.linalg.solve(V, G.astype(complex)), z)  # (n, N) modal inputs
+        W = np.linalg.solve(V, G.astype(complex)) @ z.T  # (n, N) modal inputs
         xi0 = np.linalg.solve(V, x0.astype(complex))
         Xi = np.empty((n, N), dtype=complex)
         for i in range(n):
             # xi[t] = lam xi[t-1] + w[t-1], xi[0] = xi0  (b = [0, 1], a = [1, -lam], zi = xi0)
             Xi[i], _ = lfilter([0.0, 1.0], [1.0, -lam[i]], W[i], zi=[xi0[i]])
-        return np.einsum("ij,jt->ti", V, Xi).real
+        return np.ascontiguousarray((V @ Xi).real.T)
     Gz = z @ G.T  # (N, n): input entering at time t
     X = np.empty((N, n))
     x = x0.copy()
