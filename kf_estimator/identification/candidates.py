@@ -17,9 +17,10 @@ Shortlist: the subspace estimate of every order is scored (cheap); the PEM kinds
 the ``SHORTLIST`` orders whose subspace estimate scores best and at the order the AIC chooses on
 the whole record (the one-step criterion's choice).
 
-Choice (one-standard-error rule, Hastie, Tibshirani & Friedman 2009 sec. 7.10): the smallest
-order whose J is within one standard error of the best J, the standard error of a mean square of
-N_tail Gaussian errors being sqrt(2 / N_tail) of it; within that order the lowest J. The chosen
+Choice (one-standard-error rule, Hastie, Tibshirani & Friedman 2009 sec. 7.10): among the
+candidates whose J is within one standard error of the best J, the one with the fewest states
+(plant order plus noise-model order), then the lowest J; the standard error of a mean square of
+N held-out Gaussian errors is sqrt(2 / N) of it. The chosen
 order and kind are then estimated again on the whole estimation record. The validation data
 are never looked at.
 """
@@ -194,14 +195,13 @@ def choose(cands: Sequence[Candidate]) -> tuple[Candidate, str]:
     if not ok:
         raise IdentificationError("cross-validation: every candidate was rejected (unstable or not finite): "
                                   + "; ".join(f"order {c.order} {c.kind}: {c.status}" for c in cands))
-    best = min(ok, key=lambda c: (c.score, c.order))
+    states = lambda c: c.order + c.noise_order  # noqa: E731
+    best = min(ok, key=lambda c: (c.score, states(c)))
     near = [c for c in ok if c.score <= best.score + best.se]
-    n_min = min(c.order for c in near)
-    chosen = min((c for c in near if c.order == n_min), key=lambda c: c.score)
+    chosen = min(near, key=lambda c: (states(c), c.score))
     rule = (f"cross-validation on held-out parts of the estimation data: lowest J {best.score:.4g} "
-            f"(order {best.order} {best.kind}); "
-            f"smallest order within one standard error ({best.se:.2g}) of it: order {chosen.order} {chosen.kind} "
-            f"(J {chosen.score:.4g})")
+            f"(order {best.order} {best.kind}); fewest states within one standard error ({best.se:.2g}) of it: "
+            f"order {chosen.order} {chosen.kind}, {states(chosen)} states (J {chosen.score:.4g})")
     return chosen, rule
 
 

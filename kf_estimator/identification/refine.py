@@ -12,7 +12,8 @@ Kinds (MATLAB ``ssestOptions`` Focus, plus the subspace estimate itself):
   (CVA without inputs, order 0..n_noise_max by AIC, Ljung sec. 16.4), and the model is the
   block-diagonal join A = diag(A_G, A_H), B = [B_G; 0], C = [C_G C_H], K = [0; K_H]: its
   simulation is that of G and its one-step predictor is G's plus the noise model's. Continuous
-  models keep one state vector: K is fitted with (A, B, C, D) held instead.
+  models, and calls with ``noise_max = 0`` (a single order asked for: the state dimension is
+  that order), keep one state vector: K is fitted with (A, B, C, D) held instead.
 
 A refined model is kept only if it lowers its focus criterion below the subspace start's, and
 an unstable optimum from a stable start is refused (both said in ``notes``).
@@ -164,7 +165,8 @@ def fit_candidate(data: IOData, sm: SubspaceModel, kind: str, opts: PemOptions, 
     """The ``kind`` candidate (see module docstring) of the subspace estimate ``sm`` on ``data``.
 
     ``opts`` carries the domain, feedthrough, initial state ("zero" / "estimate") and the PEM's
-    iteration bounds; ``noise_max`` bounds the order of the simulation candidate's noise model.
+    iteration bounds; ``noise_max`` bounds the order of the simulation candidate's noise model
+    (0: no separate noise model, K fitted with A, B, C, D held).
     """
     if kind not in KINDS:
         raise IdentificationError(f"candidate kind must be one of {KINDS}, found {kind!r}")
@@ -225,8 +227,8 @@ def _simulation(base: Fitted, disc: tuple, data: IOData, opts: PemOptions, noise
     else:
         notes.append("PEM did not improve the simulation error: subspace estimate kept")
         G, method = base.mats[:4], "CVA subspace"
-    if cont:
-        # one continuous state vector: K for the kept (A, B, C, D), by PEM with those held
+    if cont or noise_max < 1:
+        # one state vector: K for the kept (A, B, C, D), by PEM with those held
         nfit = pem(*G, np.zeros_like(base.K), data.u, data.y, Ts, replace(opts, fixed=("A", "B", "C", "D")),
                    noise_variance=base.noise_variance)
         info["noise_model_evaluations"] = nfit.evaluations

@@ -300,6 +300,12 @@ def _order_scan(data: IOData, opts: SsestOptions, hz: tuple, say: Callable[[str]
     return sub, rows, models
 
 
+def _noise_max(opts: SsestOptions) -> int:
+    """Largest order of the simulation candidate's separate noise model: the largest candidate
+    order; 0 (one state vector) when a single order is asked for."""
+    return max(opts.orders) if len(opts.orders) > 1 else 0
+
+
 def _pem_options(opts: SsestOptions, domain: str, initial_state: str) -> PemOptions:
     return PemOptions(domain=domain, feedthrough=opts.feedthrough, initial_state=initial_state,
                       max_iterations=opts.max_iterations, max_passes=opts.max_passes,
@@ -322,10 +328,10 @@ def _select(data: IOData, opts: SsestOptions, hz: tuple, aic_order: int, aic_rul
     try:
         cands, chosen, rule, fitted = cross_validate(
             data, hz, list(opts.orders), kinds, aic_order, x0_choice, _pem_options(opts, "discrete", "zero"),
-            int(opts.k_step), max(opts.orders), say)
+            int(opts.k_step), _noise_max(opts), say)
     except IdentificationError as exc:  # a record too short to hold a part out: the one-step AIC decides
         return by_aic(f" (no cross-validation: {exc})")
-    say(f"chosen: order {chosen.order}, {chosen.kind} ({rule})")
+    say(f"chosen order {chosen.order}, {chosen.kind} ({rule})")
     return {"order": chosen.order, "kind": chosen.kind, "rule": rule, "aic_order": aic_order,
             "aic_rule": aic_rule, "candidates": [c.as_dict() for c in cands], "fitted": fitted}
 
@@ -365,7 +371,7 @@ def _final(data: IOData, opts: SsestOptions, sm: SubspaceModel, kind: str, initi
            say: Callable[[str], None]) -> Fitted:
     """Step 5: the chosen candidate estimated on the whole record, in the asked domain."""
     t0 = time.perf_counter()
-    fitted = fit_candidate(data, sm, kind, _pem_options(opts, opts.domain, initial_state), max(opts.orders))
+    fitted = fit_candidate(data, sm, kind, _pem_options(opts, opts.domain, initial_state), _noise_max(opts))
     if fitted.pem:
         info = fitted.pem
         say(f"PEM ({kind} focus): {info['iterations']} iterations, {info['evaluations']} evaluations, "
