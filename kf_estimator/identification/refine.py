@@ -232,7 +232,7 @@ def _simulation(base: Fitted, disc: tuple, data: IOData, opts: PemOptions, noise
         nfit = pem(*G, np.zeros_like(base.K), data.u, data.y, Ts, replace(opts, fixed=("A", "B", "C", "D")),
                    noise_variance=base.noise_variance)
         info["noise_model_evaluations"] = nfit.evaluations
-        return Fitted(nfit.A, nfit.B, nfit.C, nfit.D, nfit.K, nfit.noise_variance, None, "simulation", method,
+        return Fitted(nfit.A, nfit.B, nfit.C, nfit.D, nfit.K, nfit.noise_variance, base.Ts, "simulation", method,
                       nfit.residuals, nfit.x0, fit=nfit if keep else None, pem=info, notes=notes)
     # noise model of the simulation errors (from the same initial-state choice as the OE fit)
     ysim_model = _ss(G + (np.zeros((G[0].shape[0], data.p)), np.eye(data.p)), Ts)
