@@ -70,7 +70,8 @@ class PemFit:
     discrete innovation covariance, times Ts for continuous models (spectral density).
     theta (d,) = ravel of [A, B, C, K, (D)], covariance (d, d), names; residuals (N, p);
     x0 (n,) the estimated initial state (zeros when not estimated); ``unpack`` maps theta to
-    (A, B, C, D, K).
+    (A, B, C, D, K). The state basis is the search's (unit covariance of the predicted states):
+    x = state_transform x_start, with x_start the state of the start matrices.
     """
 
     A: np.ndarray
@@ -92,6 +93,7 @@ class PemFit:
     budget_hit: bool = False
     evaluations: int = 0
     passes: int = 0
+    state_transform: np.ndarray | None = None
 
 
 class _BudgetExhausted(Exception):
@@ -293,6 +295,7 @@ class _Problem:
         w, V = np.linalg.eigh(0.5 * (P + P.T))
         w = np.maximum(w, 1e-10 * max(w.max(), 1e-300))
         T, Ti = (V / np.sqrt(w)).T, V * np.sqrt(w)  # x_new = T x
+        self.T = T
         self.layout = _layout(self.n, m, self.p, opts.feedthrough)
         self.unpack = unpacker(self.n, m, self.p, opts.feedthrough)
         self.theta0 = _pack({"A": T @ As @ Ti, "B": T @ Bs, "C": Cs @ Ti, "K": T @ Ks, "D": Ds}, self.layout)
@@ -484,7 +487,8 @@ def _finish(prob: _Problem, search: _Search) -> PemFit:
                   theta_names=theta_names(n, prob.m, p, prob.opts.feedthrough), covariance=0.5 * (cov + cov.T),
                   residuals=E * sy[None, :], x0=x0, unpack=prob.unpack, nfev=search.nfev,
                   iterations=search.iterations, message=search.message, notes=notes,
-                  budget_hit=search.budget_hit, evaluations=search.evaluations, passes=search.passes)
+                  budget_hit=search.budget_hit, evaluations=search.evaluations, passes=search.passes,
+                  state_transform=prob.T)
 
 
 def _radius(A: np.ndarray, cont: bool) -> float:

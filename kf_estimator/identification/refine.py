@@ -233,7 +233,8 @@ def _simulation(base: Fitted, disc: tuple, data: IOData, opts: PemOptions, noise
                    noise_variance=base.noise_variance)
         info["noise_model_evaluations"] = nfit.evaluations
         return Fitted(nfit.A, nfit.B, nfit.C, nfit.D, nfit.K, nfit.noise_variance, base.Ts, "simulation", method,
-                      nfit.residuals, nfit.x0, fit=nfit if keep else None, pem=info, notes=notes)
+                      nfit.residuals, nfit.x0, fit=_with_plant_covariance(nfit, fit) if keep else None,
+                      pem=info, notes=notes)
     # noise model of the simulation errors (from the same initial-state choice as the OE fit)
     ysim_model = _ss(G + (np.zeros((G[0].shape[0], data.p)), np.eye(data.p)), Ts)
     x0 = estimate_initial_state(ysim_model, data.u, data.y) if est_x0 else None
@@ -246,3 +247,23 @@ def _simulation(base: Fitted, disc: tuple, data: IOData, opts: PemOptions, noise
     return Fitted(*joined[:5], lam, Ts, "simulation", method, E, x0j,
                   fit=fit if keep else None, noise_order=nh, pem=info, notes=notes)
 
+
+
+def _with_plant_covariance(nfit: PemFit, oe: PemFit) -> PemFit:
+    """``nfit`` (K fitted with A, B, C, D held at the output-error fit ``oe``) carrying the
+    covariance of ``oe``'s plant parameters, mapped into ``nfit``'s state basis (K known)."""
+    T = nfit.state_transform
+    Ti = np.linalg.inv(T)
+    n, m, p = nfit.A.shape[0], nfit.B.shape[1], nfit.C.shape[0]
+    # row-major vec: vec(T A Ti) = (T kron Ti') vec(A), vec(T B) = (T kron I) vec(B), vec(C Ti) = (I kron Ti') vec(C)
+    blocks = {"A": np.kron(T, Ti.T), "B": np.kron(T, np.eye(m)), "C": np.kron(np.eye(p), Ti.T),
+              "K": np.zeros((n * p, n * p)), "D": np.eye(p * m)}
+    with_d = len(oe.theta) > n * (n + m + 2 * p)
+    sizes = [("A", n * n), ("B", n * m), ("C", p * n), ("K", n * p)] + ([("D", p * m)] if with_d else [])
+    M = np.zeros((len(oe.theta), len(oe.theta)))
+    i = 0
+    for name, size in sizes:
+        M[i:i + size, i:i + size] = blocks[name]
+        i += size
+    cov = M @ oe.covariance @ M.T
+    return replace(nfit, covariance=0.5 * (cov + cov.T))
