@@ -23,7 +23,6 @@ from ..errors import KfEstimatorError
 from .identify_data import is_bag
 from .identify_options import BJ_SEED_ORDERS, DEFAULT_MONTE_CARLO, METHODS, IdentifyOptions
 from .identify_run import run
-from .pem_ss import BUDGET_SECONDS as PEM_BUDGET_SECONDS
 
 try:  # optional, as in ssest
     from threadpoolctl import threadpool_limits
@@ -173,14 +172,15 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--initial-state", choices=("auto", "zero", "estimate"), default="auto",
                    help="ss only: initial state of the estimation record: estimated, zero, or auto (MATLAB's "
                         "'auto': estimated when it lowers the AIC, i.e. the record starts in motion). Default: auto")
-    g.add_argument("--focus", choices=("prediction", "simulation"), default="prediction",
+    g.add_argument("--focus", choices=("auto", "prediction", "simulation"), default="auto",
                    help="ss only: what the prediction-error refinement minimises (MATLAB ssestOptions Focus): "
-                        "one-step prediction errors, or simulation errors (K held at 0, the noise model K "
-                        "fitted afterwards with A, B, C, D held). Default: prediction")
-    g.add_argument("--pem-budget", type=_positive(float), default=PEM_BUDGET_SECONDS, metavar="SECONDS",
-                   help="ss only: wall-clock budget of the prediction-error search; when it is spent the best "
-                        f"parameters found are kept and the provenance says 'stopped at budget'. Default: "
-                        f"{PEM_BUDGET_SECONDS:g}")
+                        "one-step prediction errors, or simulation errors (K held at 0, then a separate noise "
+                        "model); auto: the order and the focus are chosen by cross-validation on held-out parts "
+                        "of the estimation data (simulation, 1-step and k-step fits). Default: auto")
+    g.add_argument("--pem-budget", type=_positive(float), default=None, metavar="SECONDS",
+                   help="ss only: wall-clock budget of each prediction-error search; when it is spent the best "
+                        "parameters found are kept and the provenance says 'stopped at budget' (the model then "
+                        "depends on the machine's load). Default: none, the search is bounded by iterations")
     g.add_argument("--no-pem", action="store_true",
                    help="ss only: keep the subspace estimate, skip the prediction-error refinement")
     g.add_argument("--orders", type=int, nargs="+", metavar="N",

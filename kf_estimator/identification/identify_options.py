@@ -10,7 +10,6 @@ from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 from .errors import IdentificationError
-from .pem_ss import BUDGET_SECONDS as PEM_BUDGET_SECONDS
 
 METHODS = ("ss", "arx", "armax", "oe", "bj", "grey")
 #: the order vector of each polynomial method, in MATLAB's order
@@ -47,8 +46,8 @@ class IdentifyOptions:
     horizon: tuple[int, int, int] | None = None
     feedthrough: bool = False
     initial_state: str = "auto"
-    focus: str = "prediction"
-    pem_budget: float = PEM_BUDGET_SECONDS
+    focus: str = "auto"
+    pem_budget: float | None = None
     no_pem: bool = False
     orders: list[int] | None = None
     structure: str | None = None
@@ -80,7 +79,8 @@ class IdentifyOptions:
             decimate=int(ns.decimate), detrend=bool(ns.detrend), list_topics=bool(ns.list_topics),
             method=ns.method, domain=ns.domain, order=ns.order,
             horizon=tuple(ns.horizon) if ns.horizon else None, feedthrough=bool(ns.feedthrough),
-            initial_state=ns.initial_state, focus=ns.focus, pem_budget=float(ns.pem_budget), no_pem=bool(ns.no_pem),
+            initial_state=ns.initial_state, focus=ns.focus,
+            pem_budget=None if ns.pem_budget is None else float(ns.pem_budget), no_pem=bool(ns.no_pem),
             orders=list(ns.orders) if ns.orders is not None else None, structure=ns.structure,
             structure_options=list(ns.structure_option or []), name=ns.name,
             k_step=int(ns.k_step), max_lag=int(ns.max_lag),

@@ -70,6 +70,7 @@ def build_summary(opts: IdentifyOptions, rec: Records, result: IdentResult, mode
         "n_states": model.n, "estimation_seconds": seconds, "k_step": checks.k,
         "orders_tried": result.criteria.get("orders"),
         "order_rule": result.criteria.get("order_rule"),
+        "candidates": result.criteria.get("candidates") or None,
         "fit": {"estimation": _fits(ce), "validation": _fits(cv)},
         "outputs": [{"name": n, "unit": u,
                      "estimation": {key: v[i] for key, v in _fits(ce).items()},

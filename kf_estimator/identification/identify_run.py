@@ -12,6 +12,7 @@ import numpy as np
 from ..errors import KfEstimatorError
 from ..model.model_file import save_model
 from ..model.statespace import StateSpaceModel
+from .candidates import format_candidates
 from .errors import IdentificationError
 from .identify_data import Records, load_records
 from .identify_estimate import chosen_order, estimate, named
@@ -156,5 +157,7 @@ def run(opts: IdentifyOptions, say: Progress) -> dict[str, Any]:
         say(f"writing the report to {opts.report}")
         summary["figures"] = write_figures(opts.report, rec, model, result, checks, extras, order, omega)
         write_summary(summary, opts.report)
+    if summary["candidates"]:
+        print(format_candidates(result.criteria))
     print_summary(summary, checks.ce, checks.cv, est.output_names, checks.k, checks.stab)
     return summary
