@@ -22,8 +22,8 @@ from .errors import IdentificationError
 from .greybox import greyest
 from .metrics import fit_energy_percent, fit_percent
 from .simulate import simulate
-from .validation import stability
 from .structures import shared_tf
+from .validation import stability
 
 SEED_DEN_ORDERS = (1, 2, 3, 4)
 SEED_NUM_ORDERS = ((0, 0), (0, 1), (0, 2), (0, 3))

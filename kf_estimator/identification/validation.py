@@ -16,7 +16,8 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
-from scipy.signal import coherence as _coherence, correlate, correlation_lags, welch
+from scipy.signal import coherence as _coherence
+from scipy.signal import correlate, correlation_lags, welch
 from scipy.stats import norm
 
 from ..data.dataset import IOData
