@@ -103,12 +103,25 @@ def test_bytes_that_are_not_plain_cdr_switch_to_rclpy_for_good():
     d = Decoder("std_msgs/msg/Float64", cls)
     raw = serialize_message(_populated("std_msgs/msg/Float64"))
     other = b"\x00\x07" + raw[2:]
-    try:
-        ref = deserialize_message(other, cls).data
-    except Exception as exc:   # rclpy may refuse it as well: then so does the decoder
-        with pytest.raises(type(exc)):
-            d(other)
-    else:
-        assert d(other).data == ref
+    ref = deserialize_message(other, cls).data
+    for _ in range(Decoder.SWITCH_AFTER - 1):   # rclpy reads each, the fast reader is kept for a while
+        assert d(other).data == ref and d.kind == "rosbags"
+    assert d(other).data == ref
     assert d.kind == "rclpy"
     assert type(d(raw)) is cls and d(raw).data == math.pi
+
+
+def test_malformed_bytes_raise_malformed_and_keep_the_fast_reader():
+    """Bytes neither reader can read (truncated, garbage) are refused one by one; the topic keeps
+    the fast reader for its well-formed messages."""
+    from kf_estimator.nodes.messages import Malformed
+
+    cls = import_type("sensor_msgs/msg/JointState")
+    d = Decoder("sensor_msgs/msg/JointState", cls)
+    assert d.kind == "rosbags"
+    raw = serialize_message(_populated("sensor_msgs/msg/JointState"))
+    for bad in [raw[:10], b"\x00\x01\x00\x00" + b"\xff" * 40, b""] * 10:
+        with pytest.raises(Malformed, match="no CDR sensor_msgs/msg/JointState"):
+            d(bad)
+    assert d.kind == "rosbags"
+    assert list(d(raw).velocity) == list(deserialize_message(raw, cls).velocity)

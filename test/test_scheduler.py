@@ -55,16 +55,29 @@ def test_late_message_is_reported_not_buffered():
     assert buf.push(T0 + 3 * P, MEASUREMENT, "on step 3") is Verdict.BUFFERED
 
 
-def test_time_jumps_both_directions():
+def test_a_gap_longer_than_jump_stops_the_release_and_regrid_starts_a_new_grid():
     buf = ReorderBuffer(P, window=10 * MS, jump=500 * MS)
     buf.push(T0, INPUT, 0)
-    buf.push(T0 + 100 * MS, INPUT, 1)
-    assert buf.push(T0 - 401 * MS, INPUT, "back") is Verdict.JUMP_BACK
-    assert buf.push(T0 + 601 * MS, INPUT, "fwd") is Verdict.JUMP_FORWARD
-    assert buf.push(T0 + 599 * MS, INPUT, "ok") is Verdict.BUFFERED
-    buf.restart()
-    assert buf.push(T0 - 10_000 * MS, INPUT, "new timeline") is Verdict.BUFFERED
-    assert buf.release(flush=True)[0].t == T0 - 10_000 * MS
+    buf.push(T0 + 5 * MS, INPUT, 1)
+    buf.push(T0 + 10_000 * MS, INPUT, "after the gap")
+    steps = buf.release(flush=True)                 # not 2,001 steps: the gap is not released step by step
+    assert [s.k for s in steps] == [0, 1] and buf.gap == T0 + 10_000 * MS and len(buf) == 1
+    buf.regrid()
+    rest = buf.release(flush=True)
+    assert [(s.k, s.t, [i.payload for i in s.items]) for s in rest] == [(0, T0 + 10_000 * MS, ["after the gap"])]
+    assert buf.gap is None
+
+
+def test_delivered_release_stops_at_the_lagging_topic():
+    buf = ReorderBuffer(P, window=20 * MS, jump=1000 * MS, topics=["/u", "/y"])
+    for k in range(10):
+        buf.push(T0 + k * P, INPUT, ("u", k), "/u")
+        if k < 9:
+            buf.push(T0 + k * P, MEASUREMENT, ("y", k), "/y")
+    assert [s.k for s in buf.release(delivered=True)] == list(range(9))    # step 9 waits for /y
+    assert buf.push(T0 + 9 * P, MEASUREMENT, ("y", 9), "/y") is Verdict.BUFFERED
+    assert [[i.payload for i in s.items] for s in buf.release(flush=True)] == [[("u", 9), ("y", 9)]]
+    assert [s.k for s in buf.release(delivered=True, silent=["/y"])] == []
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -174,18 +187,3 @@ def test_per_topic_watermark_makes_release_independent_of_cross_topic_skew():
         buf.push(stamp, rank, payload, "/u")
     assert buf.release() == []                      # /y has not delivered: everything waits
     assert [s.k for s in buf.release(silent=["/y"])] == list(range(9))
-
-
-def test_straggler_of_the_old_timeline_is_late_not_a_second_jump():
-    buf = ReorderBuffer(P, window=0, jump=1000 * MS, topics=["/u", "/y"])
-    for k in range(300):
-        buf.push(T0 + k * P, INPUT, k, "/u")
-        if k < 299:
-            buf.push(T0 + k * P, MEASUREMENT, k, "/y")
-    assert buf.push(T0, INPUT, "loop 2", "/u") is Verdict.JUMP_BACK
-    buf.release(flush=True)
-    buf.restart(straggling=True)
-    assert buf.push(T0, INPUT, "loop 2", "/u") is Verdict.BUFFERED
-    assert buf.push(T0 + 299 * P, MEASUREMENT, "loop 1 straggler", "/y") is Verdict.LATE
-    assert buf.push(T0, MEASUREMENT, "loop 2", "/y") is Verdict.BUFFERED      # /y follows
-    assert buf.push(T0 + 1500 * MS, MEASUREMENT, "now a jump", "/y") is Verdict.JUMP_FORWARD

@@ -131,6 +131,10 @@ def test_bag_looped_by_bag_player_resets_and_every_loop_is_predicted_right(ros_c
 
 
 def test_loop_boundary_straddled_by_two_topics_resets_once(ros_context, executor):
+    """Loop 2 starts on the torque topic before loop 1's last joint state arrives: one reset
+    (confirmed by the torque topic's second message of loop 2), the joint state still belongs
+    to loop 1's timeline (its own topic has not jumped yet) and is used there; both loops are
+    the core's predictions."""
     N = 300
     u, y, _ = simulate_linsys2(N, seed=34)
     h = Harness(ros_context, executor, KalmanNode)
@@ -147,9 +151,12 @@ def test_loop_boundary_straddled_by_two_topics_resets_once(ros_context, executor
     spin_for(executor, 0.2)
     c = h.node.counters
     try:
-        assert c.time_jumps == 1 and c.late == 1, h.node.summary()
+        assert c.time_jumps == 1 and c.resets == 1 and c.late == 0 and c.processed == 4 * N, h.node.summary()
+        assert spin_until(executor, lambda: len(h.out["predicted"]) == 2 * N, 10.0), len(h.out["predicted"])
         loops = segments(h.out["predicted"])
-        np.testing.assert_allclose([v for _, v in loops[-1]], core(u, y), rtol=0, atol=1e-12)
+        assert len(loops) == 2
+        for loop in loops:
+            np.testing.assert_allclose([v for _, v in loop], core(u, y), rtol=0, atol=1e-12)
     finally:
         h.close()
 

@@ -72,19 +72,22 @@ from ..model.model_file import ModelFileError, load_model
 from ..model.statespace import StateSpaceModel
 from ..share import share_path
 from .common_params import COMMON, check_common
-from .diagnostics import Counters, NISWindow, RateMeter, StatusReport, StepTimer, status_values, summary_line
+from .diagnostics import Counters, NISWindow, RateMeter, StatusReport, StepTimer, silence, status_values, summary_line
 from .errors import StartupError
-from .intake import Arrivals, Payload, Rejected, TopicGroup, read_message, subscribe, topic_groups, type_mismatches
+from .messages import Malformed
+from .intake import (Arrivals, NameClash, Payload, Rejected, TopicGroup, read_message, subscribe, topic_groups,
+                     type_mismatches)
 from .outputs import StepOutputs, diagnostic_array
 from .params import ParameterError, ParamSpec, declare, matrix_param, unknown_names, validate_all, with_defaults
-from .scheduler import INPUT, MEASUREMENT, InputHold, ReorderBuffer, SensorWatch, Step, Verdict, seconds_to_ns
-from .transport import input_qos, output_qos
+from .ordering import DataOrdering
+from .scheduler import InputHold, ReorderBuffer, SensorWatch, Step, seconds_to_ns
+from .timelines import Timelines
+from .transport import input_qos, output_qos, service_qos
 
 _monotonic, _perf_counter_ns = time.monotonic, time.perf_counter_ns   # looked up once (per message / step)
-_BUFFERED = Verdict.BUFFERED   # a module constant: on_message runs per message
 
 
-class EstimatorNode(Node):
+class EstimatorNode(DataOrdering, Node):
     """ROS 2 node running one :class:`~kf_estimator.estimators.base.Estimator` (module docstring)."""
 
     NODE_NAME: ClassVar[str] = "estimator_node"
@@ -135,6 +138,9 @@ class EstimatorNode(Node):
         self.output_channels = self._channels("outputs", v["outputs"], self.model.p, "outputs")
         self.estimator = self._make_estimator()
         self.period_ns = seconds_to_ns(self.estimator.Ts)
+        if self.period_ns < 1:
+            raise StartupError(f"prediction period {self.estimator.Ts:g} s is below the 1 ns resolution of the "
+                               "stamps (parameter 'prediction_period' or the model's Ts)")
         self.every = int(v["correction_every"])
         self.horizon = int(v["horizon"])
         self.groups = topic_groups(self.input_channels, self.output_channels, v["topic_types"] or [])
@@ -147,6 +153,7 @@ class EstimatorNode(Node):
         self.hold = InputHold(self.model.m)
         self.buffer = ReorderBuffer(self.period_ns, seconds_to_ns(v["reorder_window"]),
                                     seconds_to_ns(v["time_jump_threshold"]), topics=list(self.groups))
+        self.timelines = Timelines(list(self.groups), self.buffer.jump)
         self.arrivals = Arrivals(list(self.groups), v["flush_timeout"])
         self.guard = NISGuard()
         self.gate = MahalanobisGate(v["mahalanobis_gate"]) if v["mahalanobis_gate"] > 0 else None
@@ -160,13 +167,15 @@ class EstimatorNode(Node):
         self._pending_y = np.full(self.model.p, np.nan)
         self._p = self.model.p
         self._lock = threading.RLock()
+        self._started = _monotonic()
 
         self._make_publishers()
         qos_in = input_qos(v["qos"], v["qos_depth"])
         self.input_subscriptions = [subscribe(self, g, qos_in, self._on_raw, self._on_incompatible_qos)
                                     for g in self.groups.values()]
-        self.create_service(Trigger, "~/reset", self._on_reset)
-        self.create_timer(v["diagnostics_period"], self.publish_diagnostics)
+        self.create_service(Trigger, "~/reset", self._on_reset, qos_profile=service_qos())
+        self.create_timer(v["diagnostics_period"], lambda: self._guarded("diagnostics", self.publish_diagnostics))
+        self.name_clash = NameClash(self)
         if self._timer_mode:
             self.create_timer(self.estimator.Ts, lambda: self._guarded("timer", self._on_tick))
         elif v["flush_timeout"] > 0:
@@ -261,9 +270,19 @@ class EstimatorNode(Node):
                                 throttle_duration_sec=5.0)
 
     def _on_raw(self, group: TopicGroup, raw: bytes) -> None:
-        """The subscription callback: decode the CDR bytes, then :meth:`on_message` (guarded)."""
+        """The subscription callback: decode the CDR bytes, then :meth:`on_message` (guarded);
+        bytes that are no message of the topic's type are received and rejected (``malformed``)."""
         try:
-            self.on_message(group, group.decoder(raw))
+            try:
+                msg = group.decoder(raw)
+            except Malformed as exc:
+                with self._lock:
+                    self.counters.received += 1
+                    self.arrivals.arrived(group.topic, _monotonic())
+                    self.counters.reject("malformed")
+                self._warn(f"{group.topic}: message rejected: {exc}")
+                return
+            self.on_message(group, msg)
         except Exception as exc:
             self._callback_error(group.topic, exc)
 
@@ -307,62 +326,20 @@ class EstimatorNode(Node):
             else:
                 self._buffer(stamp, payload)
 
-    def _buffer(self, stamp: int, payload: Payload) -> None:
-        rank = INPUT if payload.inputs else MEASUREMENT
-        topic = payload.group.topic
-        arrivals = self.arrivals
-        verdict = self.buffer.push(stamp, rank, payload, topic)
-        if verdict is _BUFFERED:   # the common path
-            steps = self.buffer.release(silent=arrivals.silent(arrivals.last))
-            if steps:
-                self._run(steps)
-            return
-        if verdict is Verdict.JUMP_BACK or verdict is Verdict.JUMP_FORWARD:
-            newest = self.buffer.newest
-            self.get_logger().warning(
-                f"time jump {'backward' if verdict is Verdict.JUMP_BACK else 'forward'}: "
-                f"{topic} stamp {stamp * 1e-9:.6f} s after {newest * 1e-9:.6f} s; resetting the estimator")
-            self.counters.time_jumps += 1
-            self.restart(straggling=verdict is Verdict.JUMP_BACK)
-            arrivals.new_timeline(arrivals.last)
-            verdict = self.buffer.push(stamp, rank, payload, topic)
-        if verdict is Verdict.LATE:
-            self.counters.late += 1
-            done = self.buffer.last_time
-            self._warn(f"{topic}: late message (stamp {stamp * 1e-9:.6f} s, " + (
-                f"already processed up to {done * 1e-9:.6f} s); increase reorder_window" if done is not None else
-                "from before the last backward time jump)"))
-            return
-        self._run(self.buffer.release(silent=arrivals.silent(arrivals.last)))
-
-    def _on_idle_check(self) -> None:
-        """Flush the reorder buffer after ``flush_timeout`` s without a message. A check that runs
-        late (the executor itself was stalled) only re-arms: queued messages go first."""
-        now = time.monotonic()
-        stalled = now - self._last_idle_check > 2 * self._idle_interval
-        self._last_idle_check = now
-        with self._lock:
-            if stalled or not len(self.buffer):
-                return
-            if now - self.arrivals.last >= self.values["flush_timeout"]:
-                self._run(self.buffer.release(flush=True))
-            else:
-                silent = self.arrivals.silent(now)
-                if silent:
-                    self._run(self.buffer.release(silent=silent))
-
-    def flush(self) -> None:
-        """Process everything in the reorder buffer now (data mode)."""
-        with self._lock:
-            self._run(self.buffer.release(flush=True))
-
-    def restart(self, straggling: bool = False) -> None:
+    def restart(self, timelines: bool = True) -> None:
         """Flush, then reset the estimator, the input hold, the sensor watch and the grid (counted);
-        ``straggling``: after a backward time jump (see :meth:`ReorderBuffer.restart`)."""
+        ``timelines``: also start new topic timelines (False: a confirmed time jump already did)."""
         with self._lock:
-            self._run(self.buffer.release(flush=True))
-            self.buffer.restart(straggling=straggling)
+            self._release(flush=True)
+            self.buffer.restart()
+            if timelines:
+                self.timelines.restart()
             self.arrivals.new_timeline(None)
+            self._reset_state()
+
+    def _reset_state(self) -> None:
+        """Reset the estimator, its guards, the input hold, the sensor watch and the step counters (counted)."""
+        with self._lock:
             self.guard.clear()
             if self.gate is not None:
                 self.gate.clear()
@@ -376,7 +353,14 @@ class EstimatorNode(Node):
             self.counters.resets += 1
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        self.restart()
+        """``~/reset``: always answered (a callback that raised would leave the caller waiting)."""
+        try:
+            self.restart()
+        except Exception as exc:
+            self._callback_error("~/reset", exc)
+            response.success = False
+            response.message = f"reset failed: {exc!r}"
+            return response
         response.success = True
         response.message = f"estimator reset ({self.counters.resets} resets so far)"
         return response
@@ -473,8 +457,15 @@ class EstimatorNode(Node):
     # -- diagnostics -----------------------------------------------------------------------
     def diagnostic_values(self) -> dict[str, str]:
         """The key/values of the /diagnostics status (also used by tests and the exit summary)."""
+        self.counters.long_frame_ids = sum(g.long_frame_ids for g in self.groups.values())
         return status_values(self.counters, self.timer, self.rate, self.nis, self.estimator.health,
-                             len(self.buffer), self.period_ns, self.timed_out)
+                             len(self.buffer) + len(self.timelines), self.period_ns, self.timed_out,
+                             [t for t, _ in self.silence()])
+
+    def silence(self) -> list[tuple[str, float | None]]:
+        """(topic, s since its last message or None: never) of the input topics without a message
+        for ``sensor_timeout`` s of steady-clock time (since the node started, for one that never delivered)."""
+        return silence(self.arrivals.of, list(self.groups), _monotonic(), self._started, self.values["sensor_timeout"])
 
     def publish_diagnostics(self) -> None:
         """Publish one DiagnosticArray on /diagnostics."""
@@ -482,7 +473,8 @@ class EstimatorNode(Node):
         with self._lock:
             values = self.diagnostic_values()
             problems = self.report.problems(values, self.nis, mismatches, self.qos_events, self.timed_out,
-                                            self.gate.max_consecutive if self.gate else 0)
+                                            self.gate.max_consecutive if self.gate else 0, self.silence(),
+                                            len(self.groups), self.timelines.skew, self.name_clash.notes())
         self.pub_diag.publish(diagnostic_array(f"{self.get_fully_qualified_name()}: estimator", self.model.name,
                                                values, problems, self.get_clock().now().to_msg()))
 

@@ -4,10 +4,13 @@ Every received message ends in exactly one bucket::
 
     received == processed + late + sum(rejected.values()) + buffered
 
-``rejected`` is keyed by reason: ``non_finite`` (every channel value of the message NaN/Inf),
-``missing_field`` (a field absent or a sequence too short), ``bad_stamp`` (zero stamp),
-``bad_length`` (a sensor_msgs/JointState whose non-empty name/position/velocity/effort
-arrays differ in length).
+``buffered`` counts the messages in the reorder buffer and those held for the confirmation
+of a time jump. ``rejected`` is keyed by reason: ``non_finite`` (every channel value of the
+message NaN/Inf), ``missing_field`` (a field absent or a sequence too short), ``bad_stamp``
+(zero, negative or nanosec >= 1e9, near zero while the timeline is far from it, or a lone
+jump its topic did not confirm), ``bad_length`` (a sensor_msgs/JointState whose non-empty
+name/position/velocity/effort arrays differ in length), ``malformed`` (bytes that are no
+message of the topic's type).
 """
 from __future__ import annotations
 
@@ -20,7 +23,7 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from scipy.stats import chi2
 
-REJECT_REASONS = ("non_finite", "missing_field", "bad_stamp", "bad_length")
+REJECT_REASONS = ("non_finite", "missing_field", "bad_stamp", "bad_length", "malformed")
 _monotonic = time.monotonic
 
 
@@ -36,6 +39,8 @@ class Counters:
     superseded: int = 0            # measurements replaced by a newer one on the same step
     unused_measurements: int = 0   # measurements on steps where no correction was due
     time_jumps: int = 0
+    topic_skew: int = 0            # episodes of one topic's stamps running more than time_jump_threshold ahead
+    long_frame_ids: int = 0        # input frame_ids too long to copy into the outputs
     resets: int = 0                # estimator resets (time jumps + ~/reset calls)
     steps: int = 0
     corrections: int = 0
@@ -86,13 +91,18 @@ class RateMeter:
             times.popleft()
 
     def rate(self) -> float:
-        """Achieved steps per second (0 if fewer than two steps in the window)."""
+        """Achieved steps per second (0 if fewer than two steps in the window, or if they all
+        fell on one tick of the steady clock: no interval to divide by)."""
         now = time.monotonic()
         while self.times and now - self.times[0] > self.window:
             self.times.popleft()
-        if len(self.times) < 2:
-            return 0.0
-        return (len(self.times) - 1) / max(self.times[-1] - self.times[0], 1e-9)
+        span = self.times[-1] - self.times[0] if len(self.times) >= 2 else 0.0
+        return (len(self.times) - 1) / span if span > 0.0 else 0.0
+
+
+def rate_hz(period_ns: int) -> float:
+    """1 / period in Hz; inf for a period of 0 ns (a period shorter than the ns resolution)."""
+    return 1e9 / period_ns if period_ns > 0 else math.inf
 
 
 class NISWindow:
@@ -130,12 +140,12 @@ class NISWindow:
 
 #: the keys of the one-line accounting printed at exit (:func:`summary_line`)
 SUMMARY_KEYS = ("received", "processed", "late", "rejected", "rejected_non_finite", "rejected_missing_field",
-                "rejected_bad_stamp", "rejected_bad_length", "buffered", "steps", "corrections", "time_jumps",
-                "resets")
+                "rejected_bad_stamp", "rejected_bad_length", "rejected_malformed", "buffered", "steps", "corrections",
+                "time_jumps", "resets")
 
 
 def status_values(c: Counters, timer: StepTimer, rate: RateMeter, nis: NISWindow, health: Any, buffered: int,
-                  period_ns: int, timed_out: Sequence[str]) -> dict[str, str]:
+                  period_ns: int, timed_out: Sequence[str], silent: Sequence[str] = ()) -> dict[str, str]:
     """The key/values of a node's /diagnostics status, as strings.
 
     Parameters
@@ -151,6 +161,8 @@ def status_values(c: Counters, timer: StepTimer, rate: RateMeter, nis: NISWindow
         Prediction period (ns).
     timed_out
         Topics whose sensor timed out.
+    silent
+        Input topics without a message for sensor_timeout s of steady-clock time (:func:`silence`).
     """
     mean_us, max_us = timer.summary()
     nis_mean, low, high, m = nis.summary()
@@ -160,15 +172,16 @@ def status_values(c: Counters, timer: StepTimer, rate: RateMeter, nis: NISWindow
         "buffered": buffered, "non_finite_values": c.non_finite_values,
         "non_finite_measurements": health.nonfinite_measurements, "non_finite_inputs": health.nonfinite_inputs,
         "superseded": c.superseded, "unused_measurements": c.unused_measurements,
-        "time_jumps": c.time_jumps, "resets": c.resets + health.resets, "steps": c.steps,
+        "time_jumps": c.time_jumps, "topic_skew": c.topic_skew, "long_frame_ids": c.long_frame_ids,
+        "resets": c.resets + health.resets, "steps": c.steps,
         "callback_errors": c.callback_errors, "publish_errors": c.publish_errors,
         "divergence_resets": health.extra.get("nis_resets", 0), "incompatible_qos": c.incompatible_qos,
         "gated": health.gated, "gate_resets": health.extra.get("gate_resets", 0),
         "corrections": c.corrections, "achieved_rate_hz": f"{rate.rate():.3f}",
-        "prediction_rate_hz": f"{1e9 / period_ns:.3f}",
+        "prediction_rate_hz": f"{rate_hz(period_ns):.3f}",
         "compute_time_mean_us": f"{mean_us:.1f}", "compute_time_max_us": f"{max_us:.1f}",
         "nis_mean": f"{nis_mean:.4g}", "nis_band_low": f"{low:.4g}", "nis_band_high": f"{high:.4g}",
-        "nis_window": m, "sensor_timeout": ",".join(timed_out) or "none",
+        "nis_window": m, "sensor_timeout": ",".join(timed_out) or "none", "silent": ",".join(silent) or "none",
     }
     return {k: str(val) for k, val in out.items()}
 
@@ -193,7 +206,9 @@ class StatusReport:
         return max(grown, 0)
 
     def problems(self, values: Mapping[str, str], nis: NISWindow, type_mismatches: Sequence[str],
-                 qos_events: Mapping[str, str], timed_out: Sequence[str], gate_run: int) -> list[str]:
+                 qos_events: Mapping[str, str], timed_out: Sequence[str], gate_run: int,
+                 silence: Sequence[tuple[str, float | None]] = (), topics: int = 0,
+                 skew: tuple[str, str, int] | None = None, notes: Sequence[str] = ()) -> list[str]:
         """One text per problem of this status.
 
         Parameters
@@ -210,8 +225,26 @@ class StatusReport:
             Topics whose sensor timed out.
         gate_run
             Corrections in a row the Mahalanobis gate rejects everything before it resets (0: no gate).
+        silence
+            (topic, s since its last message, None: never) of the silent input topics (:func:`silence`).
+        topics
+            The number of input topics (all of them silent: "no input").
+        skew
+            (leading topic, lagging topic, lead ns) of a standing topic skew, or None.
+        notes
+            Other standing problems, named as they are (e.g. another node with the same name).
         """
-        out = list(type_mismatches)
+        out = list(notes) + list(type_mismatches)
+        if silence:
+            named = ", ".join(f"{t} ({'never' if age is None else f'{age:.1f} s'})" for t, age in silence)
+            if len(silence) >= topics:
+                out.append(("no input: nothing received yet on " if all(a is None for _, a in silence) else
+                            "no input: every input topic is silent: ") + named)
+            else:
+                out.append(f"silent input topic(s): {named}")
+        if skew is not None:
+            lead, lag, ahead = skew
+            out.append(f"topic skew: {lead} runs {ahead * 1e-9:.3f} s of stamp time ahead of {lag}")
         for topic, kind in sorted(qos_events.items()):
             out.append(f"incompatible QoS on {topic} (policy {kind}): a publisher's messages never arrive")
         if n := self.since_report("divergence_resets", values):
@@ -220,6 +253,9 @@ class StatusReport:
         if n := self.since_report("publish_errors", values):
             out.append(f"{n} output message(s) refused by the middleware since the last report "
                        f"(a subscriber not keeping up with a reliable keep-all history)")
+        if n := self.since_report("long_frame_ids", values):
+            out.append(f"{n} input frame_id(s) longer than the bound not copied into the outputs since the "
+                       "last report")
         if n := self.since_report("gate_resets", values):
             out.append(f"lost: the Mahalanobis gate rejected every measurement for {gate_run} corrections "
                        f"in a row; filter reset {n} time(s) since the last report")
@@ -230,3 +266,16 @@ class StatusReport:
             out.append(f"NIS mean {nis_mean:.3g} outside the {100 * (1 - nis.alpha):g}% chi-square band "
                        f"[{low:.3g}, {high:.3g}]")
         return out
+
+
+def silence(last: Mapping[str, float], topics: Sequence[str], now: float, since: float,
+            timeout: float) -> list[tuple[str, float | None]]:
+    """(topic, s since its last message, None: never) of the ``topics`` without a message for
+    more than ``timeout`` s at steady-clock time ``now``; ``last``: topic -> steady-clock time of
+    its last message; a topic that never delivered counts from ``since`` (the node's start)."""
+    out: list[tuple[str, float | None]] = []
+    for t in topics:
+        at = last.get(t)
+        if now - (since if at is None else at) > timeout:
+            out.append((t, None if at is None else now - at))
+    return out

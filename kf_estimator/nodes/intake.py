@@ -16,6 +16,8 @@ from ..data.channels import Channel, ChannelError
 from . import messages
 from .errors import StartupError
 
+#: the longest frame_id (characters) a node copies from an input message into its outputs
+MAX_FRAME_ID = 256
 
 @dataclass
 class TopicGroup:
@@ -30,6 +32,7 @@ class TopicGroup:
     frame_id: str = ""
     readers: dict[Channel, messages.ChannelReader] = field(default_factory=dict)
     decoder: messages.Decoder | None = None   # the subscription's CDR bytes -> message
+    long_frame_ids: int = 0                   # frame_ids longer than MAX_FRAME_ID, not copied
 
     def __post_init__(self) -> None:
         self.joint_state = self.type_name == "sensor_msgs/msg/JointState"   # array lengths to check
@@ -106,8 +109,10 @@ def read_message(group: TopicGroup, msg: Any, clock_ns: Callable[[], int]) -> tu
 
     An unstamped type takes ``clock_ns()`` (the node clock on arrival). The non-finite values of
     a message with some finite ones are dropped; raises :class:`Rejected` (reasons
-    ``bad_length``, ``missing_field``, ``non_finite``, ``bad_stamp``) when it cannot be used.
-    The group learns the frame_id of the first stamped message.
+    ``bad_length``, ``missing_field``, ``non_finite``, ``bad_stamp``: zero, negative or
+    nanosec >= 1e9) when it cannot be used. The group learns the frame_id of the first stamped
+    message whose frame_id has at most MAX_FRAME_ID characters (longer ones are counted in
+    ``group.long_frame_ids``, the message is used).
     """
     if group.joint_state:
         bad = messages.length_mismatch(msg)
@@ -132,13 +137,20 @@ def read_message(group: TopicGroup, msg: Any, clock_ns: Callable[[], int]) -> tu
         outs = [(i, x) for i, x in outs if isfinite(x)]
     if group.stamped:   # the type has a header (has_header at start-up)
         t = msg.header.stamp
-        stamp = t.sec * 1_000_000_000 + t.nanosec
+        nanosec = t.nanosec
+        if nanosec >= 1_000_000_000:
+            raise Rejected("bad_stamp", f"header stamp nanosec {nanosec} is not below 1e9")
+        stamp = t.sec * 1_000_000_000 + nanosec
     else:
         stamp = clock_ns()
     if stamp is None or stamp <= 0:
         raise Rejected("bad_stamp", f"header stamp {stamp} ns is not set")
     if group.stamped and not group.frame_id:
-        group.frame_id = msg.header.frame_id
+        frame = msg.header.frame_id
+        if len(frame) <= MAX_FRAME_ID:
+            group.frame_id = frame
+        else:
+            group.long_frame_ids += 1
     return stamp, _new_payload(Payload, (group, ins, outs)), n_bad
 
 
@@ -212,3 +224,41 @@ def type_mismatches(node: Any, groups: Sequence[TopicGroup]) -> list[str]:
         if others:
             out.append(f"{group.topic} is published as {', '.join(others)}, expected {group.type_name}")
     return out
+
+
+class NameClash:
+    """Another node with the fully qualified name of ``node`` in the graph (two nodes publishing
+    the same outputs): looked for by a timer at CHECK_EVERY s until CHECK_FOR s after start-up
+    (discovery takes a moment; start-up does not wait), warned once and named on /diagnostics."""
+
+    CHECK_EVERY = 0.5
+    CHECK_FOR = 3.0
+
+    def __init__(self, node: Any) -> None:
+        self._node = node
+        self.others = 0
+        self._checks = int(self.CHECK_FOR / self.CHECK_EVERY)
+        self._timer = node.create_timer(self.CHECK_EVERY, self.check)
+
+    def check(self) -> None:
+        """One look at the graph (the timer's callback; cancelled after the last)."""
+        node = self._node
+        try:
+            me = (node.get_name(), node.get_namespace())
+            found = sum(1 for entry in node.get_node_names_and_namespaces() if tuple(entry) == me) - 1
+        except Exception:   # the context is shutting down
+            found = 0
+        self._checks -= 1
+        if found > 0 and not self.others:
+            node.get_logger().warning(
+                f"{found} other node(s) named {node.get_fully_qualified_name()} in the graph: their outputs and "
+                "this node's go to the same topics; give each node its own name (--ros-args -r __node:=NAME)")
+        self.others = max(self.others, found)
+        if self.others or self._checks <= 0:
+            self._timer.cancel()
+
+    def notes(self) -> list[str]:
+        """The standing problem for /diagnostics, if any."""
+        if not self.others:
+            return []
+        return [f"{self.others} other node(s) named {self._node.get_fully_qualified_name()} in the graph"]

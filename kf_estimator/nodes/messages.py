@@ -164,6 +164,10 @@ def _rosbags_layout(store: Any, node: tuple) -> Any:
     raise ValueError(f"field kind {name}")
 
 
+class Malformed(Exception):
+    """Bytes that neither CDR reader can read as a message of the topic's type."""
+
+
 class Decoder:
     """CDR bytes of one topic type -> the message the node reads (``__call__``).
 
@@ -172,15 +176,19 @@ class Decoder:
     else rclpy's ``deserialize_message``, which builds the message through a Python constructor
     per nested message and costs about three times as much (~25-60 us for a JointState or an
     Imu). The node reads both alike (same field names, :mod:`kf_estimator.data.channels`). Bytes
-    rosbags cannot read (another encapsulation, e.g. XCDR2 from some middleware) switch the
-    decoder to rclpy's for good (:attr:`kind` says which one runs)."""
+    rosbags cannot read go to rclpy's reader; bytes neither reads raise :class:`Malformed` and
+    change nothing. SWITCH_AFTER messages in a row that only rclpy reads (another
+    encapsulation, e.g. XCDR2 from some middleware) switch the decoder to rclpy's for good
+    (:attr:`kind` says which one runs)."""
 
-    __slots__ = ("type_name", "cls", "kind", "_rosbags")
+    SWITCH_AFTER = 8
+    __slots__ = ("type_name", "cls", "kind", "_rosbags", "_misses")
 
     def __init__(self, type_name: str, cls: type, rosbags: bool = True) -> None:
         """``rosbags=False``: rclpy's deserialisation whatever the layouts."""
         self.type_name, self.cls = type_name, cls
         self._rosbags: Any = None
+        self._misses = 0   # messages in a row that rosbags could not read and rclpy could
         same = False
         if rosbags:
             try:
@@ -194,12 +202,23 @@ class Decoder:
         self.kind = "rosbags" if same else "rclpy"
 
     def __call__(self, raw: bytes) -> Any:
-        if self._rosbags is not None:
+        fast = self._rosbags
+        if fast is not None:
             try:
-                return self._rosbags(raw)
-            except Exception:   # bytes rosbags does not read (ValueError, struct.error): rclpy from now on
+                msg = fast(raw)
+                self._misses = 0
+                return msg
+            except Exception:   # bytes rosbags does not read (ValueError, struct.error, SerdeError)
+                pass
+        try:
+            msg = deserialize_message(raw, self.cls)
+        except Exception as exc:   # rclpy's RMWError: no message of this type
+            raise Malformed(f"{len(raw)} bytes are no CDR {self.type_name} ({str(exc).splitlines()[0]})") from None
+        if fast is not None:
+            self._misses += 1
+            if self._misses >= self.SWITCH_AFTER:
                 self._rosbags, self.kind = None, "rclpy"
-        return deserialize_message(raw, self.cls)
+        return msg
 
 
 def parse_topic_types(entries: Sequence[str]) -> dict[str, str]:

@@ -12,15 +12,14 @@ Data mode (what the node does with header stamps; all times are integer nanoseco
     release     every step k with t_k + period - period // 2 <= watermark (no message that is
                 not late can still fall on it), in order; steps without messages are released
                 too (predict-only); ``flush`` releases everything buffered
+    gap         no buffered message for more than ``jump`` past the last released step: the
+                release stops there and :attr:`ReorderBuffer.gap` is set, so that the caller
+                resets and calls :meth:`ReorderBuffer.regrid` instead of releasing the empty
+                steps of the gap one by one
     late        a message whose step is <= the last released step (counted, never used)
-    time jump   a stamp more than ``jump`` before the newest stamp (backward: looping bag,
-                restarted clock) or more than ``jump`` after it (forward): the caller flushes,
-                resets the estimator and calls :meth:`ReorderBuffer.restart` (``straggling=True``
-                after a backward jump)
-    straggler   after a backward jump, the other topics are remembered with their newest stamp
-                of the old timeline until they follow (deliver a stamp that is no jump); a
-                message of such a topic that would be a forward jump but lies within ``jump`` of
-                its topic's old newest stamp is a straggler of the old timeline: LATE, not a jump
+
+Time jumps (a topic's stamps going back or forward by more than ``jump``) are judged per topic
+before a message reaches the buffer: :mod:`kf_estimator.nodes.timelines`.
 
 Because each topic is delivered in order (one DDS writer per topic), the watermark rule makes
 the released steps independent of the relative delay between topics: the same stamps give the
@@ -53,13 +52,11 @@ class Verdict(Enum):
 
     BUFFERED = "buffered"
     LATE = "late"
-    JUMP_BACK = "jump_back"
-    JUMP_FORWARD = "jump_forward"
 
 
 # the members as module constants: push() runs once per message, and an attribute lookup on the Enum
 # class costs more than a global
-_BUFFERED, _LATE, _JUMP_BACK, _JUMP_FORWARD = Verdict.BUFFERED, Verdict.LATE, Verdict.JUMP_BACK, Verdict.JUMP_FORWARD
+_BUFFERED, _LATE = Verdict.BUFFERED, Verdict.LATE
 _heappush = heapq.heappush
 
 
@@ -111,9 +108,10 @@ class Grid:
 class ReorderBuffer:
     """Bounded reorder buffer releasing grid steps in stamp order (see module docstring).
 
-    ``period``, ``window`` and ``jump`` are ns; ``capacity`` bounds the number of buffered
-    items (the oldest steps are released early when it is exceeded); ``topics``: the
-    subscribed topics whose per-topic watermark gates the release (None: one watermark).
+    ``period``, ``window`` and ``jump`` (the largest gap of empty steps released) are ns;
+    ``capacity`` bounds the number of buffered items (the oldest steps are released early when
+    it is exceeded); ``topics``: the subscribed topics whose per-topic watermark gates the
+    release (None: one watermark).
     """
 
     def __init__(self, period: int, window: int, jump: int, capacity: int = 100_000,
@@ -128,25 +126,22 @@ class ReorderBuffer:
         self.capacity = int(capacity)
         self.topics: tuple[str, ...] = tuple(topics) if topics is not None else (ALL,)
         self._seq = itertools.count()
-        self.stragglers: dict[str, int] = {}
         self.restart()
 
-    def restart(self, straggling: bool = False) -> None:
-        """Forget everything (new timeline): no grid, nothing buffered, nothing released.
-
-        ``straggling`` (after a backward jump): remember every topic's newest stamp so that its
-        old-timeline messages still in flight are LATE instead of forward jumps (module docstring).
-        """
-        if straggling:
-            self.stragglers = dict(getattr(self, "newest_of", {}))
-        else:
-            self.stragglers = {}
+    def restart(self) -> None:
+        """Forget everything (new timeline): no grid, nothing buffered, nothing released."""
         self._heap: list[Item] = []
-        self.grid: Grid | None = None
         self.newest: int | None = None
         self.newest_of: dict[str, int] = {}
+        self.regrid()
+
+    def regrid(self) -> None:
+        """Drop the grid and what was released, keep what is buffered (after a :attr:`gap`): the
+        next release anchors a new grid at the earliest buffered stamp."""
+        self.grid: Grid | None = None
         self.last_k: int | None = None
         self._open_from: int | None = None   # smallest stamp not on a released step (None: none released)
+        self.gap: int | None = None          # the stamp after a gap the last release stopped at
 
     def __len__(self) -> int:
         return len(self._heap)
@@ -163,18 +158,6 @@ class ReorderBuffer:
         stamp = int(stamp)
         topic = ALL if topic is None else topic
         newest = self.newest
-        if newest is not None:
-            jump = self.jump
-            if stamp < newest - jump:
-                return _JUMP_BACK
-            if stamp > newest + jump:
-                old = self.stragglers.get(topic)
-                if old is not None and abs(stamp - old) <= jump:
-                    self.stragglers[topic] = max(old, stamp)
-                    return _LATE
-                return _JUMP_FORWARD
-        if self.stragglers:
-            self.stragglers.pop(topic, None)    # the topic follows the current timeline
         open_from = self._open_from
         if open_from is not None and stamp < open_from:   # step_of(stamp) <= last_k
             return _LATE
@@ -206,10 +189,14 @@ class ReorderBuffer:
                 low = stamp
         return (self.newest if low is None else low) - self.window
 
-    def release(self, flush: bool = False, silent: Iterable[str] = ()) -> list[Step]:
-        """Steps that are complete (all buffered ones when ``flush``), oldest first; topics in
-        ``silent`` do not hold steps back."""
+    def release(self, flush: bool = False, silent: Iterable[str] = (), delivered: bool = False) -> list[Step]:
+        """Steps that are complete, oldest first; topics in ``silent`` do not hold steps back.
+
+        ``flush``: every buffered step; ``delivered``: the steps up to the one of the smallest
+        newest stamp over the topics not in ``silent`` that delivered in this timeline (at the end
+        of data: what every topic still delivering has delivered, no window)."""
         heap = self._heap
+        self.gap = None
         if not heap:
             return []
         grid = self.grid or Grid(heap[0][0], self.period)  # anchored at the first real release
@@ -218,6 +205,10 @@ class ReorderBuffer:
         half = period // 2
         if flush:
             last = (self.newest - t0 + half) // period                 # grid.step_of(newest)
+        elif delivered:
+            quiet = set(silent)
+            stamps = [s for t, s in self.newest_of.items() if t not in quiet]
+            last = (min(stamps) - t0 + half) // period if stamps else -1
         else:
             mark = self.watermark(silent)
             last = -1 if mark is None else (mark - t0 + half) // period - 1   # grid.last_closed(mark)
@@ -229,15 +220,22 @@ class ReorderBuffer:
         self.grid = grid
         pop = heapq.heappop
         end = t0 + first * period - half   # stamps below end fall on steps < first
+        gap = self.jump
         steps: list[Step] = []
-        for k in range(first, last + 1):
+        k = first - 1
+        while k < last:
+            if heap and heap[0][0] - end > gap:    # a gap of more than jump without a message
+                self.gap = heap[0][0]
+                break
+            k += 1
             end += period                          # step_of(stamp) <= k  <=>  stamp < end
             items: list[Item] = []
             while heap and heap[0][0] < end:
                 items.append(pop(heap))
             steps.append(Step(k, t0 + k * period, items))
-        self.last_k = last
-        self._open_from = end
+        if k >= first:
+            self.last_k = k
+            self._open_from = end
         return steps
 
 

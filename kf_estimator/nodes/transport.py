@@ -53,3 +53,9 @@ def input_qos(kind: str, depth: int) -> QoSProfile:
         qos.reliability = qos_profile_sensor_data.reliability
         qos.durability = qos_profile_sensor_data.durability
     return qos
+
+
+def service_qos() -> QoSProfile:
+    """The nodes' services: reliable, keep all, so that no request is dropped from a full
+    history while the node works through a backlog of messages."""
+    return output_qos(0)
