@@ -15,7 +15,9 @@ faulty stamps. What the node must do with each (:data:`EXPECT`):
     long_velocity      joints   rejected_bad_length (velocity has 3 entries, name 1)
     late (extra)       joints   late (stamp 0.3 s back: < time_jump_threshold, already processed)
     duplicate (extra)  joints   processed and superseded (same stamp twice)
-    future (extra)     joints   processed; 2 time jumps (forward to it, backward after it)
+    malformed (extra)  joints   rejected_malformed (truncated CDR bytes)
+    future (extra)     joints   rejected_bad_stamp: a lone forward jump (10^6 s ahead) the next
+                                joint state does not confirm; no time jump, no reset
 
 ``fuzz_outputs`` then publishes garbage from a second, foreign node on every topic the node
 publishes (its predicted / innovation / innovation_std / forecast channels, ~/state, ~/nis and
@@ -42,11 +44,12 @@ RECOVER_T0_NS = 50_000_000_000
 
 REPLACE_U = ("nan", "inf", "-inf", "huge", "zero_stamp")
 REPLACE_Y = ("nan", "inf", "-inf", "huge", "zero_stamp", "empty_velocity", "extra_names", "long_velocity")
-EXTRA_Y = ("late", "duplicate", "future")
+EXTRA_Y = ("late", "duplicate", "future", "malformed")
 EXPECT = {"nan": "non_finite", "inf": "non_finite", "-inf": "non_finite", "empty_velocity": "missing_field",
           "zero_stamp": "bad_stamp", "huge": "processed", "extra_names": "bad_length", "long_velocity": "bad_length",
-          "late": "late", "duplicate": "processed", "future": "processed"}
-REASONS = ("non_finite", "missing_field", "bad_stamp", "bad_length")
+          "late": "late", "duplicate": "processed", "future": "bad_stamp",
+          "malformed": "malformed"}
+REASONS = ("non_finite", "missing_field", "bad_stamp", "bad_length", "malformed")
 VALUE = {"nan": float("nan"), "inf": float("inf"), "-inf": float("-inf"), "huge": 1e300}
 
 
@@ -72,7 +75,7 @@ class FuzzLog:
             out[EXPECT[v]] += n
         out["processed"] = self.sent - sum(out[r] for r in REASONS) - out["late"]
         out["superseded"] = self.variants.get("duplicate", 0)
-        out["time_jumps"] = 2 * self.variants.get("future", 0)
+        out["time_jumps"] = 0
         return out
 
 
@@ -92,6 +95,19 @@ def _joints(h: Harness, t_ns: int, value: float, variant: str | None) -> None:
     elif variant == "long_velocity":
         msg.velocity = [float(value), 1.0, 2.0]
     h.pub_y.publish(msg)
+
+
+def _malformed(h: Harness, t_ns: int, value: float) -> None:
+    """A JointState's CDR bytes cut after its header: no JointState for either reader."""
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+
+    from conftest import stamp_of
+
+    msg = JointState()
+    msg.header.stamp = stamp_of(t_ns)
+    msg.name, msg.velocity = ["motor"], [float(value)]
+    h.pub_y.publish(serialize_message(msg)[:14])
 
 
 def _torque(h: Harness, t_ns: int, value: float, variant: str | None) -> None:
@@ -128,6 +144,8 @@ def fuzz(h: Harness, per_topic: int, seed: int = 0, p_bad: float = 0.3, p_extra:
             extra = EXTRA_Y[rng.integers(len(EXTRA_Y))]
             if extra == "duplicate" and vy is None:
                 _joints(h, t, y[k, 0], None)
+            elif extra == "malformed":
+                _malformed(h, t, y[k, 0])
             elif extra in ("late", "future") and since_restart > 100:
                 _joints(h, t - 60 * TS_NS if extra == "late" else t + 1_000_000_000_000_000, y[k, 0], None)
                 if extra == "future":

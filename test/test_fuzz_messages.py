@@ -38,8 +38,10 @@ def run_fuzz(ctx, executor, node_cls, params, per_topic: int, seed: int = 0):
     h = Harness(ctx, executor, node_cls, flush_timeout=0.0, **params)
     try:
         oracle = copy.deepcopy(h.node.estimator)
+        readers = {t: g.decoder.kind for t, g in h.node.groups.items()}
         log = fuzz(h, per_topic, seed=seed)
         node = h.node
+        assert {t: g.decoder.kind for t, g in node.groups.items()} == readers   # malformed bytes change no reader
         assert spin_until(executor, lambda: node.counters.received >= log.sent, 60.0), \
             f"{node.counters.received} of {log.sent} received; {node.summary()}"
         node.flush()
@@ -87,7 +89,7 @@ def test_fuzzed_messages_are_all_accounted_for(ros_context, executor, node_cls, 
     log, _, _ = run_fuzz(ros_context, executor, node_cls, params, PER_TOPIC)
     # the stream really contained every kind of fault
     for variant in ("nan", "inf", "-inf", "huge", "zero_stamp", "empty_velocity", "extra_names",
-                    "long_velocity", "late", "duplicate", "future"):
+                    "long_velocity", "late", "duplicate", "future", "malformed"):
         assert log.variants.get(variant, 0) > 0, (variant, log.variants)
 
 
@@ -104,7 +106,8 @@ def test_joint_state_with_mismatched_name_and_velocity_lengths_is_rejected(ros_c
             msg.name, msg.velocity = names, vel
             h.pub_y.publish(msg)
         assert spin_until(executor, lambda: h.node.counters.received == 2, 10.0)
-        assert h.node.counters.rejected == {"non_finite": 0, "missing_field": 0, "bad_stamp": 0, "bad_length": 2}
+        assert h.node.counters.rejected == {"non_finite": 0, "missing_field": 0, "bad_stamp": 0, "bad_length": 2,
+                                          "malformed": 0}
         assert h.node.counters.processed == 0
     finally:
         h.close()

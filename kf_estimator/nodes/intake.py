@@ -160,6 +160,12 @@ class Arrivals:
     A topic is silent when it has delivered nothing for ``flush_timeout`` s of steady-clock time
     (counted from the timeline's first message for a topic that has not delivered in it); a
     silent topic does not hold the reorder buffer's release back. ``flush_timeout`` 0: never.
+
+    Silence is judged by the node's idle timer only (:attr:`quiet`, until the topic delivers
+    again), never while messages are being taken: an executor working through a backlog one
+    subscription at a time (the EventsExecutor) leaves the other topics' messages queued, and
+    they are late, not silent. While the executor is that busy, the timer runs late and judges
+    nothing.
     """
 
     def __init__(self, topics: Sequence[str], flush_timeout: float) -> None:
@@ -169,6 +175,7 @@ class Arrivals:
         self.of: dict[str, float] = {}        # topic -> steady-clock time of its last message
         self.start: float | None = None       # steady-clock time of the timeline's first message
         self._oldest_ref = -math.inf          # silent()'s bound: the oldest reference time it saw
+        self.quiet: list[str] = []            # the topics the idle timer last found silent, until they deliver
 
     def arrived(self, topic: str, now: float) -> None:
         """A message of ``topic`` at steady-clock time ``now`` (s)."""
@@ -176,6 +183,8 @@ class Arrivals:
         self.of[topic] = now
         if self.start is None:
             self.start = now
+        if self.quiet and topic in self.quiet:
+            self.quiet = [t for t in self.quiet if t != topic]
 
     def new_timeline(self, start: float | None) -> None:
         """The timeline restarts at ``start`` (None: at the next message)."""

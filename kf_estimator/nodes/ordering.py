@@ -45,8 +45,7 @@ class DataOrdering:
                 return
         else:
             self._decided(topic, stamp, outcome)
-        arrivals = self.arrivals
-        silent = arrivals.silent(arrivals.last)
+        silent = self.arrivals.quiet
         self._release(silent=silent)
         if self.timelines.check_skew(silent):
             self.counters.topic_skew += 1
@@ -124,9 +123,12 @@ class DataOrdering:
         stalled = now - self._last_idle_check > 2 * self._idle_interval
         self._last_idle_check = now
         with self._lock:
-            if stalled or not len(self.buffer):
+            if stalled:
                 return
             arrivals = self.arrivals
+            arrivals.quiet = arrivals.silent(now)
+            if not len(self.buffer):
+                return
             idle = now - arrivals.last
             timeout = self.values["flush_timeout"]
             if idle >= FULL_FLUSH_FACTOR * timeout:
@@ -135,10 +137,8 @@ class DataOrdering:
                 # the topics that were still delivering when the data stopped: one of them may
                 # still deliver its last message (a sample the transport repairs)
                 self._release(delivered=True, silent=arrivals.silent(arrivals.last))
-            else:
-                silent = arrivals.silent(now)
-                if silent:
-                    self._release(silent=silent)
+            elif arrivals.quiet:
+                self._release(silent=arrivals.quiet)
 
     def flush(self) -> None:
         """Process everything in the reorder buffer now; held messages can no longer be

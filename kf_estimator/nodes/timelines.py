@@ -27,10 +27,11 @@ really jumps costs one reset, one message later.
 
 Topic skew: the lead of the newest stamp of one topic over that of another (the topics the
 caller names as silent left out). A lead up to ``jump`` is ordinary (the reorder buffer waits
-for the lagging topic); a lead above ``jump`` that lasts while the lagging topic delivers
-``jump`` of its own stamp time (so it is not a backlog being delivered topic by topic) is a
-skew: counted once per episode in :attr:`Timelines.skews` and named in :attr:`Timelines.skew`
-until the lead falls back under ``jump``. Messages of a skewed topic are used as stamped.
+for the lagging topic); a lead above ``jump`` that lasts while BOTH topics deliver ``jump`` of
+their own stamp time is a skew (a backlog delivered topic by topic, as an executor may take
+it, moves one topic while the other stands still, and its lead shrinks): counted once per
+episode in :attr:`Timelines.skews` and named in :attr:`Timelines.skew` until the lead falls
+back under ``jump``. Messages of a skewed topic are used as stamped.
 """
 from __future__ import annotations
 
@@ -90,7 +91,8 @@ class Timelines:
         self.stragglers: dict[str, int] = {}
         self.skews = 0                               # skew episodes seen (counted once each)
         self.skew: tuple[str, str, int] | None = None   # (leading, lagging topic, lead ns) of a standing skew
-        self._episode: tuple[str, int] | None = None    # (lagging topic, its newest stamp) when the lead passed jump
+        self._episode: tuple[str, int, str, int] | None = None   # (lagging, its newest, leading, its newest)
+        # when the lead passed jump
 
     # -- the decision -------------------------------------------------------------------------
     def offer(self, topic: str, stamp: int, item: Any) -> Outcome | Kind:
@@ -206,15 +208,15 @@ class Timelines:
             return False
         lead = newest_of[lead_t] - newest_of[lag_t]
         episode = self._episode
-        if episode is None or episode[0] != lag_t:
-            self._episode = (lag_t, newest_of[lag_t])
+        if episode is None or episode[0] != lag_t or episode[2] != lead_t:
+            self._episode = (lag_t, newest_of[lag_t], lead_t, newest_of[lead_t])
             if self.skew is not None:
                 self.skew = (lead_t, lag_t, lead)
             return False
         if self.skew is not None:
             self.skew = (lead_t, lag_t, lead)
             return False
-        if newest_of[lag_t] - episode[1] >= self.jump:
+        if newest_of[lag_t] - episode[1] >= self.jump and newest_of[lead_t] - episode[3] >= self.jump:
             self.skew = (lead_t, lag_t, lead)
             self.skews += 1
             return True
