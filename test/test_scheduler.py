@@ -138,7 +138,8 @@ def test_scheduler_params_and_diagnostics_do_not_import_rclpy():
     import subprocess
     import sys
 
-    code = ("import sys, kf_estimator.nodes.scheduler, kf_estimator.nodes.params, kf_estimator.nodes.diagnostics, "
+    code = ("import sys, kf_estimator.nodes.scheduler, kf_estimator.nodes.timelines, kf_estimator.nodes.params, "
+            "kf_estimator.nodes.diagnostics, "
             "kf_estimator.nodes.common_params, kf_estimator.nodes.params_file; "
             "print(sorted(m for m in sys.modules if m.split('.')[0] in ('rclpy', 'rcl_interfaces')))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)

@@ -194,6 +194,8 @@ class Timelines:
         if len(newest_of) < 2:
             self._episode = self.skew = None
             return False
+        if not silent and self._episode is None and self.newest - min(newest_of.values()) <= self.jump:
+            return False          # the common case: no lead above jump, none standing
         quiet = set(silent) if silent else ()
         lead_t = lag_t = None
         for t, s in newest_of.items():
