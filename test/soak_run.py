@@ -128,7 +128,7 @@ def soak(node: str = "kalman", data_seconds: float = 3600.0, rate_hz: float = 10
     qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
     pub_u = feeder.create_publisher(WrenchStamped, TORQUE, qos)
     pub_y = feeder.create_publisher(JointState, JOINTS, qos)
-    counts = {"pred": 0}
+    counts = {"pred": 0, "feeding": 1}
     base = f"/{est.get_name()}"
 
     def on_pred(_msg: Any) -> None:
@@ -140,7 +140,9 @@ def soak(node: str = "kalman", data_seconds: float = 3600.0, rate_hz: float = 10
                 res.diagnostics_received += 1
                 if st.level != DiagnosticStatus.OK:
                     res.diagnostics_not_ok += 1
-                    if any(not part.startswith("NIS mean") for part in st.message.split("; ")):
+                    # after the feed, the inputs are silent and the node says so: not a soak problem
+                    expected = ("NIS mean",) if counts["feeding"] else ("NIS mean", "no input", "silent input")
+                    if any(not part.startswith(expected) for part in st.message.split("; ")):
                         res.diagnostics_not_ok_other += 1
                     if len(res.diagnostics_messages) < 10:
                         res.diagnostics_messages.append(st.message)
@@ -186,6 +188,7 @@ def soak(node: str = "kalman", data_seconds: float = 3600.0, rate_hz: float = 10
             if progress is not None:
                 progress(k, total, res)
         _spin_until(executor, lambda: est.counters.received >= res.sent, 60.0)
+        counts["feeding"] = 0
         est.flush()
         _spin_until(executor, lambda: counts["pred"] >= est.counters.steps, 30.0)
         est.publish_diagnostics()
