@@ -61,17 +61,21 @@ Cost per update O(d^2 + nc d), d = na + sum(nb) + nc, with all work arrays preal
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
+
+from ..linalg import sym
+from .base import EstimatorConfigError
 
 DEFAULT_FORGETTING = 0.99
 DEFAULT_COVARIANCE = 1.0e4      # MATLAB's InitialParameterCovariance default
 DEFAULT_C_RADIUS = 0.99
 
 
-class ArmaxConfigError(ValueError):
+class ArmaxConfigError(EstimatorConfigError):
     """A bad recursive-ARMAX setting; the message names the key, what was expected and found."""
 
 
@@ -103,7 +107,7 @@ class ArmaxOrders:
     nk: tuple[int, ...]
 
     @classmethod
-    def parse(cls, orders: Any, m: int | None = None) -> "ArmaxOrders":
+    def parse(cls, orders: Any, m: int | None = None) -> ArmaxOrders:
         """From ``[na, nb, nc, nk]`` (nb/nk scalars or lists of one per input); ``m`` inputs if known.
 
         Raises ArmaxConfigError for negative orders, nk < 0, or no parameter at all.
@@ -116,13 +120,15 @@ class ArmaxOrders:
         if m is None:
             sizes = {len(x) for x in (nb_raw, nk_raw) if isinstance(x, (list, tuple, np.ndarray))}
             if len(sizes) > 1:
-                raise ArmaxConfigError(f"'orders': nb and nk must have one entry per input, found {nb_raw!r} and {nk_raw!r}")
+                raise ArmaxConfigError(
+                    f"'orders': nb and nk must have one entry per input, found {nb_raw!r} and {nk_raw!r}")
             m = sizes.pop() if sizes else 1
         nb = _per_input("orders.nb", nb_raw, m, 0)
         nk = _per_input("orders.nk", nk_raw, m, 0)
         if na + sum(nb) + nc == 0:
             raise ArmaxConfigError(
-                f"'orders': na + nb + nc must be >= 1 (the regressor would be empty and singular), found {list(orders)!r}")
+                f"'orders': na + nb + nc must be >= 1 (the regressor would be empty and singular), "
+                f"found {list(orders)!r}")
         return cls(na=na, nb=nb, nc=nc, nk=nk)
 
     @property
@@ -173,7 +179,8 @@ def project_monic_stable(c: np.ndarray, radius: float = DEFAULT_C_RADIUS) -> np.
 def _vector(key: str, value: Any, d: int) -> np.ndarray:
     arr = np.asarray(value, dtype=float).reshape(-1) if value is not None else np.zeros(d)
     if arr.shape != (d,) or not np.all(np.isfinite(arr)):
-        raise ArmaxConfigError(f"'{key}': expected {d} finite numbers (theta order a, b, c), found {np.asarray(value).tolist()!r}")
+        raise ArmaxConfigError(
+            f"'{key}': expected {d} finite numbers (theta order a, b, c), found {np.asarray(value).tolist()!r}")
     return arr.copy()
 
 
@@ -189,9 +196,9 @@ def _covariance(key: str, value: Any, d: int) -> np.ndarray:
     if arr.shape != (d, d) or not np.all(np.isfinite(arr)):
         raise ArmaxConfigError(
             f"'{key}': expected a positive number, {d} variances or a {d} x {d} matrix, found shape {arr.shape}")
-    if not np.allclose(arr, arr.T) or np.min(np.linalg.eigvalsh(0.5 * (arr + arr.T))) <= 0:
+    if not np.allclose(arr, arr.T) or np.min(np.linalg.eigvalsh(sym(arr))) <= 0:
         raise ArmaxConfigError(f"'{key}': expected a symmetric positive definite matrix")
-    return 0.5 * (arr + arr.T)
+    return sym(arr)
 
 
 class RecursiveArmax:
@@ -296,7 +303,7 @@ class RecursiveArmax:
         except np.linalg.LinAlgError:
             Hinv = np.linalg.pinv(self._H)
         cov = self.noise_variance() * (Hinv @ self._M @ Hinv.T)
-        return 0.5 * (cov + cov.T)
+        return sym(cov)
 
     def parameter_std(self) -> np.ndarray:
         """Standard deviation of each theta entry (d,)."""

@@ -6,7 +6,8 @@ that sum is FAR outside its band: above both ``chi2.isf(false_alarm, D)`` (defau
 one false alarm per 10^9 windows on a correct model) and ``factor * D`` (default 100: a mean NIS
 a hundred times its expected value of 1, so the transient after a reset or a mis-tuned
 filter - reported, not reset, by the node's NIS band - does not trigger it): a state that is
-finite but far off (e.g. after a huge input) and no longer pulled back by the measurements. :func:`guarded_step` then resets the
+finite but far off (e.g. after a huge input) and no longer pulled back by the measurements.
+:func:`guarded_step` then resets the
 estimator and counts it in ``health.resets`` and ``health.extra["nis_resets"]``. (A
 non-finite state is each estimator's own guard; this one covers the finite divergence.)
 
@@ -17,9 +18,9 @@ entry was gated for ``max_consecutive`` corrections in a row has lost its measur
 never accept one again) and is reset like a divergence (``health.extra["gate_resets"]``).
 
 The first ``warmup`` corrections after a start or reset (default: one window) are not judged:
-a filter started from a prior inconsistent with the data (x0 = 0 on a system in motion: NIS in
-the thousands for a few dozen steps, measured on the recursive ARMAX filter on the robot-arm
-validation bag) is converging, not diverging, and resetting it would only restart that transient.
+a filter started from a prior inconsistent with the data (x0 = 0 on a system in motion gives a
+NIS in the thousands for dozens of steps) is converging, not diverging, and resetting it would
+only restart that transient.
 """
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ from collections import deque
 import numpy as np
 from scipy.stats import chi2
 
-from .base import Estimator, StepResult
+from .base import Estimator, EstimatorConfigError, StepResult
 
 
 class NISGuard:
@@ -38,9 +39,9 @@ class NISGuard:
     def __init__(self, window: int = 50, false_alarm: float = 1e-9, factor: float = 100.0,
                  warmup: int | None = None) -> None:
         if window < 1:
-            raise ValueError(f"NIS guard window: expected an integer >= 1, found {window}")
+            raise EstimatorConfigError(f"NIS guard window: expected an integer >= 1, found {window}")
         if not 0.0 < false_alarm < 1.0:
-            raise ValueError(f"NIS guard false_alarm: expected a probability in (0, 1), found {false_alarm}")
+            raise EstimatorConfigError(f"NIS guard false_alarm: expected a probability in (0, 1), found {false_alarm}")
         self.window = int(window)
         self.false_alarm = float(false_alarm)
         self.factor = float(factor)
@@ -112,10 +113,11 @@ class MahalanobisGate:
 
     def __init__(self, threshold: float = 25.0, max_consecutive: int = 50) -> None:
         if not (isinstance(threshold, (int, float)) and math.isfinite(threshold) and threshold > 0):
-            raise ValueError(f"Mahalanobis gate threshold: expected a finite number > 0 (squared sigmas), "
+            raise EstimatorConfigError(f"Mahalanobis gate threshold: expected a finite number > 0 (squared sigmas), "
                              f"found {threshold!r}")
         if max_consecutive < 1:
-            raise ValueError(f"Mahalanobis gate max_consecutive: expected an integer >= 1, found {max_consecutive!r}")
+            raise EstimatorConfigError(
+                f"Mahalanobis gate max_consecutive: expected an integer >= 1, found {max_consecutive!r}")
         self.threshold = float(threshold)
         self.max_consecutive = int(max_consecutive)
         self._streak = 0
