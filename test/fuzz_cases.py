@@ -34,8 +34,8 @@ import copy
 from dataclasses import dataclass, field
 
 import numpy as np
-
 from conftest import Harness, simulate_linsys2, spin_until
+
 from kf_estimator.estimators.multirate import run
 
 TS_NS = 5_000_000
@@ -80,9 +80,8 @@ class FuzzLog:
 
 
 def _joints(h: Harness, t_ns: int, value: float, variant: str | None) -> None:
-    from sensor_msgs.msg import JointState
-
     from conftest import stamp_of
+    from sensor_msgs.msg import JointState
 
     msg = JointState()
     msg.header.stamp = stamp_of(t_ns if variant != "zero_stamp" else 0)
@@ -99,10 +98,9 @@ def _joints(h: Harness, t_ns: int, value: float, variant: str | None) -> None:
 
 def _malformed(h: Harness, t_ns: int, value: float) -> None:
     """A JointState's CDR bytes cut after its header: no JointState for either reader."""
+    from conftest import stamp_of
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import JointState
-
-    from conftest import stamp_of
 
     msg = JointState()
     msg.header.stamp = stamp_of(t_ns)
@@ -111,9 +109,8 @@ def _malformed(h: Harness, t_ns: int, value: float) -> None:
 
 
 def _torque(h: Harness, t_ns: int, value: float, variant: str | None) -> None:
-    from geometry_msgs.msg import WrenchStamped
-
     from conftest import stamp_of
+    from geometry_msgs.msg import WrenchStamped
 
     msg = WrenchStamped()
     msg.header.stamp = stamp_of(t_ns if variant != "zero_stamp" else 0)
@@ -171,11 +168,10 @@ def output_topics(h: Harness) -> list[tuple[str, type]]:
 
 def _garbage(cls: type, k: int, value: float) -> object:
     """Message ``k`` of a garbage stream of type ``cls`` (JointState, Float64, Float64MultiArray, DiagnosticArray)."""
+    from conftest import stamp_of
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64, Float64MultiArray
-
-    from conftest import stamp_of
 
     stamp = stamp_of((0, T0_NS + k * TS_NS, 10**18)[k % 3])
     msg = cls()

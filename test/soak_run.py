@@ -95,6 +95,7 @@ def soak(node: str = "kalman", data_seconds: float = 3600.0, rate_hz: float = 10
     docstring (``trace_heap``: tracemalloc from warm-up to the end, which slows the run)."""
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+    from estimator_cases import simulate
     from geometry_msgs.msg import WrenchStamped
     from rclpy.context import Context
     from rclpy.executors import SingleThreadedExecutor
@@ -102,7 +103,6 @@ def soak(node: str = "kalman", data_seconds: float = 3600.0, rate_hz: float = 10
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
-    from estimator_cases import simulate
     from kf_estimator.estimators.common import discrete_system
     from kf_estimator.model.model_file import load_model
     from kf_estimator.nodes.kalman_node import KalmanNode

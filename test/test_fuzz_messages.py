@@ -15,8 +15,8 @@ import copy
 import numpy as np
 import pytest
 from conftest import Harness, spin_until
-
 from fuzz_cases import REASONS, fuzz, fuzz_outputs, output_topics, recover
+
 from kf_estimator.nodes.armax_rls_node import ArmaxRlsNode
 from kf_estimator.nodes.ekf_node import EKFNode
 from kf_estimator.nodes.kalman_node import KalmanNode
@@ -94,9 +94,8 @@ def test_fuzzed_messages_are_all_accounted_for(ros_context, executor, node_cls, 
 
 
 def test_joint_state_with_mismatched_name_and_velocity_lengths_is_rejected(ros_context, executor):
-    from sensor_msgs.msg import JointState
-
     from conftest import stamp_of
+    from sensor_msgs.msg import JointState
 
     h = Harness(ros_context, executor, KalmanNode)
     try:

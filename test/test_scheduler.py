@@ -5,8 +5,16 @@ import random
 
 import pytest
 
-from kf_estimator.nodes.scheduler import (INPUT, MEASUREMENT, Grid, InputHold, ReorderBuffer, SensorWatch,
-                                          Verdict, seconds_to_ns)
+from kf_estimator.nodes.scheduler import (
+    INPUT,
+    MEASUREMENT,
+    Grid,
+    InputHold,
+    ReorderBuffer,
+    SensorWatch,
+    Verdict,
+    seconds_to_ns,
+)
 
 MS = 1_000_000
 P = 5 * MS          # 5 ms period

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import Harness, simulate_linsys2, spin_for, spin_until
+from conftest import JOINTS, TORQUE, Harness, simulate_linsys2, spin_for, spin_until
 
 from kf_estimator.estimators.factory import build_estimator
 from kf_estimator.estimators.multirate import run
@@ -102,7 +102,7 @@ def test_skew_above_the_threshold_is_reported_by_every_node(ros_context, executo
             [s.message for s in statuses]
         status = next(s for s in statuses if "topic skew" in s.message)
         level = int.from_bytes(status.level, "little") if isinstance(status.level, bytes) else int(status.level)
-        assert level == 1 and "/robot_arm/motor_torque" in status.message and "/robot_arm/joint_states" in status.message
+        assert level == 1 and TORQUE in status.message and JOINTS in status.message
         assert {kv.key: kv.value for kv in status.values}["topic_skew"] == "1"
         h.node.flush()
         c = h.node.counters

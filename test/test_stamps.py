@@ -130,7 +130,7 @@ def test_hostile_stamps_into_a_running_node_cost_no_reset(ros_context, executor)
             for sec, nanosec in hostile.get(k, []):
                 _Stamped.joints(h, sec, nanosec, 1e3)
                 sent += 1
-            assert spin_until(executor, lambda: h.node.counters.received >= sent, 10.0), h.node.summary()
+            assert spin_until(executor, lambda n=sent: h.node.counters.received >= n, 10.0), h.node.summary()
         h.node.flush()
         h.wait_predicted(N)
         spin_for(executor, 0.2)
@@ -162,7 +162,7 @@ def test_a_confirmed_far_future_run_costs_one_reset_each_way(ros_context, execut
                 h.torque(FUTURE_2038, 0.0)
                 h.torque(FUTURE_2038 + P, 0.0)
                 sent += 2
-            assert spin_until(executor, lambda: h.node.counters.received >= sent, 10.0), h.node.summary()
+            assert spin_until(executor, lambda n=sent: h.node.counters.received >= n, 10.0), h.node.summary()
         h.node.flush()
         c = h.node.counters
         assert c.time_jumps == 2 and c.resets == 2 and c.rejected_total == 0, h.node.summary()

@@ -15,13 +15,12 @@ import sys
 import time
 
 import numpy as np
-from conftest import LINSYS2, JOINTS, TORQUE, Harness, simulate_linsys2, spin_for, spin_until
+from conftest import JOINTS, LINSYS2, TORQUE, Harness, simulate_linsys2, spin_for, spin_until
 
 from kf_estimator.estimators.factory import build_estimator
 from kf_estimator.estimators.multirate import run
 from kf_estimator.model.model_file import load_model
 from kf_estimator.nodes.kalman_node import KalmanNode
-
 
 MODEL = LINSYS2  # the model the Harness runs (the known-truth data come from it)
 TS_NS = 5_000_000

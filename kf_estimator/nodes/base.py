@@ -74,12 +74,21 @@ from ..share import share_path
 from .common_params import COMMON, check_common
 from .diagnostics import Counters, NISWindow, RateMeter, StatusReport, StepTimer, silence, status_values, summary_line
 from .errors import StartupError
+from .intake import (
+    Arrivals,
+    NameClash,
+    Payload,
+    Rejected,
+    TopicGroup,
+    read_message,
+    subscribe,
+    topic_groups,
+    type_mismatches,
+)
 from .messages import Malformed
-from .intake import (Arrivals, NameClash, Payload, Rejected, TopicGroup, read_message, subscribe, topic_groups,
-                     type_mismatches)
+from .ordering import DataOrdering
 from .outputs import StepOutputs, diagnostic_array
 from .params import ParameterError, ParamSpec, declare, matrix_param, unknown_names, validate_all, with_defaults
-from .ordering import DataOrdering
 from .scheduler import InputHold, ReorderBuffer, SensorWatch, Step, seconds_to_ns
 from .timelines import Timelines
 from .transport import input_qos, output_qos, service_qos

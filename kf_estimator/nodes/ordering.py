@@ -98,8 +98,9 @@ class DataOrdering:
                    "increase reorder_window")
 
     def _release(self, flush: bool = False, silent: Sequence[str] = (), delivered: bool = False) -> None:
-        """Run the released steps (:meth:`ReorderBuffer.release`'s arguments); a gap of more than time_jump_threshold without any message
-        (:attr:`ReorderBuffer.gap`) is a forward time jump: reset, new grid, release on."""
+        """Run the released steps (:meth:`ReorderBuffer.release`'s arguments); a gap of more than
+        time_jump_threshold without any message (:attr:`ReorderBuffer.gap`) is a forward time
+        jump: reset, new grid, release on."""
         buffer = self.buffer
         while True:
             steps = buffer.release(flush=flush, silent=silent, delivered=delivered)
