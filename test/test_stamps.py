@@ -56,20 +56,32 @@ def test_repeats_of_one_far_stamp_never_confirm_it(repeats):
     assert kind(out) is Kind.ACCEPT and dropped == repeats
 
 
-@pytest.mark.parametrize("direction", [+1, -1])
-def test_a_real_jump_is_confirmed_by_the_second_message_and_costs_one_reset(direction):
+def test_a_real_backward_jump_is_confirmed_by_the_second_message_and_costs_one_reset():
     tl = Timelines(["/u", "/y"], jump=S)
     for k in range(10):
         tl.offer("/u", T0 + k * P, k)
         tl.offer("/y", T0 + k * P, k)
-    new = T0 + direction * 50 * S
+    new = T0 - 50 * S
     assert kind(tl.offer("/u", new, "u0")) is Kind.HELD
     assert kind(tl.offer("/y", new, "y0")) is Kind.HELD
     out = tl.offer("/u", new + P, "u1")
-    assert out.kind is Kind.JUMP and out.backward is (direction < 0)
+    assert out.kind is Kind.JUMP and out.backward
     assert [item for _, _, item in out.push] == ["u0", "u1", "y0"]    # /y's held message follows the new timeline
     assert len(tl) == 0 and tl.newest_of == {"/u": new + P, "/y": new}
     assert feed(tl, "/y", [new + P]) == [Kind.ACCEPT]
+
+
+def test_a_confirmed_forward_move_goes_on_without_a_reset():
+    """Forward, each topic simply goes on (the reorder buffer resets at the gap, once)."""
+    tl = Timelines(["/u", "/y"], jump=S)
+    for k in range(10):
+        tl.offer("/u", T0 + k * P, k)
+        tl.offer("/y", T0 + k * P, k)
+    new = T0 + 50 * S
+    assert feed(tl, "/u", [new]) == [Kind.HELD]
+    out = tl.offer("/u", new + P, "u1")
+    assert out.kind is Kind.ACCEPT and [s for _, s, _ in out.push] == [new, new + P]
+    assert feed(tl, "/y", [new]) == [Kind.ACCEPT]          # in line with the timeline's newest stamp
 
 
 def test_near_zero_stamps_are_rejected_while_the_timeline_is_far_from_them():
@@ -91,6 +103,15 @@ def test_old_timeline_stragglers_are_late_and_a_topic_that_never_follows_joins_a
     assert feed(tl, "/y", [T0 + 300 * P, T0 + 301 * P]) == [Kind.LATE, Kind.LATE]
     # /y goes on on its own clock beyond the straggler bound: held, confirmed, joins (no second reset)
     assert feed(tl, "/y", [T0 + 299 * P + 2 * S, T0 + 300 * P + 2 * S]) == [Kind.HELD, Kind.ACCEPT]
+
+
+def test_a_topic_that_pauses_longer_than_the_threshold_and_resumes_in_line_has_no_jump():
+    tl = Timelines(["/u", "/y"], jump=S)
+    for k in range(1000):                      # /y silent from 1 s to 4 s of stamps, /u goes on
+        tl.offer("/u", T0 + k * P, k)
+        if not 200 <= k < 800:
+            assert kind(tl.offer("/y", T0 + k * P, k)) is Kind.ACCEPT, k
+    assert len(tl) == 0 and tl.newest_of == {"/u": T0 + 999 * P, "/y": T0 + 999 * P}
 
 
 class _Stamped:
@@ -168,5 +189,28 @@ def test_a_confirmed_far_future_run_costs_one_reset_each_way(ros_context, execut
         assert c.time_jumps == 2 and c.resets == 2 and c.rejected_total == 0, h.node.summary()
         assert c.late <= 1     # at most the joint state that came while the torque topic was in 2038
         assert c.received == c.processed + c.late + c.rejected_total and len(h.node.buffer) == 0
+    finally:
+        h.close()
+
+
+def test_the_whole_timeline_moving_forward_resets_once_and_starts_fresh(ros_context, executor):
+    """Both topics go on 50 s later (a paused simulation): one reset, at the gap, and the second
+    segment's predictions are a fresh filter's (the core's on that segment alone)."""
+    N = 200
+    u, y, _ = simulate_linsys2(2 * N, seed=53)
+    h = Harness(ros_context, executor, KalmanNode)
+    try:
+        h.send(u[:N], y[:N])
+        h.send(u[N:], y[N:], t0=T0 / 1e9 + 50.0)
+        assert spin_until(executor, lambda: h.node.counters.received == 4 * N, 20.0)
+        h.node.flush()
+        h.wait_predicted(2 * N)
+        c = h.node.counters
+        assert c.time_jumps == 1 and c.resets == 1 and c.late == 0 and c.processed == 4 * N, h.node.summary()
+        stamps = [t for t, _ in h.out["predicted"]]
+        assert stamps == [T0 + k * P for k in range(N)] + [T0 + 50 * S + k * P for k in range(N)]
+        got = h.values("predicted")
+        np.testing.assert_allclose(got[:N], core(u[:N], y[:N], h.params["model_file"]), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(got[N:], core(u[N:], y[N:], h.params["model_file"]), rtol=0, atol=1e-12)
     finally:
         h.close()

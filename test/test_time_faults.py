@@ -293,3 +293,25 @@ def test_incompatible_qos_publisher_is_reported_on_diagnostics(ros_context, exec
         assert int(values.get("incompatible_qos", "0")) >= 1 and level >= 1 and "QoS" in message
     finally:
         h.close()
+
+
+def test_a_sensor_paused_longer_than_the_jump_threshold_resumes_without_a_reset(ros_context, executor):
+    """Joint states missing for 2 s of stamps (> time_jump_threshold 1 s) while the torque goes on:
+    the topic's own stamps move 2 s forward, in line with the torque's, so it is no time jump; the
+    filter predicts through the gap and the predictions are the core's with the gap as NaN."""
+    N = 600
+    u, y, _ = simulate_linsys2(N, seed=35)
+    gap = range(100, 500)
+    h = Harness(ros_context, executor, KalmanNode, sensor_timeout=0.2, flush_timeout=0.0)
+    try:
+        h.send(u, y, order=[(i, k) for k in range(N) for i in (0, 1) if not (i == 1 and k in gap)])
+        assert spin_until(executor, lambda: h.node.counters.received == 2 * N - len(gap), 20.0)
+        h.node.flush()
+        h.wait_predicted(N)
+        c = h.node.counters
+        assert c.time_jumps == 0 and c.resets == 0 and c.late == 0 and c.rejected_total == 0, h.node.summary()
+        y_gap = y.copy()
+        y_gap[list(gap), 0] = np.nan
+        np.testing.assert_allclose(h.values("predicted"), core(u, y_gap), rtol=0, atol=1e-12)
+    finally:
+        h.close()

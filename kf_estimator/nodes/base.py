@@ -32,7 +32,9 @@ The node's parts, each in its own module:
                  :mod:`~kf_estimator.nodes.common_params` (the common table),
                  :mod:`~kf_estimator.nodes.params_file` (the pre-check before ROS starts)
     intake       :mod:`~kf_estimator.nodes.intake` (topic groups, subscriptions, message checks)
-    time order   :mod:`~kf_estimator.nodes.scheduler` (reorder buffer, grid, input hold)
+    time order   :mod:`~kf_estimator.nodes.timelines` (per-topic jumps, stragglers, skew),
+                 :mod:`~kf_estimator.nodes.scheduler` (reorder buffer, grid, input hold),
+                 :mod:`~kf_estimator.nodes.ordering` (the data-mode hand-off, a mixin)
     outputs      :mod:`~kf_estimator.nodes.outputs` (step publishers)
     diagnostics  :mod:`~kf_estimator.nodes.diagnostics` (counters, status values and problems)
     process      :mod:`~kf_estimator.nodes.runner` (start, spin, stop)

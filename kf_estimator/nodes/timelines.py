@@ -6,16 +6,21 @@ relative position of two topics::
 
     reference   the topic's own newest stamp; for a topic that has not delivered since the
                 reset, the newest stamp over all topics (none yet: every stamp is accepted)
-    far         a stamp more than ``jump`` before or after its reference
+    far         a stamp more than ``jump`` before or after its reference, and more than ``jump``
+                from the newest stamp over all topics (a topic that paused while the others
+                went on and resumes in line with them has no jump)
     near zero   a stamp below NEAR_ZERO_NS (the clock's first millisecond) that is far:
                 an unset or defaulted clock, rejected at once (``bad_stamp``)
     held        a far stamp waits for confirmation (at most one per topic): the next message
                 of the same topic confirms it when its stamp is later and within ``jump``
                 of it; any other next message rejects the held one (``bad_stamp``: a lone
                 jump) and is judged on its own
-    confirmed   a topic that had a timeline: a time jump (the node resets once and starts a
-                new timeline with the two messages); a topic without one: it joins the
-                current timeline as it is (a skewed topic, see below), no reset
+    confirmed   backward, for a topic that had a timeline: a time jump (the node resets once
+                and starts a new timeline with the two messages). Forward, or for a topic
+                without a timeline: the topic goes on there, no reset (a pause of its own, a
+                topic joining skewed, see below); when the whole timeline moved forward, the
+                reorder buffer finds a gap of more than ``jump`` without any message and the
+                node resets there, once, whatever order the topics' messages came in
     straggler   after a reset, a message of another topic that is far from the new timeline
                 but within ``jump`` of that topic's newest stamp before the reset: from the
                 old timeline still in flight, LATE; a topic that delivers a stamp near the new
@@ -23,7 +28,7 @@ relative position of two topics::
                 is judged like a new topic
 
 So one far stamp, or any number of repeats of one far stamp, costs no reset; a topic that
-really jumps costs one reset, one message later.
+really jumps back costs one reset, one message later.
 
 Topic skew: the lead of the newest stamp of one topic over that of another (the topics the
 caller names as silent left out). A lead up to ``jump`` is ordinary (the reorder buffer waits
@@ -132,7 +137,7 @@ class Timelines:
                     return Outcome(Kind.LATE, reference=old)
                 else:
                     del self.stragglers[topic]            # neither: a topic of its own from now on
-        if abs(stamp - ref) <= jump:
+        if abs(stamp - ref) <= jump or (own and abs(stamp - self.newest) <= jump):   # type: ignore[operator]
             self._accepted(topic, stamp)
             return Outcome(Kind.ACCEPT, ((topic, stamp, item),), reference=ref)
         if stamp < NEAR_ZERO_NS:
@@ -142,11 +147,13 @@ class Timelines:
 
     def _confirmed(self, topic: str, held: Held, stamp: int, item: Any) -> Outcome:
         pair = ((topic, held.stamp, held.item), (topic, stamp, item))
-        if not held.own:          # a topic joining the timeline far from it: skewed, no reset
-            self._accepted(topic, stamp)
-            return Outcome(Kind.ACCEPT, pair, reference=self.newest)
         reference = self.newest_of.get(topic)
-        backward = stamp < (reference if reference is not None else stamp)
+        if not held.own or reference is None or held.stamp > reference:
+            # a topic joining far from the timeline (skewed) or going on ahead of its own last
+            # stamp: no reset here (a gap of the whole timeline is the reorder buffer's to find)
+            self._accepted(topic, stamp)
+            return Outcome(Kind.ACCEPT, pair, reference=self.newest if reference is None else reference)
+        backward = True
         old = dict(self.newest_of)
         old.pop(topic, None)
         self.restart()
