@@ -27,18 +27,44 @@ P = 5 * MS
 
 def test_skew_is_counted_once_when_both_topics_move_and_not_for_a_backlog():
     tl = Timelines(["/u", "/y"], jump=S)
-    for k in range(1000):                      # /u 1.5 s ahead all along
+    for k in range(1000):                      # /u 1.5 s ahead all along, in real time
         tl.offer("/u", T0 + 1500 * MS + k * P, k)
         tl.offer("/y", T0 + k * P, k)
-        tl.check_skew()
+        tl.check_skew(k * 0.005)
     assert tl.skews == 1 and tl.skew == ("/u", "/y", 1500 * MS)
+    fast = Timelines(["/u", "/y"], jump=S)
+    for k in range(1000):                      # the same stamps delivered within 1 s of steady time
+        fast.offer("/u", T0 + 1500 * MS + k * P, k)
+        fast.offer("/y", T0 + k * P, k)
+        fast.check_skew(k * 0.001)
+    assert fast.skews == 0
     backlog = Timelines(["/u", "/y"], jump=S)
     for topic in ("/u", "/y"):                 # all of /u, then all of /y: 5 s of stamps each
         for k in range(1000):
             backlog.offer(topic, T0 + k * P, k)
-            backlog.check_skew()
+            backlog.check_skew(k * 0.005)
     assert backlog.skews == 0 and backlog.skew is None
-    assert backlog.check_skew(silent=["/y"]) is False
+    chunks = Timelines(["/u", "/y"], jump=S)
+    for c in range(10):                        # chunks of 400 messages (2 s of stamps), 0.2 s each
+        for topic in ("/u", "/y"):
+            for k in range(400 * c, 400 * (c + 1)):
+                chunks.offer(topic, T0 + k * P, k)
+                chunks.check_skew(0.4 * c + (0.2 if topic == "/y" else 0.0) + (k % 400) * 0.0005)
+    assert chunks.skews == 0
+    assert backlog.check_skew(100.0, silent=["/y"]) is False
+
+
+def publish_skewed(h: Harness, u: np.ndarray, y: np.ndarray, lead: int) -> None:
+    """Torque sample k stamped ``lead`` steps after joint-state sample k, both published at their
+    joint-state time in real time (a publisher whose clock runs ahead)."""
+    import time
+
+    start = time.monotonic()
+    for k in range(len(y)):
+        h.torque(T0 + lead * P + k * P, u[k, 0])
+        h.joints(T0 + k * P, y[k, 0])
+        while time.monotonic() - start < (k + 1) * P * 1e-9:
+            h.executor.spin_once(timeout_sec=0.001)
 
 
 def core_on_grid(u: np.ndarray, y: np.ndarray, lead: int, model_file) -> np.ndarray:
@@ -53,16 +79,12 @@ def core_on_grid(u: np.ndarray, y: np.ndarray, lead: int, model_file) -> np.ndar
 
 @pytest.mark.parametrize("lead_ms", [900, 1500])
 def test_torque_stamped_ahead_of_the_joint_states(ros_context, executor, lead_ms):
-    N = 400
+    N = 600
     lead = lead_ms * MS // P
     u, y, _ = simulate_linsys2(N, seed=61)
     h = Harness(ros_context, executor, KalmanNode)
     try:
-        for k in range(N):
-            h.torque(T0 + lead * P + k * P, u[k, 0])
-            h.joints(T0 + k * P, y[k, 0])
-            if k % 20 == 0:
-                executor.spin_once(timeout_sec=0.0)
+        publish_skewed(h, u, y, lead)
         h.wait_predicted(N + lead)
         spin_for(executor, 0.2)
         c = h.node.counters
@@ -84,18 +106,14 @@ def test_skew_above_the_threshold_is_reported_by_every_node(ros_context, executo
     """1.5 s of skew, reported on /diagnostics (WARN naming both topics) while it lasts."""
     from diagnostic_msgs.msg import DiagnosticArray
 
-    N = 500
+    N = 600
     u, y, _ = simulate_linsys2(N, seed=62)
     h = Harness(ros_context, executor, node_cls, **params)
     statuses = []
     h.tester.create_subscription(DiagnosticArray, "/diagnostics", lambda m: statuses.extend(
         s for s in m.status if s.name.startswith(f"/{h.node.get_name()}")), 50)
     try:
-        for k in range(N):
-            h.torque(T0 + 1500 * MS + k * P, u[k, 0])
-            h.joints(T0 + k * P, y[k, 0])
-            if k % 20 == 0:
-                executor.spin_once(timeout_sec=0.0)
+        publish_skewed(h, u, y, 1500 * MS // P)
         assert spin_until(executor, lambda: h.node.counters.received == 2 * N, 20.0)
         h.node.publish_diagnostics()
         assert spin_until(executor, lambda: any("topic skew" in s.message for s in statuses), 5.0), \

@@ -47,7 +47,7 @@ class DataOrdering:
             self._decided(topic, stamp, outcome)
         silent = self.arrivals.quiet
         self._release(silent=silent)
-        if self.timelines.check_skew(silent):
+        if self.timelines.check_skew(self.arrivals.last, silent):
             self.counters.topic_skew += 1
             lead, lag, ahead = self.timelines.skew
             self.get_logger().warning(

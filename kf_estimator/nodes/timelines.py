@@ -32,9 +32,11 @@ really jumps back costs one reset, one message later.
 
 Topic skew: the lead of the newest stamp of one topic over that of another (the topics the
 caller names as silent left out). A lead up to ``jump`` is ordinary (the reorder buffer waits
-for the lagging topic); a lead above ``jump`` that lasts while BOTH topics deliver ``jump`` of
-their own stamp time is a skew (a backlog delivered topic by topic, as an executor may take
-it, moves one topic while the other stands still, and its lead shrinks): counted once per
+for the lagging topic); a lead above ``jump`` that stays within ``jump / 2`` of one value
+while BOTH topics deliver ``jump`` of their own stamp time and for SKEW_CONFIRM_S of
+steady-clock time is a skew: a clock offset between publishers (a backlog delivered topic by
+topic, as an executor may take it, moves one topic while the other stands still, or in chunks
+whose leads change by seconds): counted once per
 episode in :attr:`Timelines.skews` and named in :attr:`Timelines.skew` until the lead falls
 back under ``jump``. Messages of a skewed topic are used as stamped.
 """
@@ -45,6 +47,8 @@ from typing import Any, Iterable, NamedTuple
 
 #: stamps below this (ns) are near zero: the first millisecond of the clock
 NEAR_ZERO_NS = 1_000_000
+#: steady-clock seconds a lead above the jump threshold lasts before it counts as a topic skew
+SKEW_CONFIRM_S = 2.0
 
 
 class Kind(Enum):
@@ -96,8 +100,9 @@ class Timelines:
         self.stragglers: dict[str, int] = {}
         self.skews = 0                               # skew episodes seen (counted once each)
         self.skew: tuple[str, str, int] | None = None   # (leading, lagging topic, lead ns) of a standing skew
-        self._episode: tuple[str, int, str, int] | None = None   # (lagging, its newest, leading, its newest)
-        # when the lead passed jump
+        # (lagging topic, its newest, leading topic, its newest, steady-clock s, lead) when the lead
+        # passed jump or last left the band of jump / 2 around its value then
+        self._episode: tuple[str, int, str, int, float, int] | None = None
 
     # -- the decision -------------------------------------------------------------------------
     def offer(self, topic: str, stamp: int, item: Any) -> Outcome | Kind:
@@ -194,9 +199,10 @@ class Timelines:
         return len(self.held)
 
     # -- skew ---------------------------------------------------------------------------------
-    def check_skew(self, silent: Iterable[str] = ()) -> bool:
-        """Update the skew state from the newest stamps of the topics not in ``silent``; True when
-        a skew episode starts being counted now (module docstring)."""
+    def check_skew(self, now: float, silent: Iterable[str] = ()) -> bool:
+        """Update the skew state from the newest stamps of the topics not in ``silent`` at
+        steady-clock time ``now`` (s); True when a skew episode starts being counted now (module
+        docstring)."""
         newest_of = self.newest_of
         if len(newest_of) < 2:
             self._episode = self.skew = None
@@ -217,15 +223,17 @@ class Timelines:
             return False
         lead = newest_of[lead_t] - newest_of[lag_t]
         episode = self._episode
-        if episode is None or episode[0] != lag_t or episode[2] != lead_t:
-            self._episode = (lag_t, newest_of[lag_t], lead_t, newest_of[lead_t])
+        if episode is None or episode[0] != lag_t or episode[2] != lead_t or (
+                self.skew is None and abs(lead - episode[5]) > self.jump // 2):
+            self._episode = (lag_t, newest_of[lag_t], lead_t, newest_of[lead_t], now, lead)
             if self.skew is not None:
                 self.skew = (lead_t, lag_t, lead)
             return False
         if self.skew is not None:
             self.skew = (lead_t, lag_t, lead)
             return False
-        if newest_of[lag_t] - episode[1] >= self.jump and newest_of[lead_t] - episode[3] >= self.jump:
+        if (newest_of[lag_t] - episode[1] >= self.jump and newest_of[lead_t] - episode[3] >= self.jump
+                and now - episode[4] >= SKEW_CONFIRM_S):
             self.skew = (lead_t, lag_t, lead)
             self.skews += 1
             return True
