@@ -26,9 +26,8 @@ import time
 from typing import Callable
 
 import numpy as np
-from scipy import signal
-
 from common import MODEL_FILE, fmt, peak_flops, step_times, table
+from scipy import signal
 
 T_SAMPLES = 10_000
 PARTICLES = 1000
@@ -134,8 +133,8 @@ class Runner:
 
 def runners(model: object, u: np.ndarray, y: np.ndarray, Q: np.ndarray, R: float) -> list[Runner]:
     """Our filters and the peers on the same model, data and noise."""
-    from kf_estimator.estimators.factory import build_estimator
     from kf_estimator.estimators.ekf import ExtendedKalmanFilter as OurEKF
+    from kf_estimator.estimators.factory import build_estimator
     from kf_estimator.estimators.kalman import KalmanFilter
     from kf_estimator.estimators.particle import ParticleFilter
 
@@ -175,8 +174,8 @@ def runners(model: object, u: np.ndarray, y: np.ndarray, Q: np.ndarray, R: float
                       note="Monte Carlo: not comparable"))
 
     try:
-        from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter as FKF, MerweScaledSigmaPoints, \
-            UnscentedKalmanFilter
+        from filterpy.kalman import ExtendedKalmanFilter, MerweScaledSigmaPoints, UnscentedKalmanFilter
+        from filterpy.kalman import KalmanFilter as FKF
     except ImportError:
         FKF = None
     if FKF is not None:
@@ -325,8 +324,8 @@ def markdown(res: dict) -> str:
              f"(with user functions: {fmt(rat.get('filterpy_ekf_over_ours_ekf_user_functions'))}x); "
              f"filterpy UKF / ours UKF: {fmt(rat.get('filterpy_ukf_over_ours_ukf'))}x; "
              f"pykalman / ours KF (Riccati every step): {fmt(rat.get('pykalman_over_ours_kf_riccati'))}x"]
-    return head + table(["filter", "median us/step", "run medians us", "p90 us/step (all runs)", "flops/step", "x floor",
-                         "max rel. diff x(k|k) vs ours KF"], rows) + "\n\n" + "\n".join(lines) + "\n"
+    return head + table(["filter", "median us/step", "run medians us", "p90 us/step (all runs)", "flops/step",
+                         "x floor", "max rel. diff x(k|k) vs ours KF"], rows) + "\n\n" + "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

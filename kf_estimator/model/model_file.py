@@ -23,7 +23,10 @@ One model per file; the contract between identification and every estimator::
     extra: {...}                # anything else
 
 Every violation raises :class:`ModelFileError` naming the key, what was expected and
-what was found.
+what was found. The file is read by :func:`kf_estimator.yamlio.load_yaml_file` (no anchors or
+aliases, bounded size and nesting); every number goes through one conversion, and the sample
+time and the dimensions are bounded (:mod:`kf_estimator.model.limits`: 1 us <= Ts <= 1 h on the
+1 ns grid, at most 100 states, 100 inputs and 100 outputs).
 """
 from __future__ import annotations
 
@@ -35,7 +38,11 @@ import numpy as np
 import yaml
 
 from ..errors import KfEstimatorError
+from ..found import found_repr
 from ..linalg import sym
+from ..yamlio import YamlFileError, load_yaml_file
+from .limits import MAX_INPUTS, MAX_OUTPUTS, MAX_STATES, Refusal, check_dimension, check_sample_time, to_float
+from .limits import describe as _describe
 from .statespace import FORMAT, Parameter, Signal, StateSpaceModel
 
 REQUIRED = ("format", "name", "domain", "inputs", "outputs", "A", "B", "C", "D", "provenance")
@@ -49,18 +56,21 @@ class ModelFileError(KfEstimatorError):
     """A model file (or model) that breaks the v1 contract; the message names the key."""
 
 
-def _describe(value: Any) -> str:
-    """Short description of what was found (type and shape) for error messages."""
-    if isinstance(value, (list, tuple)):
-        if value and all(isinstance(r, (list, tuple)) for r in value):
-            widths = sorted({len(r) for r in value})
-            w = str(widths[0]) if len(widths) == 1 else "ragged " + "/".join(map(str, widths))
-            return f"a {len(value)} x {w} matrix"
-        return f"a list of {len(value)}"
-    if isinstance(value, np.ndarray):
-        return f"an array of shape {value.shape}"
-    text = repr(value)
-    return f"{type(value).__name__} {text[:60]}"
+def _number(where: str, key: str, value: Any, allow_inf: bool = False, entry: str = "") -> float:
+    """The one conversion of a model-file number (see :func:`.limits.to_float`), naming the key
+    (and the ``entry`` of a matrix, e.g. ``[0][2]``)."""
+    try:
+        return to_float(value, allow_inf)
+    except Refusal as exc:
+        raise ModelFileError(f"{where}: key '{key}'{' entry ' + entry if entry else ''}: {exc}") from None
+
+
+def _bounded(where: str, key: str, count: int, bound: int, what: str) -> None:
+    """Refuse a dimension over its bound (see :mod:`.limits`), naming the key."""
+    try:
+        check_dimension(count, bound, what)
+    except Refusal as exc:
+        raise ModelFileError(f"{where}: key '{key}': {exc}") from None
 
 
 def _matrix(where: str, key: str, value: Any, rows: int | None, cols: int | None) -> np.ndarray:
@@ -79,20 +89,21 @@ def _matrix(where: str, key: str, value: Any, rows: int | None, cols: int | None
     if rows == 0 or (len(value) == 0 and rows is None):
         return np.zeros((0, cols or 0))
     if not all(isinstance(r, (list, tuple, np.ndarray)) for r in value):
-        raise ModelFileError(f"{where}: key '{key}': expected a {want} matrix (a list of rows), found {_describe(value)}")
+        raise ModelFileError(f"{where}: key '{key}': expected a {want} matrix (a list of rows), "
+                             f"found {_describe(value)}")
     widths = {len(r) for r in value}
     if len(widths) != 1:
-        raise ModelFileError(f"{where}: key '{key}': expected a {want} matrix, found {_describe(value)} (rows differ in length)")
+        raise ModelFileError(f"{where}: key '{key}': expected a {want} matrix, found {_describe(value)} "
+                             "(rows differ in length)")
     found_r, found_c = len(value), widths.pop()
-    if (rows is not None and found_r != rows) or (cols is not None and found_c != cols and not (cols == 0 and found_c == 0)):
+    if (rows is not None and found_r != rows) or (
+            cols is not None and found_c != cols and not (cols == 0 and found_c == 0)):
         raise ModelFileError(f"{where}: key '{key}': expected a {want} matrix, found {found_r} x {found_c}")
-    for i, row in enumerate(value):
+    out = np.empty((found_r, found_c))
+    for i, row in enumerate(value):   # a finite float (the common entry) needs no conversion
         for j, x in enumerate(row):
-            if isinstance(x, bool) or not isinstance(x, (int, float, np.floating, np.integer)):
-                raise ModelFileError(f"{where}: key '{key}': entry [{i}][{j}] must be a number, found {_describe(x)}")
-            if not math.isfinite(float(x)):
-                raise ModelFileError(f"{where}: key '{key}': entry [{i}][{j}] must be finite, found {x}")
-    return np.array(value, dtype=float).reshape(found_r, found_c)
+            out[i, j] = x if type(x) is float and math.isfinite(x) else _number(where, key, x, entry=f"[{i}][{j}]")
+    return out
 
 
 def _vector(where: str, key: str, value: Any, length: int) -> np.ndarray:
@@ -125,10 +136,12 @@ def _signals(where: str, key: str, value: Any) -> list[Signal]:
         if isinstance(item, str):
             item = {"name": item}
         if not isinstance(item, dict) or not isinstance(item.get("name"), str) or not item["name"]:
-            raise ModelFileError(f"{where}: key '{key}[{i}]': expected a mapping with a non-empty string 'name', found {_describe(item)}")
+            raise ModelFileError(f"{where}: key '{key}[{i}]': expected a mapping with a non-empty string 'name', "
+                                 f"found {_describe(item)}")
         unknown = set(item) - {"name", "unit"}
         if unknown:
-            raise ModelFileError(f"{where}: key '{key}[{i}]': unknown keys {sorted(unknown)} (allowed: name, unit)")
+            raise ModelFileError(f"{where}: key '{key}[{i}]': unknown keys {found_repr(sorted(unknown))} "
+                                 "(allowed: name, unit)")
         unit = item.get("unit", "")
         if unit is None:
             unit = ""
@@ -137,7 +150,7 @@ def _signals(where: str, key: str, value: Any) -> list[Signal]:
         out.append(Signal(item["name"], unit))
     names = [s.name for s in out]
     if len(set(names)) != len(names):
-        raise ModelFileError(f"{where}: key '{key}': names must be unique, found {names}")
+        raise ModelFileError(f"{where}: key '{key}': names must be unique, found {found_repr(names)}")
     return out
 
 
@@ -148,24 +161,19 @@ def _parameters(where: str, value: Any) -> list[Parameter]:
     for i, item in enumerate(value):
         k = f"parameters[{i}]"
         if not isinstance(item, dict):
-            raise ModelFileError(f"{where}: key '{k}': expected a mapping {{name, value, std, min, max, fixed}}, found {_describe(item)}")
+            raise ModelFileError(f"{where}: key '{k}': expected a mapping {{name, value, std, min, max, fixed}}, "
+                                 f"found {_describe(item)}")
         unknown = set(item) - PARAMETER_KEYS
         if unknown:
-            raise ModelFileError(f"{where}: key '{k}': unknown keys {sorted(unknown)} (allowed: {sorted(PARAMETER_KEYS)})")
+            raise ModelFileError(f"{where}: key '{k}': unknown keys {found_repr(sorted(unknown))} "
+                                 f"(allowed: {sorted(PARAMETER_KEYS)})")
         if not isinstance(item.get("name"), str):
             raise ModelFileError(f"{where}: key '{k}.name': expected a string, found {_describe(item.get('name'))}")
 
-        def num(field: str, default: float | None, allow_inf: bool) -> float | None:
+        # item and k are bound as defaults: num is called only within this iteration, so they are the same
+        def num(field: str, default: float | None, allow_inf: bool, item: dict = item, k: str = k) -> float | None:
             x = item.get(field, default)
-            if x is None:
-                return None
-            if isinstance(x, str) and allow_inf and x.strip().lower() in ("inf", "+inf", "-inf", ".inf", "-.inf"):
-                x = float(x.replace(".", ""))
-            if isinstance(x, bool) or not isinstance(x, (int, float)):
-                raise ModelFileError(f"{where}: key '{k}.{field}': expected a number, found {_describe(x)}")
-            if math.isnan(x) or (not allow_inf and math.isinf(x)):
-                raise ModelFileError(f"{where}: key '{k}.{field}': expected a finite number, found {x}")
-            return float(x)
+            return None if x is None else _number(where, f"{k}.{field}", x, allow_inf)
 
         if "value" not in item:
             raise ModelFileError(f"{where}: key '{k}.value': missing (expected a number)")
@@ -182,7 +190,8 @@ def _parameters(where: str, value: Any) -> list[Parameter]:
         if p.std is not None and p.std < 0:
             raise ModelFileError(f"{where}: key '{k}.std': expected a number >= 0, found {p.std}")
         if not p.min <= p.value <= p.max:
-            raise ModelFileError(f"{where}: key '{k}.value': expected within [min, max] = [{p.min}, {p.max}], found {p.value}")
+            raise ModelFileError(f"{where}: key '{k}.value': expected within [min, max] = [{p.min}, {p.max}], "
+                                 f"found {p.value}")
         out.append(p)
     return out
 
@@ -193,31 +202,39 @@ def model_from_dict(doc: Any, where: str = "model") -> StateSpaceModel:
         raise ModelFileError(f"{where}: expected a YAML mapping at the top level, found {_describe(doc)}")
     unknown = sorted(set(map(str, doc)) - ALLOWED)
     if unknown:
-        raise ModelFileError(f"{where}: unknown top-level keys {unknown}; put extra data under 'extra' or 'provenance' (allowed: {sorted(ALLOWED)})")
+        raise ModelFileError(f"{where}: unknown top-level keys {found_repr(unknown)}; put extra data under 'extra' "
+                             f"or 'provenance' (allowed: {sorted(ALLOWED)})")
     for key in REQUIRED:
         if key not in doc:
             raise ModelFileError(f"{where}: key '{key}': missing (required keys: {list(REQUIRED)})")
     if doc["format"] != FORMAT:
-        raise ModelFileError(f"{where}: key 'format': expected '{FORMAT}', found {doc['format']!r}")
+        raise ModelFileError(f"{where}: key 'format': expected '{FORMAT}', found {found_repr(doc['format'])}")
     if not isinstance(doc["name"], str) or not doc["name"]:
         raise ModelFileError(f"{where}: key 'name': expected a non-empty string, found {_describe(doc['name'])}")
     domain = doc["domain"]
     if domain not in ("discrete", "continuous"):
-        raise ModelFileError(f"{where}: key 'domain': expected 'discrete' or 'continuous', found {domain!r}")
+        raise ModelFileError(f"{where}: key 'domain': expected 'discrete' or 'continuous', found {found_repr(domain)}")
     Ts = doc.get("Ts")
     if domain == "discrete":
-        if isinstance(Ts, bool) or not isinstance(Ts, (int, float)) or not math.isfinite(Ts) or Ts <= 0:
-            raise ModelFileError(f"{where}: key 'Ts': a discrete model needs a sample time > 0 in seconds, found {Ts!r}")
-        Ts = float(Ts)
+        try:
+            Ts = check_sample_time(Ts)
+        except Refusal as exc:
+            raise ModelFileError(f"{where}: key 'Ts': {exc}") from None
     elif Ts is not None:
-        raise ModelFileError(f"{where}: key 'Ts': a continuous model has no sample time (omit it or set null), found {Ts!r}")
+        raise ModelFileError(f"{where}: key 'Ts': a continuous model has no sample time (omit it or set null), "
+                             f"found {found_repr(Ts)}")
     inputs = _signals(where, "inputs", doc["inputs"])
     outputs = _signals(where, "outputs", doc["outputs"])
     m, p = len(inputs), len(outputs)
+    _bounded(where, "inputs", m, MAX_INPUTS, "inputs")
+    _bounded(where, "outputs", p, MAX_OUTPUTS, "outputs")
+    if isinstance(doc["A"], (list, tuple)):   # before any matrix is converted: the bound is about time
+        _bounded(where, "A", len(doc["A"]), MAX_STATES, "states (rows of A)")
     A = _matrix(where, "A", doc["A"], None, None)
     n = A.shape[0]
     if A.shape != (n, n) or n == 0:
-        raise ModelFileError(f"{where}: key 'A': expected a square n x n matrix with n >= 1, found {A.shape[0]} x {A.shape[1]}")
+        raise ModelFileError(f"{where}: key 'A': expected a square n x n matrix with n >= 1, "
+                             f"found {A.shape[0]} x {A.shape[1]}")
     if p == 0:
         raise ModelFileError(f"{where}: key 'outputs': expected at least one output, found none")
     B = _matrix(where, "B", doc["B"] if m else [[] for _ in range(n)], n, m)
@@ -231,7 +248,8 @@ def model_from_dict(doc: Any, where: str = "model") -> StateSpaceModel:
     NV = opt("noise_variance", p, p)
     if (K is None) != (NV is None):
         missing = "noise_variance" if NV is None else "K"
-        raise ModelFileError(f"{where}: key '{missing}': the innovations form needs both K ({n} x {p}) and noise_variance ({p} x {p})")
+        raise ModelFileError(f"{where}: key '{missing}': the innovations form needs both K ({n} x {p}) "
+                             f"and noise_variance ({p} x {p})")
     G = opt("G", n, None)
     g = G.shape[1] if G is not None else n
     Q = opt("Q", g, g)
@@ -239,9 +257,11 @@ def model_from_dict(doc: Any, where: str = "model") -> StateSpaceModel:
     Nc = opt("N", g, p)
     if (Q is None) != (R is None):
         missing = "R" if R is None else "Q"
-        raise ModelFileError(f"{where}: key '{missing}': the process/measurement form needs both Q ({g} x {g}) and R ({p} x {p})")
+        raise ModelFileError(f"{where}: key '{missing}': the process/measurement form needs both Q ({g} x {g}) "
+                             f"and R ({p} x {p})")
     if K is None and Q is None:
-        raise ModelFileError(f"{where}: key 'K'/'Q': no noise description; give K ({n} x {p}) with noise_variance ({p} x {p}), or Q ({g} x {g}) with R ({p} x {p})")
+        raise ModelFileError(f"{where}: key 'K'/'Q': no noise description; give K ({n} x {p}) "
+                             f"with noise_variance ({p} x {p}), or Q ({g} x {g}) with R ({p} x {p})")
     if (G is not None or Nc is not None) and Q is None:
         raise ModelFileError(f"{where}: key '{'G' if G is not None else 'N'}': only meaningful with Q and R")
     for key, M in (("noise_variance", NV), ("Q", Q), ("R", R)):
@@ -271,14 +291,9 @@ def load_model(path: str | os.PathLike) -> StateSpaceModel:
     """Load and validate a model file; errors name the file and the key."""
     where = f"model file {os.fspath(path)}"
     try:
-        with open(path, encoding="utf-8") as fh:
-            doc = yaml.safe_load(fh)
-    except FileNotFoundError:
-        raise ModelFileError(f"{where}: no such file") from None
-    except yaml.YAMLError as exc:
-        raise ModelFileError(f"{where}: not valid YAML: {exc}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ModelFileError(f"{where}: cannot be read: {exc}") from None
+        doc = load_yaml_file(path, "model file")
+    except YamlFileError as exc:
+        raise ModelFileError(str(exc)) from None
     return model_from_dict(doc, where)
 
 
