@@ -5,8 +5,17 @@ from __future__ import annotations
 from scipy.stats import chi2
 
 from kf_estimator.estimators.base import HealthCounters
-from kf_estimator.nodes.diagnostics import (SUMMARY_KEYS, Counters, NISWindow, RateMeter, StatusReport, StepTimer,
-                                            status_values, summary_line)
+from kf_estimator.nodes.diagnostics import (
+    SUMMARY_KEYS,
+    Counters,
+    NISWindow,
+    RateMeter,
+    StatusReport,
+    StepTimer,
+    silence,
+    status_values,
+    summary_line,
+)
 
 
 def values(counters=None, health=None, nis=None, timed_out=()):
@@ -65,3 +74,19 @@ def test_a_nis_mean_outside_its_chi_square_band_is_a_problem_from_20_corrections
     for _ in range(20):
         consistent.add(1.0, 1)
     assert StatusReport().problems(values(nis=consistent), consistent, [], {}, [], 0) == []
+
+
+def test_silence_names_every_silent_topic_and_all_of_them_is_no_input():
+    last = {"/a": 10.0}
+    assert silence(last, ["/a", "/b"], 10.2, 0.0, 0.5) == [("/b", None)]
+    quiet = silence(last, ["/a", "/b"], 11.0, 0.0, 0.5)
+    assert quiet == [("/a", 1.0), ("/b", None)]
+    report = StatusReport()
+    got = report.problems(values(), NISWindow(), [], {}, [], 0, quiet, 2)
+    assert got == ["no input: every input topic is silent: /a (1.0 s), /b (never)"]
+    never = silence({}, ["/a", "/b"], 1.0, 0.0, 0.5)
+    assert report.problems(values(), NISWindow(), [], {}, [], 0, never, 2) == [
+        "no input: nothing received yet on /a (never), /b (never)"]
+    assert report.problems(values(), NISWindow(), [], {}, [], 0, [("/b", None)], 2) == [
+        "silent input topic(s): /b (never)"]
+    assert silence({}, ["/a"], 0.4, 0.0, 0.5) == []          # within the timeout of the start
