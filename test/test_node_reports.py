@@ -95,6 +95,7 @@ def test_a_huge_frame_id_is_not_copied_into_the_outputs(ros_context, executor):
             h.torque(T0 + k * P, 0.01)
             h.pub_y.publish(_joint_state(T0 + k * P, 0.1, "x" * 100_000 if k < 20 else "arm"))
             executor.spin_once(timeout_sec=0.0)
+        assert spin_until(executor, lambda: h.node.counters.received == 80, 10.0), h.node.summary()
         h.node.flush()
         assert spin_until(executor, lambda: len(frames) == 40, 10.0), len(frames)
         assert max(len(f) for f in frames) <= MAX_FRAME_ID and frames[-1] == "arm"
@@ -111,6 +112,7 @@ def test_a_configured_frame_id_wins(ros_context, executor):
         for k in range(10):
             h.torque(T0 + k * P, 0.01)
             h.pub_y.publish(_joint_state(T0 + k * P, 0.1, "x" * 100_000))
+        assert spin_until(executor, lambda: h.node.counters.received == 20, 10.0), h.node.summary()
         h.node.flush()
         assert spin_until(executor, lambda: len(frames) == 10, 10.0), len(frames)
         assert set(frames) == {"base"}
