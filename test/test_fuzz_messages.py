@@ -15,8 +15,8 @@ import copy
 import numpy as np
 import pytest
 from conftest import Harness, spin_until
-
 from fuzz_cases import REASONS, fuzz, fuzz_outputs, output_topics, recover
+
 from kf_estimator.nodes.armax_rls_node import ArmaxRlsNode
 from kf_estimator.nodes.ekf_node import EKFNode
 from kf_estimator.nodes.kalman_node import KalmanNode
@@ -38,8 +38,10 @@ def run_fuzz(ctx, executor, node_cls, params, per_topic: int, seed: int = 0):
     h = Harness(ctx, executor, node_cls, flush_timeout=0.0, **params)
     try:
         oracle = copy.deepcopy(h.node.estimator)
+        readers = {t: g.decoder.kind for t, g in h.node.groups.items()}
         log = fuzz(h, per_topic, seed=seed)
         node = h.node
+        assert {t: g.decoder.kind for t, g in node.groups.items()} == readers   # malformed bytes change no reader
         assert spin_until(executor, lambda: node.counters.received >= log.sent, 60.0), \
             f"{node.counters.received} of {log.sent} received; {node.summary()}"
         node.flush()
@@ -87,14 +89,13 @@ def test_fuzzed_messages_are_all_accounted_for(ros_context, executor, node_cls, 
     log, _, _ = run_fuzz(ros_context, executor, node_cls, params, PER_TOPIC)
     # the stream really contained every kind of fault
     for variant in ("nan", "inf", "-inf", "huge", "zero_stamp", "empty_velocity", "extra_names",
-                    "long_velocity", "late", "duplicate", "future"):
+                    "long_velocity", "late", "duplicate", "future", "malformed"):
         assert log.variants.get(variant, 0) > 0, (variant, log.variants)
 
 
 def test_joint_state_with_mismatched_name_and_velocity_lengths_is_rejected(ros_context, executor):
-    from sensor_msgs.msg import JointState
-
     from conftest import stamp_of
+    from sensor_msgs.msg import JointState
 
     h = Harness(ros_context, executor, KalmanNode)
     try:
@@ -104,7 +105,8 @@ def test_joint_state_with_mismatched_name_and_velocity_lengths_is_rejected(ros_c
             msg.name, msg.velocity = names, vel
             h.pub_y.publish(msg)
         assert spin_until(executor, lambda: h.node.counters.received == 2, 10.0)
-        assert h.node.counters.rejected == {"non_finite": 0, "missing_field": 0, "bad_stamp": 0, "bad_length": 2}
+        assert h.node.counters.rejected == {"non_finite": 0, "missing_field": 0, "bad_stamp": 0, "bad_length": 2,
+                                          "malformed": 0}
         assert h.node.counters.processed == 0
     finally:
         h.close()

@@ -15,13 +15,12 @@ import sys
 import time
 
 import numpy as np
-from conftest import LINSYS2, JOINTS, TORQUE, Harness, simulate_linsys2, spin_for, spin_until
+from conftest import JOINTS, LINSYS2, TORQUE, Harness, simulate_linsys2, spin_for, spin_until
 
 from kf_estimator.estimators.factory import build_estimator
 from kf_estimator.estimators.multirate import run
 from kf_estimator.model.model_file import load_model
 from kf_estimator.nodes.kalman_node import KalmanNode
-
 
 MODEL = LINSYS2  # the model the Harness runs (the known-truth data come from it)
 TS_NS = 5_000_000
@@ -131,6 +130,10 @@ def test_bag_looped_by_bag_player_resets_and_every_loop_is_predicted_right(ros_c
 
 
 def test_loop_boundary_straddled_by_two_topics_resets_once(ros_context, executor):
+    """Loop 2 starts on the torque topic before loop 1's last joint state arrives: one reset
+    (confirmed by the torque topic's second message of loop 2), the joint state still belongs
+    to loop 1's timeline (its own topic has not jumped yet) and is used there; both loops are
+    the core's predictions."""
     N = 300
     u, y, _ = simulate_linsys2(N, seed=34)
     h = Harness(ros_context, executor, KalmanNode)
@@ -147,9 +150,12 @@ def test_loop_boundary_straddled_by_two_topics_resets_once(ros_context, executor
     spin_for(executor, 0.2)
     c = h.node.counters
     try:
-        assert c.time_jumps == 1 and c.late == 1, h.node.summary()
+        assert c.time_jumps == 1 and c.resets == 1 and c.late == 0 and c.processed == 4 * N, h.node.summary()
+        assert spin_until(executor, lambda: len(h.out["predicted"]) == 2 * N, 10.0), len(h.out["predicted"])
         loops = segments(h.out["predicted"])
-        np.testing.assert_allclose([v for _, v in loops[-1]], core(u, y), rtol=0, atol=1e-12)
+        assert len(loops) == 2
+        for loop in loops:
+            np.testing.assert_allclose([v for _, v in loop], core(u, y), rtol=0, atol=1e-12)
     finally:
         h.close()
 
@@ -285,5 +291,27 @@ def test_incompatible_qos_publisher_is_reported_on_diagnostics(ros_context, exec
         assert spin_until(executor, lambda: bool(log.items), 5.0)
         level, message, values = log.items[-1]
         assert int(values.get("incompatible_qos", "0")) >= 1 and level >= 1 and "QoS" in message
+    finally:
+        h.close()
+
+
+def test_a_sensor_paused_longer_than_the_jump_threshold_resumes_without_a_reset(ros_context, executor):
+    """Joint states missing for 2 s of stamps (> time_jump_threshold 1 s) while the torque goes on:
+    the topic's own stamps move 2 s forward, in line with the torque's, so it is no time jump; the
+    filter predicts through the gap and the predictions are the core's with the gap as NaN."""
+    N = 600
+    u, y, _ = simulate_linsys2(N, seed=35)
+    gap = range(100, 500)
+    h = Harness(ros_context, executor, KalmanNode, sensor_timeout=0.2, flush_timeout=0.0)
+    try:
+        h.send(u, y, order=[(i, k) for k in range(N) for i in (0, 1) if not (i == 1 and k in gap)])
+        assert spin_until(executor, lambda: h.node.counters.received == 2 * N - len(gap), 20.0)
+        h.node.flush()
+        h.wait_predicted(N)
+        c = h.node.counters
+        assert c.time_jumps == 0 and c.resets == 0 and c.late == 0 and c.rejected_total == 0, h.node.summary()
+        y_gap = y.copy()
+        y_gap[list(gap), 0] = np.nan
+        np.testing.assert_allclose(h.values("predicted"), core(u, y_gap), rtol=0, atol=1e-12)
     finally:
         h.close()

@@ -34,7 +34,9 @@ The node's parts, each in its own module:
                  :mod:`~kf_estimator.nodes.runtime_params` (changes while the node runs)
     lifecycle    :mod:`~kf_estimator.nodes.managed` (``managed: true``: the transitions)
     intake       :mod:`~kf_estimator.nodes.intake` (topic groups, subscriptions, message checks)
-    time order   :mod:`~kf_estimator.nodes.scheduler` (reorder buffer, grid, input hold)
+    time order   :mod:`~kf_estimator.nodes.timelines` (per-topic jumps, stragglers, skew),
+                 :mod:`~kf_estimator.nodes.scheduler` (reorder buffer, grid, input hold),
+                 :mod:`~kf_estimator.nodes.ordering` (the data-mode hand-off, a mixin)
     outputs      :mod:`~kf_estimator.nodes.outputs` (step publishers)
     diagnostics  :mod:`~kf_estimator.nodes.diagnostics` (counters, status values and problems)
     process      :mod:`~kf_estimator.nodes.runner` (start, spin, stop)
@@ -76,21 +78,33 @@ from ..model.model_file import ModelFileError, load_model
 from ..model.statespace import StateSpaceModel
 from ..share import share_path
 from .common_params import COMMON, check_common, check_period, check_qos_overrides
-from .diagnostics import Counters, NISWindow, RateMeter, StatusReport, StepTimer, status_values, summary_line
+from .diagnostics import Counters, NISWindow, RateMeter, StatusReport, StepTimer, silence, status_values, summary_line
 from .errors import StartupError
-from .intake import Arrivals, Payload, Rejected, TopicGroup, read_message, subscribe, topic_groups, type_mismatches
+from .intake import (
+    Arrivals,
+    NameClash,
+    Payload,
+    Rejected,
+    TopicGroup,
+    read_message,
+    subscribe,
+    topic_groups,
+    type_mismatches,
+)
 from .managed import ManagedTransitions
+from .messages import Malformed
+from .ordering import DataOrdering
 from .outputs import StepOutputs, diagnostic_array
 from .params import ParameterError, ParamSpec, declare, matrix_param, unknown_names, validate_all, with_defaults
 from .runtime_params import RuntimeParameters
-from .scheduler import INPUT, MEASUREMENT, InputHold, ReorderBuffer, SensorWatch, Step, Verdict, seconds_to_ns
-from .transport import input_qos, output_qos, qos_overrides
+from .scheduler import InputHold, ReorderBuffer, SensorWatch, Step, seconds_to_ns
+from .timelines import Timelines
+from .transport import input_qos, output_qos, qos_overrides, service_qos
 
 _monotonic, _perf_counter_ns = time.monotonic, time.perf_counter_ns   # looked up once (per message / step)
-_BUFFERED = Verdict.BUFFERED   # a module constant: on_message runs per message
 
 
-class EstimatorNode(RuntimeParameters, ManagedTransitions, LifecycleNodeMixin, Node):
+class EstimatorNode(DataOrdering, RuntimeParameters, ManagedTransitions, LifecycleNodeMixin, Node):
     """ROS 2 node running one :class:`~kf_estimator.estimators.base.Estimator` (module docstring).
 
     With ``managed: false`` (default) a plain node, configured and active from the start; with
@@ -167,7 +181,9 @@ class EstimatorNode(RuntimeParameters, ManagedTransitions, LifecycleNodeMixin, N
         self.hold = InputHold(self.model.m)
         self.buffer = ReorderBuffer(self.period_ns, seconds_to_ns(v["reorder_window"]),
                                     seconds_to_ns(v["time_jump_threshold"]), topics=list(self.groups))
+        self.timelines = Timelines(list(self.groups), self.buffer.jump)
         self.arrivals = Arrivals(list(self.groups), v["flush_timeout"])
+        self._started = _monotonic()
         self.guard = NISGuard()
         self.gate = MahalanobisGate(v["mahalanobis_gate"]) if v["mahalanobis_gate"] > 0 else None
         self.qos_events: dict[str, str] = {}          # topic -> last incompatible policy
@@ -183,7 +199,8 @@ class EstimatorNode(RuntimeParameters, ManagedTransitions, LifecycleNodeMixin, N
         known = {id(pub) for pub in self.publishers}
         self._make_publishers()
         self._configured_publishers = [pub for pub in self.publishers if id(pub) not in known]
-        self._reset_service = self.create_service(Trigger, "~/reset", self._on_reset)
+        self._reset_service = self.create_service(Trigger, "~/reset", self._on_reset, qos_profile=service_qos())
+        self.name_clash = NameClash(self)
         self.configured = True
 
     def _activate(self) -> None:
@@ -194,7 +211,8 @@ class EstimatorNode(RuntimeParameters, ManagedTransitions, LifecycleNodeMixin, N
             self.input_subscriptions.append(subscribe(self, g, input_qos(v["qos"], v["qos_depth"]), self._on_raw,
                                                       self._on_incompatible_qos, overrides=qos_overrides()))
             self._activity.append(self.input_subscriptions[-1])
-        self._diagnostics_timer = self.create_timer(v["diagnostics_period"], self.publish_diagnostics)
+        self._diagnostics_timer = self.create_timer(v["diagnostics_period"],
+                                                    lambda: self._guarded("diagnostics", self.publish_diagnostics))
         self._activity.append(self._diagnostics_timer)
         if self._timer_mode:
             self._activity.append(self.create_timer(self.estimator.Ts, lambda: self._guarded("timer", self._on_tick)))
@@ -304,9 +322,19 @@ class EstimatorNode(RuntimeParameters, ManagedTransitions, LifecycleNodeMixin, N
                                 throttle_duration_sec=5.0)
 
     def _on_raw(self, group: TopicGroup, raw: bytes) -> None:
-        """The subscription callback: decode the CDR bytes, then :meth:`on_message` (guarded)."""
+        """The subscription callback: decode the CDR bytes, then :meth:`on_message` (guarded);
+        bytes that are no message of the topic's type are received and rejected (``malformed``)."""
         try:
-            self.on_message(group, group.decoder(raw))
+            try:
+                msg = group.decoder(raw)
+            except Malformed as exc:
+                with self._lock:
+                    self.counters.received += 1
+                    self.arrivals.arrived(group.topic, _monotonic())
+                    self.counters.reject("malformed")
+                self._warn(f"{group.topic}: message rejected: {exc}")
+                return
+            self.on_message(group, msg)
         except Exception as exc:
             self._callback_error(group.topic, exc)
 
@@ -350,69 +378,29 @@ class EstimatorNode(RuntimeParameters, ManagedTransitions, LifecycleNodeMixin, N
             else:
                 self._buffer(stamp, payload)
 
-    def _buffer(self, stamp: int, payload: Payload) -> None:
-        rank = INPUT if payload.inputs else MEASUREMENT
-        topic = payload.group.topic
-        arrivals = self.arrivals
-        verdict = self.buffer.push(stamp, rank, payload, topic)
-        if verdict is _BUFFERED:   # the common path
-            steps = self.buffer.release(silent=arrivals.silent(arrivals.last))
-            if steps:
-                self._run(steps)
-            return
-        if verdict is Verdict.JUMP_BACK or verdict is Verdict.JUMP_FORWARD:
-            newest = self.buffer.newest
-            self.get_logger().warning(
-                f"time jump {'backward' if verdict is Verdict.JUMP_BACK else 'forward'}: "
-                f"{topic} stamp {stamp * 1e-9:.6f} s after {newest * 1e-9:.6f} s; resetting the estimator")
-            self.counters.time_jumps += 1
-            self.restart(straggling=verdict is Verdict.JUMP_BACK)
-            arrivals.new_timeline(arrivals.last)
-            verdict = self.buffer.push(stamp, rank, payload, topic)
-        if verdict is Verdict.LATE:
-            self.counters.late += 1
-            done = self.buffer.last_time
-            self._warn(f"{topic}: late message (stamp {stamp * 1e-9:.6f} s, " + (
-                f"already processed up to {done * 1e-9:.6f} s); increase reorder_window" if done is not None else
-                "from before the last backward time jump)"))
-            return
-        self._run(self.buffer.release(silent=arrivals.silent(arrivals.last)))
-
-    def _on_idle_check(self) -> None:
-        """Flush the reorder buffer after ``flush_timeout`` s without a message. A check that runs
-        late (the executor itself was stalled) only re-arms: queued messages go first."""
-        now = time.monotonic()
-        stalled = now - self._last_idle_check > 2 * self._idle_interval
-        self._last_idle_check = now
-        with self._lock:
-            if stalled or not len(self.buffer):
-                return
-            if now - self.arrivals.last >= self.values["flush_timeout"]:
-                self._run(self.buffer.release(flush=True))
-            else:
-                silent = self.arrivals.silent(now)
-                if silent:
-                    self._run(self.buffer.release(silent=silent))
-
-    def flush(self) -> None:
-        """Process everything in the reorder buffer now (data mode; nothing when not configured)."""
-        if not self.configured:
-            return
-        with self._lock:
-            self._run(self.buffer.release(flush=True))
-
-    def restart(self, straggling: bool = False) -> None:
+    def restart(self, timelines: bool = True) -> None:
         """Flush, then reset the estimator, the input hold, the sensor watch and the grid (counted);
-        ``straggling``: after a backward time jump (see :meth:`ReorderBuffer.restart`)."""
+        ``timelines``: also start new topic timelines (False: a confirmed time jump already did)."""
         with self._lock:
-            self._run(self.buffer.release(flush=True))
-            self._restart_state(straggling)
+            self._release(flush=True)
+            self._restart_state(timelines)
             self.counters.resets += 1
 
-    def _restart_state(self, straggling: bool = False) -> None:
+    def _restart_state(self, timelines: bool = True) -> None:
         """The state part of :meth:`restart` (nothing flushed, nothing counted)."""
-        self.buffer.restart(straggling=straggling)
+        self.buffer.restart()
+        if timelines:
+            self.timelines.restart()
         self.arrivals.new_timeline(None)
+        self._clear_estimate()
+
+    def _reset_state(self) -> None:
+        """Reset the estimator and what depends on it, keeping the grid and timelines (counted)."""
+        with self._lock:
+            self._clear_estimate()
+            self.counters.resets += 1
+
+    def _clear_estimate(self) -> None:
         self.guard.clear()
         if self.gate is not None:
             self.gate.clear()
@@ -425,7 +413,14 @@ class EstimatorNode(RuntimeParameters, ManagedTransitions, LifecycleNodeMixin, N
         self._pending_y[:] = np.nan
 
     def _on_reset(self, request: Trigger.Request, response: Trigger.Response) -> Trigger.Response:
-        self.restart()
+        """``~/reset``: always answered (a callback that raised would leave the caller waiting)."""
+        try:
+            self.restart()
+        except Exception as exc:
+            self._callback_error("~/reset", exc)
+            response.success = False
+            response.message = f"reset failed: {exc!r}"
+            return response
         response.success = True
         response.message = f"estimator reset ({self.counters.resets} resets so far)"
         return response
@@ -522,10 +517,17 @@ class EstimatorNode(RuntimeParameters, ManagedTransitions, LifecycleNodeMixin, N
     # -- diagnostics -----------------------------------------------------------------------
     def diagnostic_values(self) -> dict[str, str]:
         """The key/values of the /diagnostics status (also used by tests and the exit summary)."""
+        self.counters.long_frame_ids = sum(g.long_frame_ids for g in self.groups.values())
         values = status_values(self.counters, self.timer, self.rate, self.nis, self.estimator.health,
-                               len(self.buffer), self.period_ns, self.timed_out)
+                               len(self.buffer) + len(self.timelines), self.period_ns, self.timed_out,
+                               [t for t, _ in self.silence()])
         values["model_swaps"] = str(self.model_swaps)
         return values
+
+    def silence(self) -> list[tuple[str, float | None]]:
+        """(topic, s since its last message or None: never) of the input topics without a message
+        for ``sensor_timeout`` s of steady-clock time (since the node started, for one that never delivered)."""
+        return silence(self.arrivals.of, list(self.groups), _monotonic(), self._started, self.values["sensor_timeout"])
 
     def publish_diagnostics(self) -> None:
         """Publish one DiagnosticArray on /diagnostics (nothing when not configured)."""
@@ -535,7 +537,8 @@ class EstimatorNode(RuntimeParameters, ManagedTransitions, LifecycleNodeMixin, N
         with self._lock:
             values = self.diagnostic_values()
             problems = self.report.problems(values, self.nis, mismatches, self.qos_events, self.timed_out,
-                                            self.gate.max_consecutive if self.gate else 0)
+                                            self.gate.max_consecutive if self.gate else 0, self.silence(),
+                                            len(self.groups), self.timelines.skew, self.name_clash.notes())
         self.pub_diag.publish(diagnostic_array(f"{self.get_fully_qualified_name()}: estimator", self.model.name,
                                                values, problems, self.get_clock().now().to_msg()))
 

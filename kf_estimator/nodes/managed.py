@@ -95,6 +95,7 @@ class ManagedTransitions:
         if self.counters.steps:
             with self._lock:
                 self.buffer.restart()
+                self.timelines.restart()
                 self.arrivals.new_timeline(None)
                 self.watch.reset()
                 self._tick_last = None

@@ -123,7 +123,7 @@ class RuntimeParameters:
     def _swap_model(self: Any, model: Any, inputs: list, outputs: list, estimator: Any, path: str) -> None:
         """Process the buffer with the old model, then run ``estimator`` on ``model`` from its initial state."""
         if not self._timer_mode:
-            self._run(self.buffer.release(flush=True))
+            self._release(flush=True)
         old = self.model
         estimator.health = self.estimator.health
         self.model, self.input_channels, self.output_channels, self.estimator = model, inputs, outputs, estimator

@@ -63,3 +63,9 @@ def qos_overrides() -> QoSOverridingOptions:
     ``qos_depth``)."""
     return QoSOverridingOptions(policy_kinds=(QoSPolicyKind.HISTORY, QoSPolicyKind.DEPTH,
                                               QoSPolicyKind.RELIABILITY, QoSPolicyKind.DURABILITY))
+
+
+def service_qos() -> QoSProfile:
+    """The nodes' services: reliable, keep all, so that no request is dropped from a full
+    history while the node works through a backlog of messages."""
+    return output_qos(0)
