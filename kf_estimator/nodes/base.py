@@ -74,7 +74,18 @@ from ..share import share_path
 from .common_params import COMMON, check_common
 from .diagnostics import Counters, NISWindow, RateMeter, StatusReport, StepTimer, status_values, summary_line
 from .errors import StartupError
-from .intake import Arrivals, Payload, Rejected, TopicGroup, read_message, subscribe, topic_groups, type_mismatches
+from . import messages
+from .intake import (
+    Arrivals,
+    Payload,
+    Rejected,
+    TopicGroup,
+    read_message,
+    still_untyped,
+    subscribe,
+    topic_groups,
+    type_mismatches,
+)
 from .outputs import StepOutputs, diagnostic_array
 from .params import ParameterError, ParamSpec, declare, matrix_param, unknown_names, validate_all, with_defaults
 from .scheduler import INPUT, MEASUREMENT, InputHold, ReorderBuffer, SensorWatch, Step, Verdict, seconds_to_ns
@@ -82,6 +93,8 @@ from .transport import input_qos, output_qos
 
 _monotonic, _perf_counter_ns = time.monotonic, time.perf_counter_ns   # looked up once (per message / step)
 _BUFFERED = Verdict.BUFFERED   # a module constant: on_message runs per message
+TYPE_WAIT = 2.0     # s a live node waits at start-up for the graph to advertise the untyped topics' types
+GRAPH_POLL = 0.25   # s between the looks at the graph for topics still untyped or only guessed
 
 
 class EstimatorNode(Node):
@@ -117,9 +130,14 @@ class EstimatorNode(Node):
 
     # -- set-up --------------------------------------------------------------------------
     def __init__(self, *, context: Any = None, parameter_overrides: list | None = None,
-                 node_name: str | None = None, namespace: str | None = None) -> None:
+                 node_name: str | None = None, namespace: str | None = None,
+                 recording_types: dict[str, str] | None = None) -> None:
+        """``recording_types``: {topic: type} of a recording fed by ``replay`` (types come from it,
+        not from the graph; unstamped messages take the time :meth:`set_arrival_time` gives)."""
         super().__init__(node_name or self.NODE_NAME, context=context, namespace=namespace,
                          parameter_overrides=parameter_overrides)
+        self._recording = recording_types
+        self._arrival_ns: int | None = None
         try:
             self._set_up()
         except (ModelFileError, ChannelError) as exc:   # the user errors of the model and data layers
@@ -137,7 +155,8 @@ class EstimatorNode(Node):
         self.period_ns = seconds_to_ns(self.estimator.Ts)
         self.every = int(v["correction_every"])
         self.horizon = int(v["horizon"])
-        self.groups = topic_groups(self.input_channels, self.output_channels, v["topic_types"] or [])
+        self.groups = topic_groups(self.input_channels, self.output_channels, v["topic_types"] or [],
+                                   found=self._recording)
 
         self.counters = Counters()
         self.timer = StepTimer()
@@ -162,9 +181,10 @@ class EstimatorNode(Node):
         self._lock = threading.RLock()
 
         self._make_publishers()
-        qos_in = input_qos(v["qos"], v["qos_depth"])
-        self.input_subscriptions = [subscribe(self, g, qos_in, self._on_raw, self._on_incompatible_qos)
-                                    for g in self.groups.values()]
+        self._qos_in = input_qos(v["qos"], v["qos_depth"])
+        self._topic_subs: dict[str, Any] = {}      # topic -> its subscription (typed topics)
+        self._graph_timer = None
+        self._subscribe_typed()
         self.create_service(Trigger, "~/reset", self._on_reset)
         self.create_timer(v["diagnostics_period"], self.publish_diagnostics)
         if self._timer_mode:
@@ -178,7 +198,94 @@ class EstimatorNode(Node):
             f"p={self.model.p}), period {self.estimator.Ts:g} s, correction every {self.every}, "
             f"mode {v['mode']}; inputs {[c.text for c in self.input_channels]}, "
             f"outputs {[c.text for c in self.output_channels]}; messages read by "
-            f"{ {g.topic: g.decoder.kind for g in self.groups.values()} }")
+            f"{ {g.topic: g.decoder.kind for g in self.groups.values() if g.decoder is not None} }")
+        self._log_intake()
+
+    # -- topic types and subscriptions (intake) ---------------------------------------------------
+    @property
+    def input_subscriptions(self) -> list[Any]:
+        """The node's subscriptions, one per typed topic."""
+        return list(self._topic_subs.values())
+
+    def _subscribe(self, group: TopicGroup) -> None:
+        """Subscribe ``group``'s topic in its type (replacing a subscription in another type)."""
+        old = self._topic_subs.pop(group.topic, None)
+        if old is not None:
+            self.destroy_subscription(old)
+        self._topic_subs[group.topic] = subscribe(self, group, self._qos_in, self._on_raw, self._on_incompatible_qos)
+
+    def _subscribe_typed(self) -> None:
+        """Subscribe the typed topics; in a live node first wait up to TYPE_WAIT s for the graph to
+        advertise the types of the untyped ones, and poll it afterwards for those still untyped or
+        only guessed (:meth:`_poll_graph`)."""
+        if self._recording is None:
+            deadline = _monotonic() + TYPE_WAIT
+            while any(not g.typed for g in self.groups.values()) and _monotonic() < deadline:
+                self._poll_graph()
+                time.sleep(0.05)
+        for g in self.groups.values():
+            if g.typed and g.topic not in self._topic_subs:
+                self._subscribe(g)
+        if self._recording is None and still_untyped(list(self.groups.values())):
+            self._graph_timer = self.create_timer(GRAPH_POLL, lambda: self._guarded("graph", self._poll_graph))
+
+    def _poll_graph(self) -> None:
+        """Type the untyped or guessed topics whose publishers are on the graph (one look): an untyped
+        topic is subscribed, a guess the graph contradicts re-subscribed, one it confirms kept."""
+        with self._lock:
+            pending = still_untyped(list(self.groups.values()))
+            if not pending:
+                if self._graph_timer is not None:
+                    self._graph_timer.cancel()
+                return
+            try:
+                found = messages.graph_types(self, pending)
+            except messages.MessageTypeError as exc:
+                self._warn(f"topic types: {exc}")
+                return
+            for topic, type_name in found.items():
+                group = self.groups[topic]
+                old = group.type_name
+                if old == type_name:
+                    group.guessed = False
+                    continue
+                try:
+                    group.set_type(type_name)
+                except (messages.MessageTypeError, ChannelError) as exc:
+                    self.get_logger().error(f"{topic}: advertised as {type_name}, which the channels do not fit "
+                                            f"({exc}); not subscribed", throttle_duration_sec=10.0)
+                    continue
+                if self._graph_timer is not None or old:   # set-up is over (or a guess is replaced): subscribe now
+                    self._subscribe(group)
+                if group.outputs:
+                    self.outputs.retype(group)
+                self.get_logger().info(f"{topic}: type {type_name} advertised on the graph"
+                                       + (f" (not the guessed {old}: re-subscribed)" if old else "")
+                                       + f"; {messages.stamp_source(topic, type_name)}")
+            waiting = [t for t in pending if not self.groups[t].typed]
+            if waiting and self._graph_timer is not None:
+                self.get_logger().info(f"waiting for publishers of {waiting} on the ROS graph to tell their types "
+                                       "(or give them in topic_types)", throttle_duration_sec=10.0)
+
+    def _log_intake(self) -> None:
+        """Log, per topic, where its type and its stamps come from, and the QoS caveat."""
+        log = self.get_logger()
+        replay = self._recording is not None
+        for g in self.groups.values():
+            if not g.typed:
+                log.warning(f"{g.topic}: no type yet (not in topic_types, no publisher on the graph after "
+                            f"{TYPE_WAIT:g} s); subscribed when a publisher appears")
+                continue
+            origin = "guessed from the field, checked on the graph" if g.guessed else "known"
+            log.info(f"{messages.stamp_source(g.topic, g.type_name, replay)} (type {origin})")
+        if self.values["qos"] == "reliable" and self.values["qos_depth"] > 0:
+            log.warning(f"qos 'reliable' with qos_depth {self.values['qos_depth']}: a publisher faster than the node "
+                        "overflows the subscription's history and messages are lost (qos_depth 0 keeps all)")
+
+    def set_arrival_time(self, t_ns: int | None) -> None:
+        """The time (ns) unstamped messages take until the next call (None: the node clock's on
+        arrival); ``replay`` gives each message's receive time in the recording."""
+        self._arrival_ns = t_ns
 
     def _read_parameters(self) -> dict[str, Any]:
         """Declare every parameter, refuse unknown names, validate; the values (name -> value)."""
@@ -285,6 +392,8 @@ class EstimatorNode(Node):
         self.get_logger().warning(text, throttle_duration_sec=5.0)
 
     def _clock_ns(self) -> int:
+        if self._arrival_ns is not None:
+            return self._arrival_ns
         return self.get_clock().now().nanoseconds
 
     # -- message intake --------------------------------------------------------------------

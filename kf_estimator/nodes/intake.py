@@ -19,21 +19,48 @@ from .errors import StartupError
 
 @dataclass
 class TopicGroup:
-    """One subscribed topic: its type and the input / output channels it carries (model indices)."""
+    """One topic of the model's channels: its type and the input / output channels it carries
+    (model indices). ``type_name`` is empty while the type is not known yet (the node waits for
+    it on the ROS graph); ``guessed``: the type is :func:`messages.guess_type`'s, still to be
+    confirmed by the graph."""
 
     topic: str
-    type_name: str
-    cls: type
+    type_name: str = ""
+    cls: type | None = None
     inputs: list[tuple[int, Channel]] = field(default_factory=list)
     outputs: list[tuple[int, Channel]] = field(default_factory=list)
     stamped: bool = True
     frame_id: str = ""
     readers: dict[Channel, messages.ChannelReader] = field(default_factory=dict)
     decoder: messages.Decoder | None = None   # the subscription's CDR bytes -> message
+    guessed: bool = False
 
     def __post_init__(self) -> None:
-        self.joint_state = self.type_name == "sensor_msgs/msg/JointState"   # array lengths to check
+        self.joint_state = False   # array lengths to check
         self._plan: tuple[list[tuple[int, messages.ChannelReader]], ...] | None = None   # read_all's readers
+        if self.type_name:
+            self.set_type(self.type_name, self.guessed)
+
+    @property
+    def typed(self) -> bool:
+        """True once the topic's type is known (and it can be subscribed)."""
+        return bool(self.type_name)
+
+    @property
+    def channels(self) -> list[Channel]:
+        return [ch for _, ch in self.inputs + self.outputs]
+
+    def set_type(self, type_name: str, guessed: bool = False) -> None:
+        """Read the topic as ``type_name`` from now on: its class, decoder, stamp rule and readers
+        (raises MessageTypeError / ChannelError when a channel is not a numeric field of it)."""
+        cls = messages.message_class(type_name)
+        for ch in self.channels:
+            messages.check_field(cls, ch)
+        self.type_name, self.cls, self.guessed = type_name, cls, guessed
+        self.stamped = messages.has_header(cls)
+        self.decoder = messages.Decoder(type_name, cls)
+        self.joint_state = type_name == "sensor_msgs/msg/JointState"
+        self.readers, self._plan, self.frame_id = {}, None, ""
 
     def read_all(self, msg: Any) -> tuple[list[tuple[int, float]], list[tuple[int, float]]]:
         """(model index, value) of the input and of the output channels in ``msg``, the readers
@@ -64,32 +91,33 @@ class Payload(NamedTuple):
 _new_payload = tuple.__new__   # Payload(...) without NamedTuple's Python-level __new__ (once per message)
 
 
-def topic_groups(inputs: Sequence[Channel], outputs: Sequence[Channel],
-                 topic_types: Sequence[str]) -> dict[str, TopicGroup]:
-    """Topic -> its :class:`TopicGroup` for the model's input and output channels, in first-use order.
+def topic_groups(inputs: Sequence[Channel], outputs: Sequence[Channel], topic_types: Sequence[str],
+                 found: dict[str, str] | None = None) -> dict[str, TopicGroup]:
+    """Topic -> its :class:`TopicGroup` for the model's input and output channels, in first-use order,
+    typed as :func:`messages.known_types` finds them (untyped groups wait for the graph's type).
 
     Parameters
     ----------
     inputs, outputs
         The channels of the model's inputs / outputs (model order).
     topic_types
-        ``TOPIC:pkg/msg/Type`` entries for topics whose first field does not tell the type.
+        ``TOPIC:pkg/msg/Type`` entries (they come first).
+    found
+        {topic: type} found for the topics (the recording's in a replay, the ROS graph's).
 
     Raises StartupError naming the channel parameters when a type is unknown or inconsistent.
     """
-    try:
-        overrides = messages.parse_topic_types(topic_types)
-        types = messages.resolve_types(list(inputs) + list(outputs), overrides)
-    except (messages.MessageTypeError, ChannelError) as exc:
-        raise StartupError(f"parameter 'inputs'/'outputs': {exc}") from None
     groups: dict[str, TopicGroup] = {}
     for role, channels in (("inputs", inputs), ("outputs", outputs)):
         for i, ch in enumerate(channels):
-            if ch.topic not in groups:
-                cls = messages.message_class(types[ch.topic])
-                groups[ch.topic] = TopicGroup(ch.topic, types[ch.topic], cls, stamped=messages.has_header(cls),
-                                              decoder=messages.Decoder(types[ch.topic], cls))
-            getattr(groups[ch.topic], role).append((i, ch))
+            getattr(groups.setdefault(ch.topic, TopicGroup(ch.topic)), role).append((i, ch))
+    try:
+        overrides = messages.parse_topic_types(topic_types)
+        types, guessed = messages.known_types(list(inputs) + list(outputs), overrides, found)
+        for topic, type_name in types.items():
+            groups[topic].set_type(type_name, topic in guessed)
+    except (messages.MessageTypeError, ChannelError) as exc:
+        raise StartupError(f"parameter 'inputs'/'outputs': {exc}") from None
     return groups
 
 
@@ -204,10 +232,17 @@ def subscribe(node: Any, group: TopicGroup, qos: Any, on_raw: Callable[[TopicGro
                                     qos, event_callbacks=events, raw=True)
 
 
+def still_untyped(groups: Sequence[TopicGroup]) -> list[str]:
+    """The topics whose type is not known yet or only guessed (the graph is asked for them)."""
+    return [g.topic for g in groups if not g.typed or g.guessed]
+
+
 def type_mismatches(node: Any, groups: Sequence[TopicGroup]) -> list[str]:
     """Subscribed topics that someone publishes with another type (they never reach ``node``)."""
     out = []
     for group in groups:
+        if not group.typed:
+            continue
         others = sorted({i.topic_type for i in node.get_publishers_info_by_topic(group.topic)} - {group.type_name})
         if others:
             out.append(f"{group.topic} is published as {', '.join(others)}, expected {group.type_name}")

@@ -6,10 +6,11 @@ type store, extended with the installed ROS interface packages' own definitions
 (:class:`kf_estimator.data.msgtypes.TypeCatalog`); Python message classes are imported only for
 types the ament index lists (:func:`import_type`), never for an arbitrary name.
 
-A topic's type is, in this order (:func:`resolve_types`): its ``topic_types`` entry
+A topic's type is, in this order (:func:`known_types`): its ``topic_types`` entry
 (``TOPIC:pkg/msg/Type``), the type found for it (in the recording, or advertised on the ROS graph:
 :func:`graph_types`), and last the demo types' distinct first fields (:data:`FIRST_FIELD`), taken
-only when the whole path is a field of that type.
+only when the whole path is a field of that type; a node keeps checking a guessed topic on the
+graph and re-subscribes it with the advertised type when that differs.
 
 Stamps (:func:`stamp_source`): ``header.stamp`` where the type has a std_msgs/Header, else the
 time of arrival (in a replay: the recording's receive time).
@@ -231,21 +232,42 @@ def class_type_name(cls: type) -> str:
     return f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
 
 
-def resolve_types(channels: Sequence[Channel], overrides: dict[str, str],
-                  found: dict[str, str] | None = None) -> dict[str, str]:
-    """{topic: type} for all channels, each from ``overrides`` (topic_types), else ``found`` (the
-    recording's or the ROS graph's type of the topic), else :func:`infer_type`; every field is
-    checked against its type (raises MessageTypeError / ChannelError)."""
+def known_types(channels: Sequence[Channel], overrides: dict[str, str], found: dict[str, str] | None = None,
+                guess: bool = True) -> tuple[dict[str, str], set[str]]:
+    """({topic: type}, guessed topics) for the channels whose topic has a type: from ``overrides``
+    (topic_types), else ``found`` (the recording's or the ROS graph's type of the topic), else
+    (``guess``) :func:`guess_type`; a topic with none of them is left out. Every field is checked
+    against its type (raises MessageTypeError / ChannelError)."""
     found = found or {}
     out: dict[str, str] = {}
+    guessed: set[str] = set()
     for ch in channels:
-        type_name = overrides.get(ch.topic) or found.get(ch.topic) or infer_type(ch)
-        type_name = normalise_type(type_name)
+        given = overrides.get(ch.topic) or found.get(ch.topic)
+        if given is None and ch.topic not in out and guess:
+            given = guess_type(ch)
+            if given is not None:
+                guessed.add(ch.topic)
+        if given is None:
+            continue
+        type_name = normalise_type(given)
         if ch.topic in out and out[ch.topic] != type_name:
             raise MessageTypeError(f"topic {ch.topic}: channels imply two types, {out[ch.topic]} and {type_name}; "
                                    "give the type in topic_types")
-        check_field(import_type(type_name), ch)
         out[ch.topic] = type_name
+    for ch in channels:   # every channel of a typed topic, also those before the one that told the type
+        if ch.topic in out:
+            check_field(import_type(out[ch.topic]), ch)
+    return out, guessed
+
+
+def resolve_types(channels: Sequence[Channel], overrides: dict[str, str],
+                  found: dict[str, str] | None = None) -> dict[str, str]:
+    """{topic: type} for all channels, as :func:`known_types` finds them; a topic without one
+    raises :func:`infer_type`'s MessageTypeError."""
+    out, _ = known_types(channels, overrides, found)
+    for ch in channels:
+        if ch.topic not in out:
+            infer_type(ch)
     return out
 
 

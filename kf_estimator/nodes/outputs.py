@@ -64,10 +64,12 @@ class StepOutputs:
         self.horizon = int(horizon)
         self._forecast_dt = self.horizon * int(period_ns)
         self.frame_id = frame_id
-        self.predicted: list[Publisher] = []
-        self.innovation: list[Publisher] = []
-        self.innovation_std: list[Publisher] = []
-        self.forecast: list[Publisher] = []
+        count = len(self.channels)
+        # per output channel; None while its topic's type is not known (see :meth:`retype`)
+        self.predicted: list[Publisher | None] = [None] * count
+        self.innovation: list[Publisher | None] = [None] * count
+        self.innovation_std: list[Publisher | None] = [None] * count
+        self.forecast: list[Publisher | None] = [None] * count if self.horizon > 0 else []
         self._messages: dict[int, messages.ChannelMessage] = {}   # id(publisher) -> its reusable message
         self.step_publishers: list[Publisher] = []   # whose matched subscriptions are counted every step
         self.subscribers: dict[int, int] = {}        # id(publisher) -> matched subscriptions at this step
@@ -75,18 +77,39 @@ class StepOutputs:
         self._counts: list[tuple[int, Callable[[], int]]] = []   # (id(publisher), its count call)
         self._tap: Tap | None = None
         self._step_t = 0                             # grid time (ns) of the step being published
-        kinds = [(self.predicted, "predicted"), (self.innovation, "innovation"),
-                 (self.innovation_std, "innovation_std")] + ([(self.forecast, "forecast")] if self.horizon > 0 else [])
-        for ch, group in zip(self.channels, self.groups):
-            cls = group.cls
-            for pubs, prefix in kinds:
-                pubs.append(self._step_publisher(cls, f"~/{prefix}/{ch.name}", qos))
-                self._messages[id(pubs[-1])] = messages.ChannelMessage(cls, ch)
+        self._qos = qos
+        self._kinds = [(self.predicted, "predicted"), (self.innovation, "innovation"),
+                       (self.innovation_std, "innovation_std")] + ([(self.forecast, "forecast")] if self.horizon > 0
+                                                                    else [])
+        for group in {id(g): g for g in self.groups}.values():
+            if group.typed:
+                self.retype(group)
         self.state = self._step_publisher(Float64MultiArray, "~/state", qos)
         self.nis = self._step_publisher(Float64, "~/nis", qos)
         self._state_msg = Float64MultiArray()
         self._state_msg.layout.dim = [MultiArrayDimension(label="x", size=n, stride=n)]
         self._nis_msg = Float64()
+
+    def retype(self, group: TopicGroup) -> None:
+        """(Re)create the step publishers of ``group``'s output channels in its (new) type."""
+        for j, (ch, g) in enumerate(zip(self.channels, self.groups)):
+            if g is not group:
+                continue
+            for pubs, prefix in self._kinds:
+                old = pubs[j]
+                if old is not None:
+                    self._drop(old)
+                pubs[j] = self._step_publisher(group.cls, f"~/{prefix}/{ch.name}", self._qos)
+                self._messages[id(pubs[j])] = messages.ChannelMessage(group.cls, ch)
+
+    def _drop(self, pub: Publisher) -> None:
+        """Forget and destroy one step publisher."""
+        key = id(pub)
+        self.step_publishers.remove(pub)
+        self._counts = [(k, c) for k, c in self._counts if k != key]
+        self.subscribers.pop(key, None)
+        self._messages.pop(key, None)
+        self._node.destroy_publisher(pub)
 
     def _step_publisher(self, cls: type, topic: str, qos: QoSProfile) -> Publisher:
         """A publisher whose matched-subscription count :meth:`count_subscribers` reads each step."""
@@ -128,6 +151,8 @@ class StepOutputs:
         self._step_t = t
         counts, S, fixed, groups = self.subscribers, result.S, self.frame_id, self.groups
         for j in range(len(groups)):
+            if self.predicted[j] is None:   # the topic's type is not known yet
+                continue
             frame = fixed or groups[j].frame_id
             self._send(self.predicted[j], result.y_pred[j], t, frame)
             self._send(self.innovation_std[j], math.sqrt(max(S[j, j], 0.0)), t, frame)   # NaN stays NaN
