@@ -31,14 +31,15 @@ NODE_HEARTBEAT_S = 0.05
 EXIT_DELIVERY_S = 2.0
 
 
-def start_node(cls: type[EstimatorNode], timers: bool | None = None) -> tuple[EstimatorNode, Any, str]:
+def start_node(cls: type[EstimatorNode], timers: bool | None = None,
+               recording_types: dict[str, str] | None = None) -> tuple[EstimatorNode, Any, str]:
     """(node of ``cls`` on the default context, the executor spinning it, its kind) after rclpy.init.
 
     ``timers``: :func:`~kf_estimator.nodes.executor.make_executor`'s (None: the node's
-    ``mode: timer``). Raises StartupError for a user's error (parameter, model file, channel,
+    ``mode: timer``); ``recording_types``: the node's (see :class:`EstimatorNode`). Raises StartupError for a user's error (parameter, model file, channel,
     executor choice); any other exception is a bug and propagates."""
     try:
-        node = cls()
+        node = cls(recording_types=recording_types)
     except KfEstimatorError as exc:
         raise StartupError(str(exc)) from None
     try:

@@ -1,10 +1,13 @@
 """``replay NODE BAG [options] [--ros-args ...]``: run an estimator node on a bag in one process.
 
 The node (``kalman_node``, ``ekf_node``, ``ukf_node``, ``pf_node`` or ``armax_rls_node``, with
-its usual ROS arguments: ``-p``, ``--params-file``, remapping) is built in this process and
-every bag message on one of its input topics is handed, as its recorded CDR bytes, to the
+its usual ROS arguments: ``-p``, ``--params-file``, remapping) is built in this process, its
+topics typed as the recording types them (a ``topic_types`` entry still comes first), and every
+message of the recording (rosbag2, ROS 1 bag or mcap, told by content) on one of its input topics
+is handed, as its ROS 2 CDR bytes (a ROS 1 message converted by rosbags), to the
 node's own (raw) subscription callback, the function an executor calls on delivery, in the
-bag's log-time order, as fast as the node goes. No DDS transport is involved on the way in, so
+bag's log-time order, as fast as the node goes; a message without a header is stamped with its
+log time (the recording's receive time). No DDS transport is involved on the way in, so
 the replay is limited by the node's own work per message (see the README's Performance
 section). The node still publishes its outputs, /diagnostics and its ``~/reset`` service on
 ROS (the executor is spun without waiting every ``--spin-period`` s of wall time), and at the
@@ -25,12 +28,13 @@ import argparse
 import importlib
 import sys
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
+from contextlib import contextmanager
 from typing import Any, Callable, Iterator, Sequence
 
-from ..data.bag_reader import _BAG_ERRORS
+from ..data.bag_reader import _BAG_ERRORS, open_bag
+from ..data.sources import open_reader, ros2_cdr
 from ..data.errors import DataError
 from ..errors import KfEstimatorError
 from .ros_env import init_ros, split_ros_args, stop_event
@@ -142,20 +146,28 @@ def _callbacks(node: Any) -> dict[str, tuple[Callable[[Any], None], type, str]]:
     return {sub.topic_name: (sub.callback, sub.msg_type, by_cls[sub.msg_type]) for sub in node.input_subscriptions}
 
 
+def recording_types(bag: Path | str, remap: dict[str, str] | None = None) -> dict[str, str]:
+    """{node topic (after ``remap``): message type} of the recording at ``bag`` (any kind; DataError
+    when it cannot be opened)."""
+    remap = remap or {}
+    with open_bag(bag) as reader:
+        return {remap.get(c.topic, c.topic): c.msgtype for c in reader.connections}
+
+
 @contextmanager
 def _open_bag(bag: Path | str) -> Iterator[Any]:
-    """The open rosbags (rosbag2) Reader of ``bag``; one that cannot be opened raises DataError naming it."""
-    from rosbags.rosbag2 import Reader
-
+    """The open rosbags AnyReader of ``bag``; one that cannot be opened raises DataError naming it.
+    Unlike :func:`~kf_estimator.data.bag_reader.open_bag`, errors raised in the ``with`` body (the
+    node's callback) pass unchanged: only the reading itself is guarded (:func:`_messages`)."""
     try:
-        reader = Reader(Path(bag))
-        reader.open()
-    except (*_BAG_ERRORS, OSError) as err:
+        opened = open_reader(bag)
+        reader = opened.__enter__()
+    except (*_BAG_ERRORS, OSError, DataError) as err:
         raise DataError(f"bag '{bag}': cannot be opened ({_first_line(err)})") from None
     try:
         yield reader
     finally:
-        reader.close()
+        opened.__exit__(None, None, None)
 
 
 def _first_line(err: BaseException) -> str:
@@ -164,12 +176,13 @@ def _first_line(err: BaseException) -> str:
 
 
 def _messages(reader: Any, bag: Path | str, conns: list[Any], start: int) -> Iterator[tuple[Any, int, bytes]]:
-    """The reader's messages on ``conns`` from log time ``start`` (ns); a damaged bag raises DataError.
+    """The reader's (AnyReader) messages on ``conns`` from log time ``start`` (ns); a damaged bag raises
+    DataError.
 
     Only the reading is guarded: an error of the node's callback, run by the caller between two
     messages, is not one of the bag's and keeps its traceback.
     """
-    messages = reader.messages(connections=conns, start=start)
+    messages = reader.messages(connections=conns, start=start)   # (connection, log time, raw bytes)
     while True:
         try:
             item = next(messages)
@@ -183,8 +196,10 @@ def _messages(reader: Any, bag: Path | str, conns: list[Any], start: int) -> Ite
 def feed_bag(node: Any, bag: Path | str, *, remap: dict[str, str] | None = None, start_offset: float = 0.0,
              spin: Callable[[], None] | None = None, spin_period: float = 0.05,
              stop: Any = None) -> ReplayStats:
-    """Feed every message of ``bag`` on one of ``node``'s input topics (after ``remap``: bag topic
-    -> node topic), as its CDR bytes, to the node's subscription callback, in log-time order from
+    """Feed every message of ``bag`` (rosbag2, ROS 1 or mcap) on one of ``node``'s input topics (after
+    ``remap``: bag topic -> node topic), as its ROS 2 CDR bytes (a ROS 1 bag's converted by rosbags),
+    with its log time as the arrival time of an unstamped message (:meth:`set_arrival_time`), to the
+    node's subscription callback, in log-time order from
     ``start_offset`` s; ``spin()`` (e.g. an executor's zero-timeout spin_once) runs every
     ``spin_period`` s of wall time; ``stop`` (an Event) ends the loop early. Flushes the node's
     reorder buffer at the end. Raises :class:`ReplayError` when the bag has none of the node's
@@ -205,19 +220,22 @@ def feed_bag(node: Any, bag: Path | str, *, remap: dict[str, str] | None = None,
                 raise ReplayError(f"bag {bag}: topic {c.topic} is {c.msgtype}, node {node.get_name()} reads "
                                   f"{topic} as {type_name}")
             conns.append(c)
-            plan[c.id] = (topic, callback)
+            plan[id(c)] = (topic, callback, ros2_cdr(reader, c.msgtype))
             stats.fed.setdefault(topic, 0)
         if not conns:
             raise ReplayError(f"bag {bag}: none of the node's input topics {sorted(wanted)} "
                               f"(the bag has {sorted({c.topic for c in reader.connections})}; see --remap)")
         start = reader.start_time + int(round(start_offset * 1e9))
+        arrive = getattr(node, "set_arrival_time", None)
         first = last = None
         fed = stats.fed
         clock = time.perf_counter
         t0 = next_spin = clock()
         for conn, stamp, raw in _messages(reader, bag, conns, start):
-            topic, callback = plan[conn.id]
-            callback(bytes(raw))
+            topic, callback, cdr = plan[id(conn)]
+            if arrive is not None:
+                arrive(stamp)
+            callback(cdr(raw))
             fed[topic] += 1
             if first is None:
                 first = stamp
@@ -228,6 +246,8 @@ def feed_bag(node: Any, bag: Path | str, *, remap: dict[str, str] | None = None,
             if stop is not None and stop.is_set():
                 stats.stopped = True
                 break
+        if arrive is not None:
+            arrive(None)
         node.flush()
         stats.wall_s = clock() - t0
     stats.data_s = (last - first) * 1e-9 if first is not None else 0.0
@@ -238,7 +258,7 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     """Command line (without ROS arguments)."""
     p = argparse.ArgumentParser(prog=PROG, description=__doc__.splitlines()[0])
     p.add_argument("node", choices=sorted(NODES), help="the node executable to run")
-    p.add_argument("bag", help="rosbag2 folder (or .db3 / .mcap file)")
+    p.add_argument("bag", help="recording: rosbag2 folder (or its .db3 / .mcap file), ROS 1 bag or mcap file")
     p.add_argument("--remap", nargs="+", default=[], metavar="FROM:=TO", help="feed bag topic FROM as TO")
     p.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds")
     p.add_argument("-o", "--out", default=None, metavar="OUT",
@@ -278,10 +298,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     stop = stop_event()
     node = executor = out = None
+    remap = dict(r.split(":=", 1) for r in args.remap)
     try:
         try:   # the node's timers and services run between messages: an executor that runs timers
-            node, executor, _ = start_node(cls, timers=True)
-        except StartupError as exc:
+            node, executor, _ = start_node(cls, timers=True, recording_types=recording_types(args.bag, remap))
+        except (StartupError, DataError) as exc:   # the node's set-up, or a bag that cannot be opened
             print(f"{PROG}: error: {exc}", file=sys.stderr)
             return 2
         if node.values["mode"] != "data":
@@ -293,7 +314,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             out = OutputBag(args.out, args.storage)
             node.tap_outputs(out)
         try:
-            stats = feed_bag(node, args.bag, remap=dict(r.split(":=", 1) for r in args.remap),
+            stats = feed_bag(node, args.bag, remap=remap,
                              start_offset=args.start_offset, spin=lambda: executor.spin_once(timeout_sec=0.0),
                              spin_period=args.spin_period, stop=stop)
         except KfEstimatorError as exc:   # the bag does not fit the node, or cannot be read
