@@ -62,9 +62,15 @@ def _prediction_1(summary: dict) -> float:
 
 
 def _fit(truth, stamps: list[int], values: list[float]) -> float:
-    """1-step fit (%) of predictions paired with the simulated output by stamp."""
-    index = {int(t): k for k, t in enumerate(truth.t_ns)}
-    pairs = [(truth.v[index[t]], v) for t, v in zip(stamps, values) if t in index]
+    """1-step fit (%) of predictions paired with the simulated output by stamp (the sample nearest to
+    the prediction's stamp, within half a sample period)."""
+    t = truth.t_ns
+    pairs = []
+    for stamp, v in zip(stamps, values):
+        k = int(np.clip(np.searchsorted(t, stamp), 1, len(t) - 1))
+        k = k if abs(t[k] - stamp) < abs(t[k - 1] - stamp) else k - 1
+        if abs(t[k] - stamp) < (t[1] - t[0]) / 2:
+            pairs.append((truth.v[k], v))
     assert len(pairs) >= 0.95 * len(truth.v), f"{len(pairs)} of {len(truth.v)} predictions paired by stamp"
     y, yhat = np.array(pairs).T
     return float(fit_percent(y, yhat)[0])
@@ -151,19 +157,22 @@ def test_every_node_kind_replays_the_model_on_odometry_and_float64multiarray(rob
 @pytest.mark.parametrize("kind", ["kalman", "pf"])
 def test_bag_player_into_a_running_node_types_from_the_graph(robot, ros_context, executor, kind):
     """bag_player on the ROS 1 bag into a node started without topic_types: the node takes /cmd_vel's
-    and /odom's types from the player's publishers on the graph and predicts as identify's predictor."""
+    and /odom's types from the player's publishers on the graph and predicts as identify's predictor.
+    /cmd_vel has no header: its messages take the node clock on arrival, so the node runs on the
+    player's /clock (use_sim_time) to stamp them in the recording's time, as /odom's headers are."""
     import rclpy
     from nav_msgs.msg import Odometry
     from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     folder, truth, model, fit_identify = robot
-    player = subprocess.Popen([PY, "-m", "kf_estimator.tools.bag_player", str(folder / "robot.bag"), "--rate", "0",
-                               "-w", "1", "--settle", "1.5", "--topics", "/cmd_vel", "/odom"],
+    player = subprocess.Popen([PY, "-m", "kf_estimator.tools.bag_player", str(folder / "robot.bag"), "--rate", "1",
+                               "--clock", "1000", "-w", "1", "--settle", "1.5", "--topics", "/cmd_vel", "/odom"],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     node = listener = None
     try:
         node = _node(kind, ros_context, {"model_file": str(model), "inputs": [CMD], "outputs": [ODOM],
-                                         "qos": "reliable", "qos_depth": 0, "flush_timeout": 0.5, **KINDS[kind]})
+                                         "qos": "reliable", "qos_depth": 0, "flush_timeout": 0.5, "use_sim_time": True,
+                                         **KINDS[kind]})
         listener = rclpy.create_node(f"listener_{kind}", context=ros_context)
         got: list = []
         qos = QoSProfile(history=HistoryPolicy.KEEP_ALL, reliability=ReliabilityPolicy.RELIABLE)
@@ -171,7 +180,7 @@ def test_bag_player_into_a_running_node_types_from_the_graph(robot, ros_context,
                                      got.append, qos)
         executor.add_node(node)
         executor.add_node(listener)
-        done = spin_until(executor, lambda: len(got) >= K - 1 or player.poll() is not None, 90)
+        done = spin_until(executor, lambda: len(got) >= K - 1 or player.poll() is not None, 120)
         spin_until(executor, lambda: len(got) >= K - 1, 5)
         out, err = player.communicate(timeout=30)
         assert done and player.returncode == 0, out + err
@@ -179,7 +188,9 @@ def test_bag_player_into_a_running_node_types_from_the_graph(robot, ros_context,
             "/cmd_vel": "geometry_msgs/msg/Twist", "/odom": "nav_msgs/msg/Odometry"}
         assert re.search(r"subscribers when playback starts: /cmd_vel: 1, /odom: 1", out), out + err
         fit = _fit(truth, [to_ns(m.header.stamp) for m in got], [m.twist.twist.linear.x for m in got])
-        assert fit > fit_identify - (1.0 if kind == "kalman" else 5.0), (fit, fit_identify, node.summary())
+        # the arrival stamps of /cmd_vel jitter with the machine's load (a few ms; one past half a period
+        # moves an input to the next step): a looser bound than the replay's
+        assert fit > fit_identify - 5.0, (fit, fit_identify, node.summary())
     finally:
         if player.poll() is None:
             player.kill()

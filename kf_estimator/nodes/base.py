@@ -58,6 +58,7 @@ from typing import Any, Callable, ClassVar, Sequence
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 from rclpy.qos import QoSProfile
@@ -227,7 +228,10 @@ class EstimatorNode(Node):
             if g.typed and g.topic not in self._topic_subs:
                 self._subscribe(g)
         if self._recording is None and still_untyped(list(self.groups.values())):
-            self._graph_timer = self.create_timer(GRAPH_POLL, lambda: self._guarded("graph", self._poll_graph))
+            # steady time: with use_sim_time the node clock stands still until a /clock publisher,
+            # which may itself wait for this node's subscriptions, starts
+            self._graph_timer = self.create_timer(GRAPH_POLL, lambda: self._guarded("graph", self._poll_graph),
+                                                  clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _poll_graph(self) -> None:
         """Type the untyped or guessed topics whose publishers are on the graph (one look): an untyped
