@@ -46,7 +46,8 @@ used on the grid step nearest to its stamp; inputs are held from their step on; 
 on steps where ``is_correction_step(k, correction_every)`` and a measurement fell on the step.
 ``mode: timer``: one step every prediction_period on the node clock (sim time with
 use_sim_time), with the inputs last received and the measurements received since the last
-correction. Unstamped messages (std_msgs/Float64) take the node clock's time on arrival.
+correction. Messages of a type without a header take the node clock's time on arrival (in a replay: the
+recording's receive time).
 """
 from __future__ import annotations
 

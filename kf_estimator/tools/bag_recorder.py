@@ -5,7 +5,9 @@ deserialised), with a QoS matching their publishers (reliable when every publish
 reliable, else best effort; transient-local when every publisher is), and writes every
 message with its receive time (node clock) via rosbags, spun by
 :func:`~kf_estimator.nodes.executor.make_executor` (``KF_ESTIMATOR_EXECUTOR``). SIGINT/SIGTERM
-or the end of ``--duration`` close the bag cleanly. Message definitions come from rosbags' type store.
+or the end of ``--duration`` close the bag cleanly. Any installed message type is recorded: its
+definition comes from rosbags' type store or, for a type rosbags lacks, from the installed
+package's own ``.msg`` file (:class:`~kf_estimator.data.msgtypes.TypeCatalog`).
 """
 from __future__ import annotations
 
@@ -45,7 +47,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{PROG}: error: {out} exists (choose a new folder)", file=sys.stderr)
         return 2
     from rosbags.rosbag2 import StoragePlugin, Writer
-    from rosbags.typesys import Stores, get_typestore
 
     if not init_ros(PROG, ros_args):
         return 2
@@ -53,6 +54,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     from ..nodes.executor import ExecutorChoiceError, make_executor
+    from ..data.msgtypes import default_catalog
     from ..nodes.messages import MessageTypeError, import_type
 
     try:
@@ -62,7 +64,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         rclpy.shutdown()
         return 2
     stop = stop_event()
-    typestore = get_typestore(Stores.LATEST)
+    catalog = default_catalog()   # rosbags' definitions and the installed packages' own
     plugin = StoragePlugin.MCAP if args.storage == "mcap" else StoragePlugin.SQLITE3
     writer = Writer(out, version=8, storage_plugin=plugin)
     writer.open()
@@ -83,7 +85,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                          durability=DurabilityPolicy.TRANSIENT_LOCAL if latched else DurabilityPolicy.VOLATILE)
         try:
             cls = import_type(type_name)
-            conn = writer.add_connection(topic, type_name, typestore=typestore,
+            catalog.ensure(type_name)
+            conn = writer.add_connection(topic, type_name, typestore=catalog.store,
                                          offered_qos_profiles=[qos_to_rosbags(infos[0].qos_profile)])
         except (MessageTypeError, Exception) as exc:  # unknown type: not recordable, say so once
             if topic not in refused:
