@@ -7,8 +7,9 @@ CDR bytes. A bag_player that fails at rate 0 ("cannot publish data": Fast DDS gi
 full keep-all writer history) is recorded as a failed run, not retried.
 
 2. Throughput: a 60 s robot-arm bag (24,000 messages) at ``--rate 0`` (as fast as the node
-   acknowledges: saturation) through the bare echo node, kalman_node and pf_node, ``repeats``
-   interleaved runs; messages/s = messages received / (last callback end - first callback
+   acknowledges: saturation) through the bare echo node, kalman_node and pf_node, and a 240 s
+   mobile-robot bag (Twist + Odometry, 24,000 messages) through the echo node and kalman_node,
+   ``repeats`` interleaved runs; messages/s = messages received / (last callback end - first callback
    start) in the node process, and per CPU second of the node process (independent of how fast
    the player feeds it); latency = callback entry -> return of the step's last publish.
 3. Replay: the robot-arm and UAV validation bags at ``--rate 0`` through the sink (a raw
@@ -36,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from common import BAGS, OUT, REPO, fmt, table
-from synth import long_arm_bag, segment_bag
+from synth import long_arm_bag, robot_bag, segment_bag
 
 PY = sys.executable
 HOST = str(Path(__file__).with_name("node_host.py"))
@@ -185,31 +186,55 @@ def _throughput_rows(runs: dict[str, list[dict]]) -> dict:
             "late": [_late(r) for r in rs],
         }
     echo = rows["echo"]
-    ratios = {f"{n}_over_echo": rows[n]["msgs_per_s"] / echo["msgs_per_s"] for n in ("kalman", "pf")}
-    ratios.update({f"{n}_over_echo_per_cpu_s": rows[n]["msgs_per_cpu_s"] / echo["msgs_per_cpu_s"]
-                   for n in ("kalman", "pf")})
+    ours = [n for n in rows if n != "echo"]
+    ratios = {f"{n}_over_echo": rows[n]["msgs_per_s"] / echo["msgs_per_s"] for n in ours}
+    ratios.update({f"{n}_over_echo_per_cpu_s": rows[n]["msgs_per_cpu_s"] / echo["msgs_per_cpu_s"] for n in ours})
     return {"nodes": rows, "ratios": ratios}
 
 
-def throughput(repeats: int) -> dict:
+def _goals(ratios: dict) -> dict:
+    """The kalman node's goals: at least 0.8x the echo node's messages/s, and per CPU second."""
+    return {"kalman_node_at_least_0.8x_echo": {"value": ratios["kalman_over_echo"], "target": ">= 0.8",
+                                               "met": ratios["kalman_over_echo"] >= 0.8},
+            "kalman_node_at_least_0.8x_echo_per_cpu_second": {
+                "value": ratios["kalman_over_echo_per_cpu_s"], "target": ">= 0.8",
+                "met": ratios["kalman_over_echo_per_cpu_s"] >= 0.8}}
+
+
+#: the throughput cases: name -> (nodes run); the bag and parameters come from :func:`_case`
+THROUGHPUT_CASES = {"robot_arm": ("echo", "kalman", "pf"), "twist_odometry": ("echo", "kalman")}
+
+
+def _case(name: str) -> tuple[Path, dict]:
+    """(bag, estimator parameters) of a throughput case: the 60 s robot-arm bag (WrenchStamped +
+    JointState at 200 Hz, the nodes' defaults) or 240 s of the mobile robot (Twist + Odometry at 50
+    Hz, no topic_types: the nodes take the types from the player's publishers)."""
+    if name == "robot_arm":
+        return long_arm_bag(OUT / "bags" / "arm_60s", 60), {}
+    bag, model = robot_bag(OUT / "bags" / "robot_240s", 240)
+    return bag, {"model_file": str(model), "inputs": ["/cmd_vel:linear.x"], "outputs": ["/odom:twist.twist.linear.x"]}
+
+
+def throughput(repeats: int, cases: tuple[str, ...] = tuple(THROUGHPUT_CASES)) -> dict:
     """Item 2, for every executor of :data:`THROUGHPUT_EXECUTORS` (echo and estimator nodes spun
-    alike); the goals are those of the first (what the console scripts use)."""
-    bag = long_arm_bag(OUT / "bags" / "arm_60s", 60)
-    runs = {ex: {"echo": [], "kalman": [], "pf": []} for ex in THROUGHPUT_EXECUTORS}
-    for _ in range(repeats):
-        for ex, by_node in runs.items():
-            for node in by_node:
-                by_node[node].append(replay(node, bag, executor=ex))
-    per_executor = {ex: _throughput_rows(r) for ex, r in runs.items()}
-    main = per_executor[THROUGHPUT_EXECUTORS[0]]
-    ratios = main["ratios"]
-    return {"bag": bag.name, "messages": runs[THROUGHPUT_EXECUTORS[0]]["echo"][0]["bag_messages"], "repeats": repeats,
-            "nodes": main["nodes"], "ratios": ratios, "executors": per_executor,
-            "goals": {"kalman_node_at_least_0.8x_echo": {"value": ratios["kalman_over_echo"], "target": ">= 0.8",
-                                                          "met": ratios["kalman_over_echo"] >= 0.8},
-                      "kalman_node_at_least_0.8x_echo_per_cpu_second": {
-                          "value": ratios["kalman_over_echo_per_cpu_s"], "target": ">= 0.8",
-                          "met": ratios["kalman_over_echo_per_cpu_s"] >= 0.8}}}
+    alike) and every case of ``cases``; the top-level figures and goals are the first case's on the
+    first executor (what the console scripts use), each case has its own under ``cases``."""
+    out: dict = {"repeats": repeats, "cases": {}}
+    for case in cases:
+        bag, params = _case(case)
+        runs = {ex: {n: [] for n in THROUGHPUT_CASES[case]} for ex in THROUGHPUT_EXECUTORS}
+        for _ in range(repeats):
+            for ex, by_node in runs.items():
+                for node in by_node:
+                    by_node[node].append(replay(node, bag, params=params if node != "echo" else None, executor=ex))
+        per_executor = {ex: _throughput_rows(r) for ex, r in runs.items()}
+        main = per_executor[THROUGHPUT_EXECUTORS[0]]
+        out["cases"][case] = {"bag": bag.name, "messages": runs[THROUGHPUT_EXECUTORS[0]]["echo"][0]["bag_messages"],
+                              "nodes": main["nodes"], "ratios": main["ratios"], "executors": per_executor,
+                              "goals": _goals(main["ratios"])}
+    first = out["cases"][cases[0]]
+    out.update({k: first[k] for k in ("bag", "messages", "nodes", "ratios", "executors", "goals")})
+    return out
 
 
 def _steps(res: dict) -> np.ndarray:
@@ -384,20 +409,22 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
     """Markdown sections of items 2, 3 and 5."""
     parts = []
     if thr:
-        rows = []
-        for sec in thr.get("executors", {"-": {"nodes": thr["nodes"]}}).values():
-            e = sec["nodes"]["echo"]
-            rows += [[n, r.get("executor", "single_threaded"), fmt(r["msgs_per_s"]),
-                      fmt(r["msgs_per_s"] / e["msgs_per_s"]), fmt(r["msgs_per_cpu_s"]),
-                      fmt(r["msgs_per_cpu_s"] / e["msgs_per_cpu_s"]), fmt(r["latency_p50_us"]),
-                      fmt(r["latency_p99_us"]), fmt(r["busy_fraction"]), fmt(r["idle_fraction"])]
-                     for n, r in sec["nodes"].items()]
-        parts.append(f"### 2. Node throughput ({thr['messages']:,} messages of {thr['bag']} at bag_player --rate 0, "
-                     f"median of {thr['repeats']} interleaved runs; x echo: the echo node on the same executor)\n\n"
-                     + table(["node", "executor", "messages/s", "x echo", "messages per CPU s", "x echo",
-                              "latency p50 us", "latency p99 us",
-                              "in callbacks (fraction of wall)", "waiting for data (fraction)"],
-                             rows))
+        for case in thr.get("cases", {"-": thr}).values():
+            rows = []
+            for sec in case.get("executors", {"-": {"nodes": case["nodes"]}}).values():
+                e = sec["nodes"]["echo"]
+                rows += [[n, r.get("executor", "single_threaded"), fmt(r["msgs_per_s"]),
+                          fmt(r["msgs_per_s"] / e["msgs_per_s"]), fmt(r["msgs_per_cpu_s"]),
+                          fmt(r["msgs_per_cpu_s"] / e["msgs_per_cpu_s"]), fmt(r["latency_p50_us"]),
+                          fmt(r["latency_p99_us"]), fmt(r["busy_fraction"]), fmt(r["idle_fraction"])]
+                         for n, r in sec["nodes"].items()]
+            parts.append(f"### 2. Node throughput ({case['messages']:,} messages of {case['bag']} at bag_player "
+                         f"--rate 0, median of {thr['repeats']} interleaved runs; x echo: the echo node on the same "
+                         "executor)\n\n"
+                         + table(["node", "executor", "messages/s", "x echo", "messages per CPU s", "x echo",
+                                  "latency p50 us", "latency p99 us",
+                                  "in callbacks (fraction of wall)", "waiting for data (fraction)"],
+                                 rows))
     if rep:
         rows = []
         for r in rep["rows"]:

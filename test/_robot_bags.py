@@ -97,16 +97,17 @@ def write_ros1(path: Path, truth: Truth) -> Path:
     return path
 
 
-def write_rosbag2(path: Path, truth: Truth, storage: str = "sqlite3") -> Path:
-    """The recording as a rosbag2 folder (rosbags' writer, latest ROS 2 definitions) at ``path``."""
+def write_rosbag2(path: Path, truth: Truth, storage: str = "sqlite3", topics: tuple[str, ...] = tuple(TYPES)) -> Path:
+    """The recording (only ``topics``) as a rosbag2 folder (rosbags' writer, latest ROS 2 definitions) at ``path``."""
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
     store = get_typestore(Stores.LATEST)
     plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
     with Writer(path, version=8, storage_plugin=plugin) as w:
-        conns = {t: w.add_connection(t, ty, typestore=store) for t, ty in TYPES.items()}
+        conns = {t: w.add_connection(t, TYPES[t], typestore=store) for t in topics}
         for k in range(len(truth.u)):
             for topic, msg in _messages(store, truth, k, ros1=False).items():
-                w.write(conns[topic], int(truth.t_ns[k]), store.serialize_cdr(msg, TYPES[topic]))
+                if topic in conns:
+                    w.write(conns[topic], int(truth.t_ns[k]), store.serialize_cdr(msg, TYPES[topic]))
     return path

@@ -82,10 +82,12 @@ from .intake import (
     Payload,
     Rejected,
     TopicGroup,
+    intake_log,
     read_message,
     still_untyped,
     subscribe,
     topic_groups,
+    type_from_graph,
     type_mismatches,
 )
 from .outputs import StepOutputs, diagnostic_array
@@ -235,57 +237,41 @@ class EstimatorNode(Node):
                                                   clock=Clock(clock_type=ClockType.STEADY_TIME))
 
     def _poll_graph(self) -> None:
-        """Type the untyped or guessed topics whose publishers are on the graph (one look): an untyped
-        topic is subscribed, a guess the graph contradicts re-subscribed, one it confirms kept."""
+        """Type the untyped or guessed topics whose publishers are on the graph (one look,
+        :func:`~kf_estimator.nodes.intake.type_from_graph`): an untyped topic is subscribed, a
+        guess the graph contradicts re-subscribed, one it confirms kept."""
         with self._lock:
-            pending = still_untyped(list(self.groups.values()))
-            if not pending:
+            if not still_untyped(list(self.groups.values())):
                 if self._graph_timer is not None:
                     self._graph_timer.cancel()
                 return
             try:
-                found = messages.graph_types(self, pending)
+                retyped, refused, waiting = type_from_graph(self, list(self.groups.values()))
             except messages.MessageTypeError as exc:
                 self._warn(f"topic types: {exc}")
                 return
-            for topic, type_name in found.items():
-                group = self.groups[topic]
-                old = group.type_name
-                if old == type_name:
-                    group.guessed = False
-                    continue
-                try:
-                    group.set_type(type_name)
-                except (messages.MessageTypeError, ChannelError) as exc:
-                    self.get_logger().error(f"{topic}: advertised as {type_name}, which the channels do not fit "
-                                            f"({exc}); not subscribed", throttle_duration_sec=10.0)
-                    continue
+            for text in refused:
+                self.get_logger().error(text, throttle_duration_sec=10.0)
+            for group, old in retyped:
                 if self._graph_timer is not None or old:   # set-up is over (or a guess is replaced): subscribe now
                     self._subscribe(group)
                 if group.outputs:
                     self.outputs.retype(group)
-                self.get_logger().info(f"{topic}: type {type_name} advertised on the graph"
+                self.get_logger().info(f"{group.topic}: type {group.type_name} advertised on the graph"
                                        + (f" (not the guessed {old}: re-subscribed)" if old else "")
-                                       + f"; {messages.stamp_source(topic, type_name)}")
-            waiting = [t for t in pending if not self.groups[t].typed]
+                                       + f"; {messages.stamp_source(group.topic, group.type_name)}")
             if waiting and self._graph_timer is not None:
                 self.get_logger().info(f"waiting for publishers of {waiting} on the ROS graph to tell their types "
                                        "(or give them in topic_types)", throttle_duration_sec=10.0)
 
     def _log_intake(self) -> None:
         """Log, per topic, where its type and its stamps come from, and the QoS caveat."""
-        log = self.get_logger()
-        replay = self._recording is not None
-        for g in self.groups.values():
-            if not g.typed:
-                log.warning(f"{g.topic}: no type yet (not in topic_types, no publisher on the graph after "
-                            f"{TYPE_WAIT:g} s); subscribed when a publisher appears")
-                continue
-            origin = "guessed from the field, checked on the graph" if g.guessed else "known"
-            log.info(f"{messages.stamp_source(g.topic, g.type_name, replay)} (type {origin})")
-        if self.values["qos"] == "reliable" and self.values["qos_depth"] > 0:
-            log.warning(f"qos 'reliable' with qos_depth {self.values['qos_depth']}: a publisher faster than the node "
-                        "overflows the subscription's history and messages are lost (qos_depth 0 keeps all)")
+        for warn, text in intake_log(list(self.groups.values()), self._recording is not None, TYPE_WAIT,
+                                     self.values["qos"], self.values["qos_depth"]):
+            if warn:   # two call sites: rclpy's logger keeps one severity per call site
+                self.get_logger().warning(text)
+            else:
+                self.get_logger().info(text)
 
     def set_arrival_time(self, t_ns: int | None) -> None:
         """The time (ns) unstamped messages take until the next call (None: the node clock's on

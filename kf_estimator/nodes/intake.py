@@ -237,6 +237,49 @@ def still_untyped(groups: Sequence[TopicGroup]) -> list[str]:
     return [g.topic for g in groups if not g.typed or g.guessed]
 
 
+def type_from_graph(node: Any, groups: Sequence[TopicGroup]
+                    ) -> tuple[list[tuple[TopicGroup, str]], list[str], list[str]]:
+    """One look at the ROS graph (rclpy ``node``) for the untyped or guessed ``groups``: (groups given
+    a new type with their previous one, '' when untyped; one line per advertised type the channels
+    do not fit; topics still untyped). A guess the graph confirms is kept (no longer guessed).
+    Raises MessageTypeError when a topic's publishers advertise several types."""
+    by_topic = {g.topic: g for g in groups}
+    pending = still_untyped(groups)
+    retyped, refused = [], []
+    for topic, type_name in messages.graph_types(node, pending).items():
+        group = by_topic[topic]
+        old = group.type_name
+        if old == type_name:
+            group.guessed = False
+            continue
+        try:
+            group.set_type(type_name)
+        except (messages.MessageTypeError, ChannelError) as exc:
+            refused.append(f"{topic}: advertised as {type_name}, which the channels do not fit ({exc}); "
+                           "not subscribed")
+            continue
+        retyped.append((group, old))
+    return retyped, refused, [t for t in pending if not by_topic[t].typed]
+
+
+def intake_log(groups: Sequence[TopicGroup], replay: bool, wait_s: float, qos: str, depth: int
+               ) -> list[tuple[bool, str]]:
+    """The start-up log lines (warning?, text): each topic's type origin and stamp rule, and the
+    QoS caveat of a reliable subscription with a finite history."""
+    out = []
+    for g in groups:
+        if not g.typed:
+            out.append((True, f"{g.topic}: no type yet (not in topic_types, no publisher on the graph after "
+                              f"{wait_s:g} s); subscribed when a publisher appears"))
+            continue
+        origin = "guessed from the field, checked on the graph" if g.guessed else "known"
+        out.append((False, f"{messages.stamp_source(g.topic, g.type_name, replay)} (type {origin})"))
+    if qos == "reliable" and depth > 0:
+        out.append((True, f"qos 'reliable' with qos_depth {depth}: a publisher faster than the node overflows "
+                          "the subscription's history and messages are lost (qos_depth 0 keeps all)"))
+    return out
+
+
 def type_mismatches(node: Any, groups: Sequence[TopicGroup]) -> list[str]:
     """Subscribed topics that someone publishes with another type (they never reach ``node``)."""
     out = []
