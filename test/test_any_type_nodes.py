@@ -10,6 +10,7 @@ import json
 import re
 import subprocess
 import sys
+
 import numpy as np
 import pytest
 from _robot_bags import simulate, write_ros1, write_rosbag2
@@ -206,9 +207,8 @@ def test_a_topic_that_appears_later_is_subscribed_and_a_wrong_guess_replaced(ros
     publisher appears; /level:data guessed as std_msgs/Float64 is re-subscribed as the Float32 advertised."""
     import rclpy
     from geometry_msgs.msg import Twist
-    from std_msgs.msg import Float32
-
     from rclpy.context import Context
+    from std_msgs.msg import Float32
 
     node = _node("kalman", ros_context, {"model_file": str(LINSYS2), "inputs": ["/later:linear.x"],
                                          "outputs": ["/level:data"], "flush_timeout": 0.2})

@@ -73,10 +73,10 @@ from ..estimators.multirate import is_correction_step
 from ..model.model_file import ModelFileError, load_model
 from ..model.statespace import StateSpaceModel
 from ..share import share_path
+from . import messages
 from .common_params import COMMON, check_common
 from .diagnostics import Counters, NISWindow, RateMeter, StatusReport, StepTimer, status_values, summary_line
 from .errors import StartupError
-from . import messages
 from .intake import (
     Arrivals,
     Payload,

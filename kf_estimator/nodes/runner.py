@@ -36,8 +36,9 @@ def start_node(cls: type[EstimatorNode], timers: bool | None = None,
     """(node of ``cls`` on the default context, the executor spinning it, its kind) after rclpy.init.
 
     ``timers``: :func:`~kf_estimator.nodes.executor.make_executor`'s (None: the node's
-    ``mode: timer``); ``recording_types``: the node's (see :class:`EstimatorNode`). Raises StartupError for a user's error (parameter, model file, channel,
-    executor choice); any other exception is a bug and propagates."""
+    ``mode: timer``); ``recording_types``: the node's (see :class:`EstimatorNode`). Raises
+    StartupError for a user's error (parameter, model file, channel, executor choice); any other
+    exception is a bug and propagates."""
     try:
         node = cls(recording_types=recording_types)
     except KfEstimatorError as exc:

@@ -53,8 +53,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     import rclpy
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-    from ..nodes.executor import ExecutorChoiceError, make_executor
     from ..data.msgtypes import default_catalog
+    from ..nodes.executor import ExecutorChoiceError, make_executor
     from ..nodes.messages import MessageTypeError, import_type
 
     try:

@@ -28,14 +28,14 @@ import argparse
 import importlib
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from contextlib import contextmanager
 from typing import Any, Callable, Iterator, Sequence
 
 from ..data.bag_reader import _BAG_ERRORS, open_bag
-from ..data.sources import open_reader, ros2_cdr
 from ..data.errors import DataError
+from ..data.sources import open_reader, ros2_cdr
 from ..errors import KfEstimatorError
 from .ros_env import init_ros, split_ros_args, stop_event
 
