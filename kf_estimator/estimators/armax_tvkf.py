@@ -38,13 +38,12 @@ from typing import Any
 
 import numpy as np
 
-from .armax_rls import (DEFAULT_C_RADIUS, DEFAULT_FORGETTING, ArmaxConfigError, ArmaxOrders,
-                        RecursiveArmax)
 from ..model.statespace import Parameter, StateSpaceModel
+from .armax_rls import DEFAULT_C_RADIUS, DEFAULT_FORGETTING, ArmaxConfigError, ArmaxOrders, RecursiveArmax
 from .base import Estimator, StepResult
-from .gaussian import joseph_correct, predict_covariance
 from .common import as_matrix, as_vector, check_psd, forecast_inputs
 from .factory import register_estimator
+from .gaussian import joseph_correct, predict_covariance
 
 DEFAULT_WINDOW = 100
 
@@ -70,7 +69,7 @@ class ObserverCanonical:
 
     def fill(self, theta: np.ndarray) -> None:
         """Write the matrices of parameter vector ``theta`` (d,) = [a, b (per input), c]."""
-        o, n, a = self.orders, self.n, self._a
+        o, a = self.orders, self._a
         a[:] = 0.0
         a[:o.na] = theta[:o.na]
         self.A[:, 0] = -a
@@ -241,7 +240,7 @@ class ArmaxTVKF(Estimator):
         if not (np.all(np.isfinite(self._x)) and np.all(np.isfinite(self._P))):
             self.reset_diverged()
 
-    # -- divergence guard (issue 8) ----------------------------------------------------------
+    # -- divergence guard ------------------------------------------------------------------
     def _guarded_rls_update(self, u: np.ndarray) -> bool:
         """The RLS update with (u(k), y(k)); False (and the estimator reset, counted) when it diverged.
 
@@ -342,7 +341,8 @@ def armax_from_polynomial(polynomial: dict[str, Any], orders: Any = None) -> tup
     for key in ("D", "F"):
         other = np.trim_zeros(np.asarray(polynomial.get(key, [1.0]), dtype=float).reshape(-1)[1:], "b")
         if other.size:
-            raise ArmaxConfigError(f"model 'polynomial.{key}': an ARMAX model needs {key} = 1, found {polynomial[key]!r}")
+            raise ArmaxConfigError(
+                f"model 'polynomial.{key}': an ARMAX model needs {key} = 1, found {polynomial[key]!r}")
     A = _poly_coefficients("A", polynomial["A"])[0]
     B = _poly_coefficients("B", polynomial["B"])
     C = _poly_coefficients("C", polynomial.get("C", [1.0]))[0]
@@ -354,7 +354,7 @@ def armax_from_polynomial(polynomial: dict[str, Any], orders: Any = None) -> tup
     if len(nk_file) == 1:
         nk_file = nk_file * B.shape[0]
     if orders is None:
-        nb = [int(len(np.trim_zeros(row, "b"))) - nk for row, nk in zip(B, nk_file)]
+        nb = [len(np.trim_zeros(row, "b")) - nk for row, nk in zip(B, nk_file)]
         orders = [len(A) - 1, nb, len(C) - 1, nk_file]
     o = orders if isinstance(orders, ArmaxOrders) else ArmaxOrders.parse(orders, B.shape[0])
     if o.m != B.shape[0]:
@@ -374,7 +374,8 @@ def armax_from_polynomial(polynomial: dict[str, Any], orders: Any = None) -> tup
     for j, (nb, nk) in enumerate(zip(o.nb, o.nk)):
         row = B[j]
         if np.any(row[:nk] != 0.0):
-            raise ArmaxConfigError(f"model 'polynomial.B': the first nk = {nk} coefficients must be 0, found {row[:nk].tolist()}")
+            raise ArmaxConfigError(
+                f"model 'polynomial.B': the first nk = {nk} coefficients must be 0, found {row[:nk].tolist()}")
         parts.append(take("B", row[nk:], nb))
     parts.append(take("C", C[1:], o.nc))
     return o, np.concatenate(parts)
@@ -417,7 +418,8 @@ def build_armax(model: StateSpaceModel | None, prediction_period: float | None =
     if orders is None:
         raise ArmaxConfigError("'orders': expected [na, nb, nc, nk] (no ARMAX polynomial to take them from)")
     if prediction_period is None:
-        raise ArmaxConfigError("'prediction_period': expected the ARMAX sample time in seconds (no model to take it from)")
+        raise ArmaxConfigError(
+            "'prediction_period': expected the ARMAX sample time in seconds (no model to take it from)")
     return ArmaxTVKF(orders, float(prediction_period), forgetting_factor=forgetting_factor,
                      initial_parameters=initial_parameters, initial_covariance=initial_covariance,
                      variance_window=variance_window,

@@ -25,15 +25,14 @@ cross covariance ``-M N'`` with x(k|k)); the time update then propagates sigma p
 from __future__ import annotations
 
 import math
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
+from ..linalg import inverse_spd, robust_sqrt, sym, sym_inplace
 from ..model.statespace import StateSpaceModel
-from .base import Estimator, StepResult
-from .common import discrete_system, forecast_inputs
-from .design import robust_sqrt
-from .gaussian import inverse_spd
+from .base import EstimatorConfigError, StepResult
+from .common import ModelBasedEstimator, forecast_inputs
 
 Function = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -43,7 +42,7 @@ def sigma_weights(L: int, alpha: float, beta: float, kappa: float) -> tuple[np.n
     lam = alpha * alpha * (L + kappa) - L
     c = L + lam
     if not c > 0:
-        raise ValueError(f"option 'alpha'/'kappa': need alpha^2 (L + kappa) > 0 for L = {L}, found {c:.3g}")
+        raise EstimatorConfigError(f"option 'alpha'/'kappa': need alpha^2 (L + kappa) > 0 for L = {L}, found {c:.3g}")
     Wm = np.full(2 * L + 1, 0.5 / c)
     Wc = Wm.copy()
     Wm[0] = lam / c
@@ -71,7 +70,7 @@ def on_points(fn: Callable, X: np.ndarray, u: np.ndarray, vectorized: bool, k: i
     return np.array([np.asarray(fn(x, u), dtype=float).reshape(-1) for x in X]).reshape(X.shape[0], k)
 
 
-class UnscentedKalmanFilter(Estimator):
+class UnscentedKalmanFilter(ModelBasedEstimator):
     """UKF (module docstring). ``f``/``h`` default to the sampled linear model; user functions take one
     point (x (n,), u (m,)) unless ``vectorized=True`` (then x is (k, n) and they return (k, n)/(k, p))."""
 
@@ -79,31 +78,25 @@ class UnscentedKalmanFilter(Estimator):
                  f: Function | None = None, h: Function | None = None, vectorized: bool = False,
                  alpha: float = 1.0, beta: float = 2.0, kappa: float = 0.0,
                  Q: object = None, R: object = None, N: object = None, x0: object = None, P0: object = None) -> None:
-        super().__init__()
-        sys = discrete_system(model, prediction_period, Q=Q, R=R, N=N, x0=x0, P0=P0)
-        self.system = sys
-        self.n, self.m, self.p, self.Ts = sys.n, sys.m, sys.p, sys.Ts
+        super().__init__(model, prediction_period, Q=Q, R=R, N=N, x0=x0, P0=P0)
+        sys = self.system
         for key, value in (("alpha", alpha), ("beta", beta), ("kappa", kappa)):
             if not np.isfinite(value):
-                raise ValueError(f"option '{key}': expected a finite number, found {value!r}")
+                raise EstimatorConfigError(f"option '{key}': expected a finite number, found {value!r}")
         if not alpha > 0:
-            raise ValueError(f"option 'alpha': expected a number > 0, found {alpha!r}")
+            raise EstimatorConfigError(f"option 'alpha': expected a number > 0, found {alpha!r}")
         self.alpha, self.beta, self.kappa = float(alpha), float(beta), float(kappa)
-        n, A, B, C, D, G = self.n, sys.A, sys.B, sys.C, sys.D, sys.G
+        n, A, C, G = self.n, sys.A, sys.C, sys.G
         # _f / _h: points (k, n) -> (k, n) / (k, p); _fz: points of z = [x; w] (k, n + g) -> f(x, u) + G w.
         # The default linear ones need no reshaping, and _fz is then one product with [A G]'. (ndarray.dot
-        # throughout the step: half the call cost of @ on these small arrays.)
+        # throughout the step: its call overhead is below that of @, which dominates on these small arrays.)
         # They are bound methods (as cheap to call as closures, and they pickle and deep-copy with the
         # filter: a UKF pickles whenever the user's functions do).
-        self._At, self._AGt, self._Ct, self._Gt, self._B, self._D = A.T, np.hstack([A, G]).T, C.T, G.T, B, D
+        self._At, self._AGt, self._Ct, self._Gt = A.T, np.hstack([A, G]).T, C.T, G.T
         self._user_f, self._user_h, self._vectorized = f, h, vectorized
         self._f: Function = self._linear_f if f is None else self._points_f
         self._fz: Function = self._linear_fz if f is None else self._points_fz
         self._h: Function = self._linear_h if h is None else self._points_h
-        self._G, self._Q, self._R, self._N = G, sys.Q, sys.R, sys.N
-        self._corr = sys.correlated
-        GQG = G @ sys.Q @ G.T
-        self._GQG = 0.5 * (GQG + GQG.T)
         self._w_n = sigma_weights(n, self.alpha, self.beta, self.kappa)
         self._Wc_col = self._w_n[1][:, None]                 # (2n+1, 1)
         self._X = np.empty((2 * n + 1, n))                   # sigma points of x, reused every call
@@ -112,7 +105,7 @@ class UnscentedKalmanFilter(Estimator):
             self._w_aug = sigma_weights(L, self.alpha, self.beta, self.kappa)
             self._Z = np.empty((2 * L + 1, L))               # sigma points of z
             self._z_prior, self._Pz_prior = np.zeros(L), np.zeros((L, L))   # [x; 0], [[P, 0], [0, Q]]
-            self._Pz_prior[n:, n:] = 0.5 * (sys.Q + sys.Q.T)
+            self._Pz_prior[n:, n:] = sym(sys.Q)
         self.reset()
 
     def _linear_f(self, X: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -134,9 +127,8 @@ class UnscentedKalmanFilter(Estimator):
         return on_points(self._user_h, X, u, self._vectorized, self.p)
 
     def reset(self, x0: np.ndarray | None = None, P0: np.ndarray | None = None) -> None:
-        self._x = (self.system.x0 if x0 is None else np.asarray(x0, dtype=float).reshape(self.n)).copy()
-        P = self.system.P0 if P0 is None else np.asarray(P0, dtype=float).reshape(self.n, self.n)
-        self._P = 0.5 * (P + P.T)    # exactly symmetric from here on (every update keeps it so)
+        self._x, P = self._initial_state(x0, P0)
+        self._P = sym(P)    # exactly symmetric from here on (every update keeps it so)
         # set by correct() until the next predict(): (z(k|k) (n + g,), its covariance) with correlated
         # noise, else (None, None)
         self._pending: tuple | None = None
@@ -152,8 +144,7 @@ class UnscentedKalmanFilter(Estimator):
         S = dY.T.dot(WdY)
         S += self._R
         if self.p > 1:
-            S += S.T
-            S *= 0.5
+            sym_inplace(S)
         return y, S, (X - self._x).T.dot(WdY), X
 
     def output(self, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -189,16 +180,14 @@ class UnscentedKalmanFilter(Estimator):
             Kz = Pzy.dot(Si)
             z_c = z + Kz.dot(e)
             Pz_c = Pz - Kz.dot(Pzy.T)
-            Pz_c += Pz_c.T
-            Pz_c *= 0.5
+            sym_inplace(Pz_c)
             self._pending = (z_c, Pz_c)
             x_c, P_c = z_c[:n], Pz_c[:n, :n]
         else:
             M = Pxy.dot(Si)
             x_c = self._x + M.dot(e)
             P_c = self._P - M.dot(Pxy.T)
-            P_c += P_c.T
-            P_c *= 0.5
+            sym_inplace(P_c)
             self._pending = (None, None)
         self._x, self._P = x_c, P_c
         return StepResult(y_pred=y_pred, innovation=innovation, S=S_full, nis=float(e.dot(Si).dot(e)), n_measured=q,
@@ -220,8 +209,7 @@ class UnscentedKalmanFilter(Estimator):
             x_next = Wm.dot(X)
             dX = X - x_next
             P_next = (dX.T * Wc).dot(dX)
-        P_next += P_next.T
-        P_next *= 0.5
+        sym_inplace(P_next)
         self._accept_prediction(x_next, P_next)
 
     def forecast(self, u: np.ndarray, horizon: int) -> np.ndarray:
