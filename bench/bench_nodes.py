@@ -110,10 +110,11 @@ def replay_in_process(node: str, bag: Path, params: dict | None = None, record: 
 
 
 def replay(node: str, bag: Path, rate: float = 0.0, params: dict | None = None, record: bool = False,
-           timeout: float = 900.0, executor: str = "auto") -> dict:
+           timeout: float = 900.0, executor: str = "auto", clock: float | None = None) -> dict:
     """Play ``bag`` at ``rate`` with bag_player through ``node`` spun by ``executor`` (node_host
     --executor); the node host's JSON plus the player's wall time, or ``{"failed": error}`` when
-    the player fails to publish."""
+    the player fails to publish. ``clock``: the player publishes /clock at that rate (bag_player
+    --clock) and the node, echo and sink included, runs on it (use_sim_time)."""
     count, duration, topics = bag_info(bag)
     if rate > 0:
         timeout = min(timeout, 60.0 + 2.0 * duration / rate)
@@ -124,9 +125,9 @@ def replay(node: str, bag: Path, rate: float = 0.0, params: dict | None = None, 
     cmd = [PY, HOST, "--node", node, "--expect", str(count), "--out", str(out), "--ready", str(ready),
            "--timeout", str(timeout), "--executor", executor]
     if node in PEER_LABELS:
-        cmd += [a for t in topics for a in ("--topic", t)]
+        cmd += [a for t in topics for a in ("--topic", t)] + (["--sim-time"] if clock else [])
     else:
-        for k, v in {**COMMON_PARAMS, **(params or {})}.items():
+        for k, v in {**COMMON_PARAMS, **(params or {}), **({"use_sim_time": True} if clock else {})}.items():
             cmd += ["--param", f"{k}={json.dumps(v)}"]
     if record:
         cmd.append("--record")
@@ -139,6 +140,7 @@ def replay(node: str, bag: Path, rate: float = 0.0, params: dict | None = None, 
             raise RuntimeError(f"{node} did not start: {host.stderr.read()[-2000:] if host.poll() is not None else ''}")
         t0 = time.monotonic()
         proc = subprocess.run(PLAYER + [str(bag), "--rate", str(rate), "--wait-timeout", "60",
+                                        *(["--clock", str(clock)] if clock else []),
                                         "--wait-for-subscribers", "1"],
                               env=e, capture_output=True, text=True, timeout=timeout)
         player_wall = time.monotonic() - t0
@@ -203,12 +205,16 @@ def _goals(ratios: dict) -> dict:
 
 #: the throughput cases: name -> (nodes run); the bag and parameters come from :func:`_case`
 THROUGHPUT_CASES = {"robot_arm": ("echo", "kalman", "pf"), "twist_odometry": ("echo", "kalman")}
+#: /clock rate (Hz of bag time) of the cases whose input has no header: its messages take the
+#: node clock on arrival, the player's clock (one tick per 20 ms sample) puts them in the bag's time
+THROUGHPUT_CLOCK = {"twist_odometry": 50.0}
 
 
 def _case(name: str) -> tuple[Path, dict]:
     """(bag, estimator parameters) of a throughput case: the 60 s robot-arm bag (WrenchStamped +
     JointState at 200 Hz, the nodes' defaults) or 240 s of the mobile robot (Twist + Odometry at 50
-    Hz, no topic_types: the nodes take the types from the player's publishers)."""
+    Hz, no topic_types: the nodes take the types from the player's publishers; every node, the echo
+    node too, runs on the player's /clock: :data:`THROUGHPUT_CLOCK`)."""
     if name == "robot_arm":
         return long_arm_bag(OUT / "bags" / "arm_60s", 60), {}
     bag, model = robot_bag(OUT / "bags" / "robot_240s", 240)
@@ -226,7 +232,8 @@ def throughput(repeats: int, cases: tuple[str, ...] = tuple(THROUGHPUT_CASES)) -
         for _ in range(repeats):
             for ex, by_node in runs.items():
                 for node in by_node:
-                    by_node[node].append(replay(node, bag, params=params if node != "echo" else None, executor=ex))
+                    by_node[node].append(replay(node, bag, params=params if node != "echo" else None, executor=ex,
+                                                clock=THROUGHPUT_CLOCK.get(case)))
         per_executor = {ex: _throughput_rows(r) for ex, r in runs.items()}
         main = per_executor[THROUGHPUT_EXECUTORS[0]]
         out["cases"][case] = {"bag": bag.name, "messages": runs[THROUGHPUT_EXECUTORS[0]]["echo"][0]["bag_messages"],

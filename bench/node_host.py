@@ -181,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--ready", help="file to create once the node is subscribed")
     ap.add_argument("--executor", default=None, choices=("auto", "events", "single_threaded"),
                     help="executor of the node (default: KF_ESTIMATOR_EXECUTOR or auto)")
+    ap.add_argument("--sim-time", action="store_true", help="echo / sink: run on /clock (use_sim_time)")
     ap.add_argument("--bag", default=None,
                     help="feed this bag in-process (kf_estimator.tools.replay.feed_bag) instead of waiting for DDS")
     args = ap.parse_args(argv)
@@ -196,6 +197,10 @@ def main(argv: list[str] | None = None) -> int:
     rss0 = rss_mb()
     if args.node in PEERS:
         node = PEERS[args.node]([tuple(t.rsplit(":", 1)) for t in args.topic], probe, ctx)
+        if args.sim_time:   # the /clock subscription an estimator node with use_sim_time has too
+            from rclpy.parameter import Parameter
+
+            node.set_parameters([Parameter("use_sim_time", value=True)])
     else:
         params = {}
         for p in args.param:

@@ -40,7 +40,7 @@ def start_node(cls: type[EstimatorNode], timers: bool | None = None,
     StartupError for a user's error (parameter, model file, channel, executor choice); any other
     exception is a bug and propagates."""
     try:
-        node = cls(recording_types=recording_types)
+        node = cls() if recording_types is None else cls(recording_types=recording_types)
     except KfEstimatorError as exc:
         raise StartupError(str(exc)) from None
     try:
