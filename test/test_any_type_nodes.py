@@ -239,3 +239,34 @@ def test_a_topic_that_appears_later_is_subscribed_and_a_wrong_guess_replaced(ros
         node.destroy_node()
         talker.destroy_node()
         rclpy.shutdown(context=other)
+
+
+def test_start_up_log_names_each_topics_type_origin_stamps_and_the_qos_caveat():
+    from kf_estimator.nodes.intake import intake_log, topic_groups
+
+    groups = topic_groups([parse_channel(CMD)], [parse_channel(ODOM), parse_channel("/level:data")],
+                          ["/cmd_vel:geometry_msgs/msg/Twist"])
+    assert not groups["/odom"].typed and groups["/level"].guessed
+    lines = intake_log(list(groups.values()), False, 2.0, "reliable", 100)
+    assert lines == [
+        (False, "/cmd_vel (geometry_msgs/msg/Twist): no header, stamped by the node clock's time of arrival "
+                "(type known)"),
+        (True, "/odom: no type yet (not in topic_types, no publisher on the graph after 2 s); subscribed when a "
+               "publisher appears"),
+        (False, "/level (std_msgs/msg/Float64): no header, stamped by the node clock's time of arrival "
+                "(type guessed from the field, checked on the graph)"),
+        (True, "qos 'reliable' with qos_depth 100: a publisher faster than the node overflows the subscription's "
+               "history and messages are lost (qos_depth 0 keeps all)")]
+    replayed = topic_groups([parse_channel(CMD)], [parse_channel(ODOM)], [],
+                            found={"/cmd_vel": "geometry_msgs/msg/Twist", "/odom": "nav_msgs/msg/Odometry"})
+    assert intake_log(list(replayed.values()), True, 2.0, "reliable", 0) == [
+        (False, "/cmd_vel (geometry_msgs/msg/Twist): no header, stamped by the recording's receive time (type known)"),
+        (False, "/odom (nav_msgs/msg/Odometry): stamped by header.stamp (type known)")]
+
+
+def test_a_field_the_found_type_lacks_is_a_startup_error_naming_it():
+    from kf_estimator.nodes.errors import StartupError
+    from kf_estimator.nodes.intake import topic_groups
+
+    with pytest.raises(StartupError, match=r"parameter 'inputs'/'outputs': .*Twist.*has no field 'twist'"):
+        topic_groups([parse_channel("/cmd_vel:twist.linear.x")], [], [], found={"/cmd_vel": "geometry_msgs/msg/Twist"})
