@@ -51,7 +51,8 @@ used on the grid step nearest to its stamp; inputs are held from their step on; 
 on steps where ``is_correction_step(k, correction_every)`` and a measurement fell on the step.
 ``mode: timer``: one step every prediction_period on the node clock (sim time with
 use_sim_time), with the inputs last received and the measurements received since the last
-correction. Unstamped messages (std_msgs/Float64) take the node clock's time on arrival.
+correction. Messages of a type without a header take the node clock's time on arrival (in a replay:
+the recording's receive time).
 """
 from __future__ import annotations
 
@@ -87,7 +88,6 @@ from .intake import (
     Rejected,
     TopicGroup,
     read_message,
-    subscribe,
     topic_groups,
     type_mismatches,
 )
@@ -98,13 +98,15 @@ from .outputs import StepOutputs, diagnostic_array
 from .params import ParameterError, ParamSpec, declare, matrix_param, unknown_names, validate_all, with_defaults
 from .runtime_params import RuntimeParameters
 from .scheduler import InputHold, ReorderBuffer, SensorWatch, Step, seconds_to_ns
+from .subscriptions import TypedSubscriptions
 from .timelines import Timelines
-from .transport import input_qos, output_qos, qos_overrides, service_qos
+from .transport import output_qos, service_qos
 
 _monotonic, _perf_counter_ns = time.monotonic, time.perf_counter_ns   # looked up once (per message / step)
 
 
-class EstimatorNode(DataOrdering, RuntimeParameters, ManagedTransitions, LifecycleNodeMixin, Node):
+class EstimatorNode(DataOrdering, TypedSubscriptions, RuntimeParameters, ManagedTransitions, LifecycleNodeMixin,
+                    Node):
     """ROS 2 node running one :class:`~kf_estimator.estimators.base.Estimator` (module docstring).
 
     With ``managed: false`` (default) a plain node, configured and active from the start; with
@@ -142,9 +144,15 @@ class EstimatorNode(DataOrdering, RuntimeParameters, ManagedTransitions, Lifecyc
 
     # -- set-up --------------------------------------------------------------------------
     def __init__(self, *, context: Any = None, parameter_overrides: list | None = None,
-                 node_name: str | None = None, namespace: str | None = None) -> None:
+                 node_name: str | None = None, namespace: str | None = None,
+                 recording_types: dict[str, str] | None = None) -> None:
+        """``recording_types``: {topic: type} of a recording fed by ``replay`` (types come from it,
+        not from the graph; unstamped messages take the time :meth:`set_arrival_time` gives)."""
         Node.__init__(self, node_name or self.NODE_NAME, context=context, namespace=namespace,
                       parameter_overrides=parameter_overrides)
+        self._recording = recording_types
+        self._arrival_ns: int | None = None
+        self._topic_subs: dict[str, Any] = {}      # topic -> its subscription (typed topics)
         self.configured = self.active = False
         self.model_swaps = 0
         self._lock = threading.RLock()
@@ -170,7 +178,8 @@ class EstimatorNode(DataOrdering, RuntimeParameters, ManagedTransitions, Lifecyc
         self.period_ns = seconds_to_ns(self.estimator.Ts)
         self.every = int(v["correction_every"])
         self.horizon = int(v["horizon"])
-        self.groups = topic_groups(self.input_channels, self.output_channels, v["topic_types"] or [])
+        self.groups = topic_groups(self.input_channels, self.output_channels, v["topic_types"] or [],
+                                   found=self._recording)
 
         self.counters = Counters()
         self.model_swaps = 0
@@ -206,11 +215,7 @@ class EstimatorNode(DataOrdering, RuntimeParameters, ManagedTransitions, Lifecyc
     def _activate(self) -> None:
         """Subscriptions and timers: the node steps and publishes from now on."""
         v = self.values
-        self.input_subscriptions = []
-        for g in self.groups.values():   # a profile each: rclpy writes a topic's qos_overrides into it
-            self.input_subscriptions.append(subscribe(self, g, input_qos(v["qos"], v["qos_depth"]), self._on_raw,
-                                                      self._on_incompatible_qos, overrides=qos_overrides()))
-            self._activity.append(self.input_subscriptions[-1])
+        self._subscribe_typed()
         self._diagnostics_timer = self.create_timer(v["diagnostics_period"],
                                                     lambda: self._guarded("diagnostics", self.publish_diagnostics))
         self._activity.append(self._diagnostics_timer)
@@ -227,7 +232,8 @@ class EstimatorNode(DataOrdering, RuntimeParameters, ManagedTransitions, Lifecyc
             f"p={self.model.p}), period {self.estimator.Ts:g} s, correction every {self.every}, "
             f"mode {v['mode']}; inputs {[c.text for c in self.input_channels]}, "
             f"outputs {[c.text for c in self.output_channels]}; messages read by "
-            f"{ {g.topic: g.decoder.kind for g in self.groups.values()} }")
+            f"{ {g.topic: g.decoder.kind for g in self.groups.values() if g.decoder is not None} }")
+        self._log_intake()
 
     def _read_parameters(self) -> dict[str, Any]:
         """Declare every parameter, refuse unknown names, validate; the values (name -> value)."""
@@ -355,7 +361,14 @@ class EstimatorNode(DataOrdering, RuntimeParameters, ManagedTransitions, Lifecyc
     def _warn(self, text: str) -> None:
         self.get_logger().warning(text, throttle_duration_sec=5.0)
 
+    def set_arrival_time(self, t_ns: int | None) -> None:
+        """The time (ns) unstamped messages take until the next call (None: the node clock's on
+        arrival); ``replay`` gives each message's receive time in the recording."""
+        self._arrival_ns = t_ns
+
     def _clock_ns(self) -> int:
+        if self._arrival_ns is not None:
+            return self._arrival_ns
         return self.get_clock().now().nanoseconds
 
     # -- message intake --------------------------------------------------------------------

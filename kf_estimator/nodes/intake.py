@@ -21,11 +21,14 @@ MAX_FRAME_ID = 256
 
 @dataclass
 class TopicGroup:
-    """One subscribed topic: its type and the input / output channels it carries (model indices)."""
+    """One topic of the model's channels: its type and the input / output channels it carries
+    (model indices). ``type_name`` is empty while the type is not known yet (the node waits for
+    it on the ROS graph); ``guessed``: the type is :func:`messages.guess_type`'s, still to be
+    confirmed by the graph."""
 
     topic: str
-    type_name: str
-    cls: type
+    type_name: str = ""
+    cls: type | None = None
     inputs: list[tuple[int, Channel]] = field(default_factory=list)
     outputs: list[tuple[int, Channel]] = field(default_factory=list)
     stamped: bool = True
@@ -33,10 +36,34 @@ class TopicGroup:
     readers: dict[Channel, messages.ChannelReader] = field(default_factory=dict)
     decoder: messages.Decoder | None = None   # the subscription's CDR bytes -> message
     long_frame_ids: int = 0                   # frame_ids longer than MAX_FRAME_ID, not copied
+    guessed: bool = False
 
     def __post_init__(self) -> None:
-        self.joint_state = self.type_name == "sensor_msgs/msg/JointState"   # array lengths to check
+        self.joint_state = False   # array lengths to check
         self._plan: tuple[list[tuple[int, messages.ChannelReader]], ...] | None = None   # read_all's readers
+        if self.type_name:
+            self.set_type(self.type_name, self.guessed)
+
+    @property
+    def typed(self) -> bool:
+        """True once the topic's type is known (and it can be subscribed)."""
+        return bool(self.type_name)
+
+    @property
+    def channels(self) -> list[Channel]:
+        return [ch for _, ch in self.inputs + self.outputs]
+
+    def set_type(self, type_name: str, guessed: bool = False) -> None:
+        """Read the topic as ``type_name`` from now on: its class, decoder, stamp rule and readers
+        (raises MessageTypeError / ChannelError when a channel is not a numeric field of it)."""
+        cls = messages.message_class(type_name)
+        for ch in self.channels:
+            messages.check_field(cls, ch)
+        self.type_name, self.cls, self.guessed = type_name, cls, guessed
+        self.stamped = messages.has_header(cls)
+        self.decoder = messages.Decoder(type_name, cls)
+        self.joint_state = type_name == "sensor_msgs/msg/JointState"
+        self.readers, self._plan, self.frame_id = {}, None, ""
 
     def read_all(self, msg: Any) -> tuple[list[tuple[int, float]], list[tuple[int, float]]]:
         """(model index, value) of the input and of the output channels in ``msg``, the readers
@@ -67,32 +94,33 @@ class Payload(NamedTuple):
 _new_payload = tuple.__new__   # Payload(...) without NamedTuple's Python-level __new__ (once per message)
 
 
-def topic_groups(inputs: Sequence[Channel], outputs: Sequence[Channel],
-                 topic_types: Sequence[str]) -> dict[str, TopicGroup]:
-    """Topic -> its :class:`TopicGroup` for the model's input and output channels, in first-use order.
+def topic_groups(inputs: Sequence[Channel], outputs: Sequence[Channel], topic_types: Sequence[str],
+                 found: dict[str, str] | None = None) -> dict[str, TopicGroup]:
+    """Topic -> its :class:`TopicGroup` for the model's input and output channels, in first-use order,
+    typed as :func:`messages.known_types` finds them (untyped groups wait for the graph's type).
 
     Parameters
     ----------
     inputs, outputs
         The channels of the model's inputs / outputs (model order).
     topic_types
-        ``TOPIC:pkg/msg/Type`` entries for topics whose first field does not tell the type.
+        ``TOPIC:pkg/msg/Type`` entries (they come first).
+    found
+        {topic: type} found for the topics (the recording's in a replay, the ROS graph's).
 
     Raises StartupError naming the channel parameters when a type is unknown or inconsistent.
     """
-    try:
-        overrides = messages.parse_topic_types(topic_types)
-        types = messages.resolve_types(list(inputs) + list(outputs), overrides)
-    except (messages.MessageTypeError, ChannelError) as exc:
-        raise StartupError(f"parameter 'inputs'/'outputs': {exc}") from None
     groups: dict[str, TopicGroup] = {}
     for role, channels in (("inputs", inputs), ("outputs", outputs)):
         for i, ch in enumerate(channels):
-            if ch.topic not in groups:
-                cls = messages.message_class(types[ch.topic])
-                groups[ch.topic] = TopicGroup(ch.topic, types[ch.topic], cls, stamped=messages.has_header(cls),
-                                              decoder=messages.Decoder(types[ch.topic], cls))
-            getattr(groups[ch.topic], role).append((i, ch))
+            getattr(groups.setdefault(ch.topic, TopicGroup(ch.topic)), role).append((i, ch))
+    try:
+        overrides = messages.parse_topic_types(topic_types)
+        types, guessed = messages.known_types(list(inputs) + list(outputs), overrides, found)
+        for topic, type_name in types.items():
+            groups[topic].set_type(type_name, topic in guessed)
+    except (messages.MessageTypeError, ChannelError) as exc:
+        raise StartupError(f"parameter 'inputs'/'outputs': {exc}") from None
     return groups
 
 
@@ -226,10 +254,60 @@ def subscribe(node: Any, group: TopicGroup, qos: Any, on_raw: Callable[[TopicGro
                                     qos, event_callbacks=events, raw=True, qos_overriding_options=overrides)
 
 
+def still_untyped(groups: Sequence[TopicGroup]) -> list[str]:
+    """The topics whose type is not known yet or only guessed (the graph is asked for them)."""
+    return [g.topic for g in groups if not g.typed or g.guessed]
+
+
+def type_from_graph(node: Any, groups: Sequence[TopicGroup]
+                    ) -> tuple[list[tuple[TopicGroup, str]], list[str], list[str]]:
+    """One look at the ROS graph (rclpy ``node``) for the untyped or guessed ``groups``: (groups given
+    a new type with their previous one, '' when untyped; one line per advertised type the channels
+    do not fit; topics still untyped). A guess the graph confirms is kept (no longer guessed).
+    Raises MessageTypeError when a topic's publishers advertise several types."""
+    by_topic = {g.topic: g for g in groups}
+    pending = still_untyped(groups)
+    retyped, refused = [], []
+    for topic, type_name in messages.graph_types(node, pending).items():
+        group = by_topic[topic]
+        old = group.type_name
+        if old == type_name:
+            group.guessed = False
+            continue
+        try:
+            group.set_type(type_name)
+        except (messages.MessageTypeError, ChannelError) as exc:
+            refused.append(f"{topic}: advertised as {type_name}, which the channels do not fit ({exc}); "
+                           "not subscribed")
+            continue
+        retyped.append((group, old))
+    return retyped, refused, [t for t in pending if not by_topic[t].typed]
+
+
+def intake_log(groups: Sequence[TopicGroup], replay: bool, wait_s: float, qos: str, depth: int
+               ) -> list[tuple[bool, str]]:
+    """The start-up log lines (warning?, text): each topic's type origin and stamp rule, and the
+    QoS caveat of a reliable subscription with a finite history."""
+    out = []
+    for g in groups:
+        if not g.typed:
+            out.append((True, f"{g.topic}: no type yet (not in topic_types, no publisher on the graph after "
+                              f"{wait_s:g} s); subscribed when a publisher appears"))
+            continue
+        origin = "guessed from the field, checked on the graph" if g.guessed else "known"
+        out.append((False, f"{messages.stamp_source(g.topic, g.type_name, replay)} (type {origin})"))
+    if qos == "reliable" and depth > 0:
+        out.append((True, f"qos 'reliable' with qos_depth {depth}: a publisher faster than the node overflows "
+                          "the subscription's history and messages are lost (qos_depth 0 keeps all)"))
+    return out
+
+
 def type_mismatches(node: Any, groups: Sequence[TopicGroup]) -> list[str]:
     """Subscribed topics that someone publishes with another type (they never reach ``node``)."""
     out = []
     for group in groups:
+        if not group.typed:
+            continue
         others = sorted({i.topic_type for i in node.get_publishers_info_by_topic(group.topic)} - {group.type_name})
         if others:
             out.append(f"{group.topic} is published as {', '.join(others)}, expected {group.type_name}")

@@ -111,7 +111,7 @@ class ManagedTransitions:
             else:
                 self.destroy_subscription(entity)
         self._activity = []
-        self.input_subscriptions = []
+        self._unsubscribe_all()
         self.active = False
 
     def _cleanup(self: Any) -> None:
