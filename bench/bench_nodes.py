@@ -35,7 +35,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from common import BAGS, OUT, REPO, fmt, table
 from synth import long_arm_bag, robot_bag, segment_bag
 
@@ -447,8 +446,8 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
             else:
                 late = "" if f["late"] is None else (f", {f['late']} late, {f.get('time_jumps')} time jumps, "
                                                      f"{f['corrections']}/{f['steps']} corrected")
-                cells = [f"{fmt(f['x_real_time'])}x ({fmt(f['node_span_s'])} s{_runs(f)})", fmt(f["cpu_us_per_message"]),
-                         f"{f['messages']}/{f['expected']}{late}"]
+                cells = [f"{fmt(f['x_real_time'])}x ({fmt(f['node_span_s'])} s{_runs(f)})",
+                         fmt(f["cpu_us_per_message"]), f"{f['messages']}/{f['expected']}{late}"]
             rows.append([r["bag"], r["node"], *cells, same])
         head = ["bag", "node", "bag_player: x real time (node wall s)", "node CPU us per message (all threads)",
                 "messages (late, time jumps, corrected steps)"]
@@ -482,8 +481,8 @@ def markdown(thr: dict | None, rep: dict | None, mem: dict | None) -> str:
         parts.append(f"### 5. Memory ({mem['bag']}: 10 minutes of data through bag_player, at --rate 0 and at a "
                      "rate the node keeps up with; warm-up: the first 10 % of the messages)\n\n"
                      + table(
-            ["node", "bag_player --rate", "messages", "data s", "messages/s", "RSS ready MB", "RSS after warm-up MB", "RSS end MB",
-             "peak RSS MB", "growth after warm-up MB"], rows))
+            ["node", "bag_player --rate", "messages", "data s", "messages/s", "RSS ready MB", "RSS after warm-up MB",
+             "RSS end MB", "peak RSS MB", "growth after warm-up MB"], rows))
     return "\n\n".join(parts) + "\n"
 
 

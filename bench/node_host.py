@@ -207,7 +207,8 @@ def main(argv: list[str] | None = None) -> int:
             k, v = p.split("=", 1)
             params[k] = load_yaml_text(v, f"--param {k}")
         node = estimator_node(args.node, params, probe, ctx)
-    ex, executor_kind = make_executor(ctx, args.executor, timers=args.node not in PEERS and node.values["mode"] == "timer")
+    timers = args.node not in PEERS and node.values["mode"] == "timer"
+    ex, executor_kind = make_executor(ctx, args.executor, timers=timers)
     ex.add_node(node)
     rss_ready = rss_mb()
     peak_ready = peak_rss_mb()

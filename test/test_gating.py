@@ -7,13 +7,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from estimator_cases import correlated_model, simulate_model
 from scipy.stats import chi2
 
-from estimator_cases import correlated_model, simulate_model
 from kf_estimator.estimators.factory import build_estimator
 from kf_estimator.estimators.guard import MahalanobisGate, NISGuard, guarded_step
 from kf_estimator.estimators.multirate import run
-
 
 
 def _data(T: int, seed: int):

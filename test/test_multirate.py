@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from estimator_cases import correlated_model, seed_model, simulate_model
+
 from kf_estimator.demo.smoke import smoke
 from kf_estimator.estimators import build_estimator, is_correction_step, run
 from kf_estimator.estimators.multirate import check_correction_every

@@ -19,9 +19,9 @@ from kf_estimator.estimators.multirate import run
 from kf_estimator.model.model_file import load_model
 from kf_estimator.nodes.ekf_node import EKFNode
 from kf_estimator.nodes.kalman_node import KalmanNode
+from kf_estimator.nodes.messages import Decoder
 from kf_estimator.nodes.pf_node import PFNode
 from kf_estimator.nodes.ukf_node import UKFNode
-from kf_estimator.nodes.messages import Decoder
 from kf_estimator.tools.replay import NODES, ReplayError, feed_bag, node_class
 
 PY = sys.executable
