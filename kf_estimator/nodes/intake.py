@@ -172,7 +172,8 @@ def read_message(group: TopicGroup, msg: Any, clock_ns: Callable[[], int]) -> tu
     else:
         stamp = clock_ns()
     if stamp is None or stamp <= 0:
-        raise Rejected("bad_stamp", f"header stamp {stamp} ns is not set")
+        raise Rejected("bad_stamp", f"header stamp {stamp} ns is not set" if group.stamped else
+                       f"arrival time {stamp} ns: the node clock has not started (use_sim_time before /clock)")
     if group.stamped and not group.frame_id:
         frame = msg.header.frame_id
         if len(frame) <= MAX_FRAME_ID:
