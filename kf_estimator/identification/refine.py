@@ -146,6 +146,33 @@ def noise_model(v: np.ndarray, n_max: int) -> tuple[tuple[np.ndarray, ...], int,
     return best[2], best[1], rows
 
 
+def refine_noise_model(H: tuple, v: np.ndarray, opts: PemOptions) -> tuple[tuple[np.ndarray, ...], dict]:
+    """(H, info): the noise model H = (A_H, C_H, K_H, Lam) refined by PEM on the one-step
+    prediction errors of the time series v (N, p) -- the Box-Jenkins noise part estimated by
+    prediction-error minimisation with the plant held (the block-diagonal join's one-step errors
+    are the noise model's errors on v). Its poles may lie near the unit circle (an integrating
+    disturbance): the simulation uses the plant only. Kept only if it lowers det(E'E/N)."""
+    AH, CH, KH, Lam = H
+    nh, p = AH.shape[0], v.shape[1]
+    if nh == 0:
+        return H, {}
+    N = len(v)
+    u0 = np.zeros((N, 0))
+    try:
+        fit = pem(AH, np.zeros((nh, 0)), CH, np.zeros((p, 0)), KH, u0, v, 1.0,
+                  replace(opts, domain="discrete", feedthrough=False, fixed=()), noise_variance=Lam)
+    except IdentificationError:
+        return H, {"noise_model_pem": "start predictor unstable: subspace noise model kept"}
+    E0, _ = one_step((AH, np.zeros((nh, 0)), CH, np.zeros((p, 0)), KH, Lam), 1.0, IOData(u=u0, y=v, Ts=1.0),
+                     opts.initial_state == "estimate")
+    info = {"noise_model_evaluations": fit.evaluations}
+    if metrics.loss_function(fit.residuals) < metrics.loss_function(E0):
+        info["noise_model_pem"] = "refined"
+        return (fit.A, fit.C, fit.K, fit.noise_variance), info
+    info["noise_model_pem"] = "did not improve: subspace noise model kept"
+    return H, info
+
+
 def join_noise_model(G: tuple, H: tuple) -> tuple[np.ndarray, ...]:
     """(A, B, C, D, K, Lam) of G = (A, B, C, D) with the noise model H = (A_H, C_H, K_H, Lam)
     in block-diagonal form (see module docstring)."""
@@ -240,6 +267,8 @@ def _simulation(base: Fitted, disc: tuple, data: IOData, opts: PemOptions, noise
     x0 = estimate_initial_state(ysim_model, data.u, data.y) if est_x0 else None
     v = data.y - simulate(ysim_model, data.u, x0=x0)
     H, nh, rows = noise_model(v, noise_max)
+    H, hinfo = refine_noise_model(H, v, opts)
+    info.update(hinfo)
     joined = join_noise_model(G, H)
     E, x0j = one_step(joined, Ts, data, est_x0)
     info["noise_model_order"], info["noise_model_aic"] = nh, rows
