@@ -159,12 +159,15 @@ def refine_noise_model(H: tuple, v: np.ndarray, opts: PemOptions) -> tuple[tuple
     N = len(v)
     u0 = np.zeros((N, 0))
     try:
+        # zero initial state: v starts from the plant's fitted initial state, the noise model's
+        # predictor is stable (its start transient decays), and the joined model's initial state
+        # is estimated afterwards; no least-squares x0 inside every evaluation
         fit = pem(AH, np.zeros((nh, 0)), CH, np.zeros((p, 0)), KH, u0, v, 1.0,
-                  replace(opts, domain="discrete", feedthrough=False, fixed=()), noise_variance=Lam)
+                  replace(opts, domain="discrete", feedthrough=False, fixed=(), initial_state="zero"),
+                  noise_variance=Lam)
     except IdentificationError:
         return H, {"noise_model_pem": "start predictor unstable: subspace noise model kept"}
-    E0, _ = one_step((AH, np.zeros((nh, 0)), CH, np.zeros((p, 0)), KH, Lam), 1.0, IOData(u=u0, y=v, Ts=1.0),
-                     opts.initial_state == "estimate")
+    E0, _ = one_step((AH, np.zeros((nh, 0)), CH, np.zeros((p, 0)), KH, Lam), 1.0, IOData(u=u0, y=v, Ts=1.0), False)
     info = {"noise_model_evaluations": fit.evaluations}
     if metrics.loss_function(fit.residuals) < metrics.loss_function(E0):
         info["noise_model_pem"] = "refined"
