@@ -148,3 +148,29 @@ def test_offset_far_from_zero_is_warned_naming_the_channel():
     with pytest.warns(RuntimeWarning, match="temperature.*--detrend"):
         res = ssest(data, 2, focus="prediction")
     assert any("temperature" in w for w in res.model.provenance["warnings"])
+
+
+def test_noise_model_pem_reaches_the_true_innovation_variance_and_leaves_the_plant():
+    """An ARMA(2, 1) disturbance with a near-unit pole (0.995): the PEM-refined noise model's
+    one-step errors reach the true innovation variance (oracle: the generating e), at most the
+    CVA start's, and the joined model simulates exactly as the plant alone (scipy's lfilter)."""
+    from kf_estimator.identification.refine import join_noise_model, noise_model, refine_noise_model
+
+    rng = np.random.default_rng(7)
+    N = 3000
+    e = rng.standard_normal(N)
+    v = lfilter([1.0, 0.3], np.poly([0.995, 0.6]), e)[:, None]
+    opts = PemOptions(initial_state="zero")
+    H0, nh, _ = noise_model(v, 6)
+    (AH, CH, KH, Lam), info = refine_noise_model(H0, v, opts)
+    assert nh >= 1 and info["noise_model_pem"] == "refined"
+    assert abs(float(Lam[0, 0]) / float(np.var(e)) - 1.0) < 0.05
+    assert max(abs(np.linalg.eigvals(AH))) > 0.98  # the near-unit disturbance pole is kept
+    x = filter_states(H0[0] - H0[2] @ H0[1], H0[2], v)
+    assert Lam[0, 0] <= np.mean((v - x @ H0[1].T) ** 2) * (1 + 1e-9)
+    G = (np.array([[0.8]]), np.array([[1.0]]), np.array([[0.5]]), np.zeros((1, 1)))
+    joined = join_noise_model(G, (AH, CH, KH, Lam))
+    u = rng.standard_normal((200, 1))
+    model = StateSpaceModel(A=joined[0], B=joined[1], C=joined[2], D=joined[3], Ts=1.0, K=joined[4],
+                            noise_variance=joined[5])
+    np.testing.assert_allclose(simulate(model, u)[:, 0], lfilter([0.0, 0.5], [1.0, -0.8], u[:, 0]), atol=1e-12)

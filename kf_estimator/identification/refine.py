@@ -9,7 +9,8 @@ Kinds (MATLAB ``ssestOptions`` Focus, plus the subspace estimate itself):
 * ``"simulation"`` -- output-error PEM (K held at 0, so the predictor is the simulator), then a
   separate noise model (Box-Jenkins structure in state space, Ljung 1999 sec. 4.2): the
   simulation errors v = y - G u are described by a time-series innovations model
-  (CVA without inputs, order 0..n_noise_max by AIC, Ljung sec. 16.4), and the model is the
+  (CVA without inputs, order 0..n_noise_max by AIC, Ljung sec. 16.4) refined by PEM on its
+  one-step prediction errors (the plant held, :func:`refine_noise_model`), and the model is the
   block-diagonal join A = diag(A_G, A_H), B = [B_G; 0], C = [C_G C_H], K = [0; K_H]: its
   simulation is that of G and its one-step predictor is G's plus the noise model's. Continuous
   models, and calls with ``noise_max = 0`` (a single order asked for: the state dimension is
