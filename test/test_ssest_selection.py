@@ -17,6 +17,7 @@ from kf_estimator.data.dataset import IOData
 from kf_estimator.identification.candidates import format_candidates
 from kf_estimator.identification.metrics import fit_percent
 from kf_estimator.identification.pem_ss import PemOptions, pem
+from kf_estimator.identification.refine import join_noise_model, noise_model, refine_noise_model
 from kf_estimator.identification.simulate import estimate_initial_state, filter_states, simulate
 from kf_estimator.identification.ssest import SsestOptions, offset_warnings, ssest
 from kf_estimator.identification.subspace import Subspace
@@ -154,8 +155,6 @@ def test_noise_model_pem_reaches_the_true_innovation_variance_and_leaves_the_pla
     """An ARMA(2, 1) disturbance with a near-unit pole (0.995): the PEM-refined noise model's
     one-step errors reach the true innovation variance (oracle: the generating e), at most the
     CVA start's, and the joined model simulates exactly as the plant alone (scipy's lfilter)."""
-    from kf_estimator.identification.refine import join_noise_model, noise_model, refine_noise_model
-
     rng = np.random.default_rng(7)
     N = 3000
     e = rng.standard_normal(N)
