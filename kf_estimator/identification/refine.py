@@ -9,7 +9,8 @@ Kinds (MATLAB ``ssestOptions`` Focus, plus the subspace estimate itself):
 * ``"simulation"`` -- output-error PEM (K held at 0, so the predictor is the simulator), then a
   separate noise model (Box-Jenkins structure in state space, Ljung 1999 sec. 4.2): the
   simulation errors v = y - G u are described by a time-series innovations model
-  (CVA without inputs, order 0..n_noise_max by AIC, Ljung sec. 16.4), and the model is the
+  (CVA without inputs, order 0..n_noise_max by AIC, Ljung sec. 16.4) refined by PEM on its
+  one-step prediction errors (the plant held, :func:`refine_noise_model`), and the model is the
   block-diagonal join A = diag(A_G, A_H), B = [B_G; 0], C = [C_G C_H], K = [0; K_H]: its
   simulation is that of G and its one-step predictor is G's plus the noise model's. Continuous
   models, and calls with ``noise_max = 0`` (a single order asked for: the state dimension is
@@ -146,6 +147,36 @@ def noise_model(v: np.ndarray, n_max: int) -> tuple[tuple[np.ndarray, ...], int,
     return best[2], best[1], rows
 
 
+def refine_noise_model(H: tuple, v: np.ndarray, opts: PemOptions) -> tuple[tuple[np.ndarray, ...], dict]:
+    """(H, info): the noise model H = (A_H, C_H, K_H, Lam) refined by PEM on the one-step
+    prediction errors of the time series v (N, p) -- the Box-Jenkins noise part estimated by
+    prediction-error minimisation with the plant held (the block-diagonal join's one-step errors
+    are the noise model's errors on v). Its poles may lie near the unit circle (an integrating
+    disturbance): the simulation uses the plant only. Kept only if it lowers det(E'E/N)."""
+    AH, CH, KH, Lam = H
+    nh, p = AH.shape[0], v.shape[1]
+    if nh == 0:
+        return H, {}
+    N = len(v)
+    u0 = np.zeros((N, 0))
+    try:
+        # zero initial state: v starts from the plant's fitted initial state, the noise model's
+        # predictor is stable (its start transient decays), and the joined model's initial state
+        # is estimated afterwards; no least-squares x0 inside every evaluation
+        fit = pem(AH, np.zeros((nh, 0)), CH, np.zeros((p, 0)), KH, u0, v, 1.0,
+                  replace(opts, domain="discrete", feedthrough=False, fixed=(), initial_state="zero"),
+                  noise_variance=Lam)
+    except IdentificationError:
+        return H, {"noise_model_pem": "start predictor unstable: subspace noise model kept"}
+    E0, _ = one_step((AH, np.zeros((nh, 0)), CH, np.zeros((p, 0)), KH, Lam), 1.0, IOData(u=u0, y=v, Ts=1.0), False)
+    info = {"noise_model_evaluations": fit.evaluations}
+    if metrics.loss_function(fit.residuals) < metrics.loss_function(E0):
+        info["noise_model_pem"] = "refined"
+        return (fit.A, fit.C, fit.K, fit.noise_variance), info
+    info["noise_model_pem"] = "did not improve: subspace noise model kept"
+    return H, info
+
+
 def join_noise_model(G: tuple, H: tuple) -> tuple[np.ndarray, ...]:
     """(A, B, C, D, K, Lam) of G = (A, B, C, D) with the noise model H = (A_H, C_H, K_H, Lam)
     in block-diagonal form (see module docstring)."""
@@ -240,6 +271,8 @@ def _simulation(base: Fitted, disc: tuple, data: IOData, opts: PemOptions, noise
     x0 = estimate_initial_state(ysim_model, data.u, data.y) if est_x0 else None
     v = data.y - simulate(ysim_model, data.u, x0=x0)
     H, nh, rows = noise_model(v, noise_max)
+    H, hinfo = refine_noise_model(H, v, opts)
+    info.update(hinfo)
     joined = join_noise_model(G, H)
     E, x0j = one_step(joined, Ts, data, est_x0)
     info["noise_model_order"], info["noise_model_aic"] = nh, rows
