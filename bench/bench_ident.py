@@ -37,7 +37,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-
 from common import BAGS, DAISY, OUT, fmt, table
 
 PY = sys.executable

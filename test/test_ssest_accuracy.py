@@ -11,12 +11,11 @@ import pytest
 from scipy.linalg import expm, logm
 from scipy.optimize import linear_sum_assignment
 from scipy.signal import cont2discrete
+from ss_truth import frf, frf_error, oe_record, random_stable_system
 
 from kf_estimator.data.dataset import IOData
 from kf_estimator.identification.ssest import ssest
 from kf_estimator.model.discretise import discretise
-
-from ss_truth import frf, frf_error, oe_record, random_stable_system
 
 W = np.linspace(0.0, np.pi, 512)
 N = 4000

@@ -12,6 +12,7 @@ import warnings
 import numpy as np
 import pytest
 from scipy.signal import lfilter
+from ss_truth import frf, frf_error, oe_record, random_stable_system
 
 from kf_estimator.data.dataset import IOData
 from kf_estimator.identification.candidates import format_candidates
@@ -23,8 +24,6 @@ from kf_estimator.identification.ssest import SsestOptions, offset_warnings, sse
 from kf_estimator.identification.subspace import Subspace
 from kf_estimator.model.model_file import save_model
 from kf_estimator.model.statespace import StateSpaceModel
-
-from ss_truth import frf, frf_error, oe_record, random_stable_system
 
 W = np.linspace(0.0, np.pi, 256)
 

@@ -5,16 +5,20 @@ import control as ct
 import numpy as np
 import pytest
 from scipy.signal import dlsim
+from ss_truth import oe_record, random_stable_system
 
 from kf_estimator.data.dataset import IOData
 from kf_estimator.identification.errors import IdentificationError
 from kf_estimator.identification.simulate import (
-    estimate_initial_state, predict, predictor_matrices, residuals, simulate)
+    estimate_initial_state,
+    predict,
+    predictor_matrices,
+    residuals,
+    simulate,
+)
 from kf_estimator.identification.ssest import ssest
 from kf_estimator.identification.subspace import Subspace, reflect_unstable
 from kf_estimator.model.statespace import StateSpaceModel
-
-from ss_truth import oe_record, random_stable_system
 
 
 def _innovations_system(seed: int):
