@@ -46,6 +46,7 @@ from scipy.optimize import approx_fprime, least_squares
 
 from ..estimators.design import dare_design
 from .errors import IdentificationError
+from .innovations import InnovationsForm
 from .simulate import filter_states, free_response
 from .subspace import MAX_RADIUS
 
@@ -63,7 +64,7 @@ Matrices = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 @dataclass
-class PemFit:
+class PemFit(InnovationsForm):
     """Result of :func:`pem` in original signal units and the model's own time domain.
 
     A, B, C, D, K: continuous (per second) or discrete matrices; noise_variance (p, p): the
@@ -74,12 +75,6 @@ class PemFit:
     x = state_transform x_start, with x_start the state of the start matrices.
     """
 
-    A: np.ndarray
-    B: np.ndarray
-    C: np.ndarray
-    D: np.ndarray
-    K: np.ndarray
-    noise_variance: np.ndarray
     theta: np.ndarray
     theta_names: list[str]
     covariance: np.ndarray

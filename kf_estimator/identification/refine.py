@@ -30,6 +30,7 @@ from ..data.dataset import IOData
 from ..model.statespace import StateSpaceModel
 from . import metrics
 from .errors import IdentificationError
+from .innovations import InnovationsForm
 from .pem_ss import PemFit, PemOptions, d2c, pem
 from .simulate import estimate_initial_state, free_response, predictor_matrices, residuals, simulate
 from .subspace import Subspace, SubspaceModel
@@ -40,17 +41,11 @@ NOISE_HORIZON = 10
 
 
 @dataclass
-class Fitted:
+class Fitted(InnovationsForm):
     """One refined candidate: matrices in the model's own time (continuous per second, Ts None),
     one-step residuals E (N, p) and initial state x0 (n,) on the data it was fitted to,
     parameter vector / covariance of the PEM (None without PEM), and what was done."""
 
-    A: np.ndarray
-    B: np.ndarray
-    C: np.ndarray
-    D: np.ndarray
-    K: np.ndarray
-    noise_variance: np.ndarray
     Ts: float | None
     kind: str
     method: str

@@ -32,25 +32,20 @@ from scipy.linalg import qr, svd
 
 from ..estimators.design import dare_design
 from .errors import IdentificationError
+from .innovations import InnovationsForm
 
 #: eigenvalue radius the stabilisation pulls unstable poles to
 MAX_RADIUS = 0.9999
 
 
 @dataclass
-class SubspaceModel:
+class SubspaceModel(InnovationsForm):
     """A discrete innovations model from the subspace step (original signal units).
 
     A (n, n), B (n, m), C (p, n), D (p, m), K (n, p), noise_variance (p, p) innovation covariance.
     ``stabilised`` tells whether step 6 had to act; ``notes`` says what it did.
     """
 
-    A: np.ndarray
-    B: np.ndarray
-    C: np.ndarray
-    D: np.ndarray
-    K: np.ndarray
-    noise_variance: np.ndarray
     stabilised: bool = False
     notes: list[str] = field(default_factory=list)
 
