@@ -110,6 +110,8 @@ def test_replay_command_runs_a_node_on_a_bag(arm_bag):
     (["kalman_node", "/no/such/bag"], "bag /no/such/bag does not exist"),
     (["kalman_node", "{bag}", "--ros-args", "-p", "mode:=timer", "-p", "model_file:={model}"],
      "parameter 'mode': replay feeds messages by their stamps and needs 'data', found 'timer'"),
+    (["kalman_node", "{bag}", "--ros-args", "-p", "managed:=true", "-p", "model_file:={model}"],
+     "parameter 'managed': replay runs the node as a plain node and needs false, found true"),
     (["kalman_node", "{bag}", "--ros-args", "-p", "horizon:=-1"], "horizon"),
     (["kalman_node", "{bag}", "--remap", "/robot_arm/motor_torque:=/robot_arm/joint_states", "--ros-args",
       "-p", "model_file:={model}"], "is geometry_msgs/msg/WrenchStamped"),

@@ -33,6 +33,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..data.dataset import IOData
+from ..linalg import sym
 from ..model.statespace import StateSpaceModel
 from .errors import IdentificationError
 from .pem_ss import PemOptions
@@ -101,7 +102,7 @@ def _merge(parts: Sequence[Candidate], n_held: int) -> Candidate:
 def score(fitted: Fitted, tail: IOData, k: int) -> Candidate:
     """Held-out figures of one fitted candidate on ``tail`` (initial state by least squares)."""
     model = StateSpaceModel(A=fitted.A, B=fitted.B, C=fitted.C, D=fitted.D, Ts=fitted.Ts, K=fitted.K,
-                            noise_variance=0.5 * (fitted.noise_variance + fitted.noise_variance.T))
+                            noise_variance=sym(fitted.noise_variance))
     A = fitted.A if fitted.Ts is not None else None
     radius = float(np.max(np.abs(np.linalg.eigvals(A)))) if A is not None and A.size else 0.0
     order = fitted.A.shape[0] - fitted.noise_order

@@ -30,6 +30,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from ..data.dataset import IOData
+from ..linalg import sym
 from ..model.statespace import Signal, StateSpaceModel
 from .errors import IdentificationError
 from .grey_structure import GreyStructure, kalman_innovations
@@ -74,7 +75,7 @@ def _whitener(Lam: np.ndarray, what: str) -> np.ndarray:
     """L^-1 with Lambda = L L' (raises naming the weighting when Lambda is not positive definite)."""
     Lam = np.atleast_2d(np.asarray(Lam, dtype=float))
     try:
-        return np.linalg.inv(np.linalg.cholesky(0.5 * (Lam + Lam.T)))
+        return np.linalg.inv(np.linalg.cholesky(sym(Lam)))
     except np.linalg.LinAlgError:
         raise IdentificationError(f"greyest: {what} weighting {Lam.tolist()} is not positive definite") from None
 

@@ -45,6 +45,7 @@ from scipy.linalg import expm, logm
 from scipy.optimize import approx_fprime, least_squares
 
 from ..estimators.design import dare_design
+from ..linalg import sym
 from .errors import IdentificationError
 from .innovations import InnovationsForm
 from .simulate import filter_states, free_response
@@ -209,7 +210,7 @@ def sample_innovations(A: np.ndarray, B: np.ndarray, C: np.ndarray, K: np.ndarra
     Bd, GK = GBK[:, :m], GBK[:, m:]
     if not np.any(K):  # no process noise: the predictor is the simulator (no Riccati equation)
         return Ad, Bd, np.zeros((n, p))
-    design = dare_design(Ad, C, np.eye(n), 0.5 * (Qd + Qd.T), Lam / Ts, GK @ Lam / Ts)
+    design = dare_design(Ad, C, np.eye(n), sym(Qd), Lam / Ts, GK @ Lam / Ts)
     return Ad, Bd, design.predictor_gain
 
 
@@ -252,7 +253,7 @@ class PemOptions:
 
 
 def _whitener(Lam: np.ndarray) -> np.ndarray:
-    w, V = np.linalg.eigh(0.5 * (Lam + Lam.T))
+    w, V = np.linalg.eigh(sym(Lam))
     w = np.maximum(w, 1e-12 * max(w.max(), 1e-300))
     return (V / np.sqrt(w)) @ V.T
 
@@ -287,7 +288,7 @@ class _Problem:
             raise IdentificationError("PEM start model has an unstable predictor A - K C")
         X0 = filter_states(F0, np.hstack([Bd0 - Kd0 @ Dd0, Kd0]), self.z)
         P = X0.T @ X0 / self.N
-        w, V = np.linalg.eigh(0.5 * (P + P.T))
+        w, V = np.linalg.eigh(sym(P))
         w = np.maximum(w, 1e-10 * max(w.max(), 1e-300))
         T, Ti = (V / np.sqrt(w)).T, V * np.sqrt(w)  # x_new = T x
         self.T = T
@@ -479,7 +480,7 @@ def _finish(prob: _Problem, search: _Search) -> PemFit:
     if prob.cont:
         Lam = Lam * prob.Ts
     return PemFit(A=A_, B=B_, C=C_, D=D_, K=K_, noise_variance=Lam, theta=theta,
-                  theta_names=theta_names(n, prob.m, p, prob.opts.feedthrough), covariance=0.5 * (cov + cov.T),
+                  theta_names=theta_names(n, prob.m, p, prob.opts.feedthrough), covariance=sym(cov),
                   residuals=E * sy[None, :], x0=x0, unpack=prob.unpack, nfev=search.nfev,
                   iterations=search.iterations, message=search.message, notes=notes,
                   budget_hit=search.budget_hit, evaluations=search.evaluations, passes=search.passes,

@@ -27,6 +27,7 @@ from typing import Callable
 import numpy as np
 
 from ..data.dataset import IOData
+from ..linalg import sym
 from ..model.statespace import StateSpaceModel
 from . import metrics
 from .errors import IdentificationError
@@ -69,7 +70,7 @@ def _stable(A: np.ndarray, continuous: bool) -> bool:
 
 def _ss(mats: tuple, Ts: float | None) -> StateSpaceModel:
     A, B, C, D, K, Lam = mats
-    return StateSpaceModel(A=A, B=B, C=C, D=D, Ts=Ts, K=K, noise_variance=0.5 * (Lam + Lam.T))
+    return StateSpaceModel(A=A, B=B, C=C, D=D, Ts=Ts, K=K, noise_variance=sym(Lam))
 
 
 def one_step(mats: tuple, Ts_model: float | None, data: IOData, estimate_x0: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -294,4 +295,4 @@ def _with_plant_covariance(nfit: PemFit, oe: PemFit) -> PemFit:
         M[i:i + size, i:i + size] = blocks[name]
         i += size
     cov = M @ oe.covariance @ M.T
-    return replace(nfit, covariance=0.5 * (cov + cov.T))
+    return replace(nfit, covariance=sym(cov))

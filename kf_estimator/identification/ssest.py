@@ -39,6 +39,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from ..data.dataset import IOData
+from ..linalg import sym
 from ..model.statespace import Signal, StateSpaceModel
 from . import metrics
 from .candidates import cross_validate
@@ -180,7 +181,7 @@ def default_horizons(N: int, m: int, p: int, n_max: int) -> tuple[int, int, int]
 def _model(mats: tuple, Ts: float | None, data: IOData, name: str) -> StateSpaceModel:
     A, B, C, D, K, Lam = mats
     return StateSpaceModel(
-        A=A, B=B, C=C, D=D, Ts=Ts, K=K, noise_variance=0.5 * (Lam + Lam.T),
+        A=A, B=B, C=C, D=D, Ts=Ts, K=K, noise_variance=sym(Lam),
         inputs=[Signal(nm, un) for nm, un in zip(data.input_names, data.input_units)],
         outputs=[Signal(nm, un) for nm, un in zip(data.output_names, data.output_units)],
         name=name)

@@ -31,6 +31,7 @@ import numpy as np
 from scipy.linalg import qr, svd
 
 from ..estimators.design import dare_design
+from ..linalg import sym
 from .errors import IdentificationError
 from .innovations import InnovationsForm
 
@@ -59,7 +60,7 @@ def hankel_rows(x: np.ndarray, start: int, count: int, M: int, step: int) -> np.
 
 def _inv_sqrt(S: np.ndarray, rel: float = 1e-12) -> tuple[np.ndarray, np.ndarray]:
     """(S^-1/2, S^1/2) of a symmetric PSD matrix, eigenvalues floored at rel * max."""
-    w, V = np.linalg.eigh(0.5 * (S + S.T))
+    w, V = np.linalg.eigh(sym(S))
     w = np.maximum(w, rel * max(w.max(), 1e-300))
     return (V / np.sqrt(w)) @ V.T, (V * np.sqrt(w)) @ V.T
 

@@ -15,6 +15,7 @@ from typing import Any, Sequence
 import control
 import numpy as np
 
+from ..linalg import sym
 from ..model.statespace import StateSpaceModel
 from .errors import IdentificationError
 from .result import IdentResult
@@ -45,7 +46,7 @@ def draw_parameters(result: IdentResult, n: int = 500, seed: int | None = None) 
     if n < 1:
         raise IdentificationError(f"Monte-Carlo: number of draws must be >= 1, found {n}")
     rng = np.random.default_rng(seed)
-    cov = 0.5 * (result.covariance + result.covariance.T)
+    cov = sym(result.covariance)
     return rng.multivariate_normal(result.theta, cov, size=n, method="eigh")
 
 

@@ -25,7 +25,8 @@ COMMON: tuple[ParamSpec, ...] = (
     ParamSpec("outputs", "string_list", DEFAULT_OUTPUTS,
               "measured output channels TOPIC:FIELD[@world], one per model output"),
     ParamSpec("topic_types", "string_list", None,
-              "explicit topic types TOPIC:pkg/msg/Type, where a channel's first field does not tell the type",
+              "topic types TOPIC:pkg/msg/Type; a topic not listed takes its type from the recording (replay) or "
+              "from its publishers on the ROS graph",
               optional=True),
     ParamSpec("prediction_period", "float", None,
               "prediction period in s (default: the model's Ts; required for a continuous model)",

@@ -305,6 +305,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         except (StartupError, DataError) as exc:   # the node's set-up, or a bag that cannot be opened
             print(f"{PROG}: error: {exc}", file=sys.stderr)
             return 2
+        if node.values["managed"]:
+            print(f"{PROG}: error: parameter 'managed': replay runs the node as a plain node and needs false, "
+                  "found true (a managed node waits unconfigured for a lifecycle manager)", file=sys.stderr)
+            return 2
         if node.values["mode"] != "data":
             print(f"{PROG}: error: parameter 'mode': replay feeds messages by their stamps and needs 'data', "
                   f"found {node.values['mode']!r} (a timer-mode node steps on its clock: use bag_player --clock "
