@@ -78,7 +78,7 @@ def test_an_unstamped_message_takes_the_clock_time():
     assert not g.stamped
     stamp, payload, _ = read_message(g, Float64(data=2.5), lambda: 123)
     assert stamp == 123 and payload.outputs == [(0, 2.5)]
-    with pytest.raises(Rejected, match="not set"):
+    with pytest.raises(Rejected, match="the node clock has not started"):
         read_message(g, Float64(data=2.5), lambda: 0)
 
 
