@@ -12,7 +12,8 @@ stamp="$venv/.kf_estimator-bench-setup"
 
 ros_wheels=(
   "ros-rclpy[fastrtps]" ros-std-msgs ros-sensor-msgs ros-geometry-msgs
-  ros-diagnostic-msgs ros-std-srvs ros-rosgraph-msgs
+  ros-diagnostic-msgs ros-std-srvs ros-rosgraph-msgs ros-nav-msgs
+  ros-lifecycle-msgs ros-rcl-interfaces
 )
 peers=(filterpy pykalman sippy-unipi nfoursid pyinstrument)
 
