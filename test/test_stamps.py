@@ -31,6 +31,15 @@ def feed(tl: Timelines, topic: str, stamps) -> list[Kind]:
     return [kind(tl.offer(topic, s, s)) for s in stamps]
 
 
+def both_topics_on_time(steps: int) -> Timelines:
+    """Timelines of /u and /y, each with ``steps`` messages one period apart from T0."""
+    tl = Timelines(["/u", "/y"], jump=S)
+    for k in range(steps):
+        tl.offer("/u", T0 + k * P, k)
+        tl.offer("/y", T0 + k * P, k)
+    return tl
+
+
 def test_a_lone_far_stamp_is_held_then_rejected_by_the_next_message_of_its_topic():
     tl = Timelines(["/u", "/y"], jump=S)
     assert feed(tl, "/u", [T0 + k * P for k in range(10)]) == [Kind.ACCEPT] * 10
@@ -57,10 +66,7 @@ def test_repeats_of_one_far_stamp_never_confirm_it(repeats):
 
 
 def test_a_real_backward_jump_is_confirmed_by_the_second_message_and_costs_one_reset():
-    tl = Timelines(["/u", "/y"], jump=S)
-    for k in range(10):
-        tl.offer("/u", T0 + k * P, k)
-        tl.offer("/y", T0 + k * P, k)
+    tl = both_topics_on_time(10)
     new = T0 - 50 * S
     assert kind(tl.offer("/u", new, "u0")) is Kind.HELD
     assert kind(tl.offer("/y", new, "y0")) is Kind.HELD
@@ -73,10 +79,7 @@ def test_a_real_backward_jump_is_confirmed_by_the_second_message_and_costs_one_r
 
 def test_a_confirmed_forward_move_goes_on_without_a_reset():
     """Forward, each topic simply goes on (the reorder buffer resets at the gap, once)."""
-    tl = Timelines(["/u", "/y"], jump=S)
-    for k in range(10):
-        tl.offer("/u", T0 + k * P, k)
-        tl.offer("/y", T0 + k * P, k)
+    tl = both_topics_on_time(10)
     new = T0 + 50 * S
     assert feed(tl, "/u", [new]) == [Kind.HELD]
     out = tl.offer("/u", new + P, "u1")
@@ -94,10 +97,7 @@ def test_near_zero_stamps_are_rejected_while_the_timeline_is_far_from_them():
 
 
 def test_old_timeline_stragglers_are_late_and_a_topic_that_never_follows_joins_as_it_is():
-    tl = Timelines(["/u", "/y"], jump=S)
-    for k in range(300):
-        tl.offer("/u", T0 + k * P, k)
-        tl.offer("/y", T0 + k * P, k)
+    tl = both_topics_on_time(300)
     tl.offer("/u", T0 - 50 * S, "u0")
     assert tl.offer("/u", T0 - 50 * S + P, "u1").kind is Kind.JUMP
     assert feed(tl, "/y", [T0 + 300 * P, T0 + 301 * P]) == [Kind.LATE, Kind.LATE]

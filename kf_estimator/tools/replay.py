@@ -8,8 +8,8 @@ is handed, as its ROS 2 CDR bytes (a ROS 1 message converted by rosbags), to the
 node's own (raw) subscription callback, the function an executor calls on delivery, in the
 bag's log-time order, as fast as the node goes; a message without a header is stamped with its
 log time (the recording's receive time). No DDS transport is involved on the way in, so
-the replay is limited by the node's own work per message (see the README's Performance
-section). The node still publishes its outputs, /diagnostics and its ``~/reset`` service on
+the replay is limited by the node's own work per message (see bench/RESULTS.md, item 3
+replay). The node still publishes its outputs, /diagnostics and its ``~/reset`` service on
 ROS (the executor is spun without waiting every ``--spin-period`` s of wall time), and at the
 end the reorder buffer is flushed and the node's summary printed.
 
