@@ -401,11 +401,16 @@ class EstimatorNode(DataOrdering, TypedSubscriptions, RuntimeParameters, Managed
 
     def _restart_state(self, timelines: bool = True) -> None:
         """The state part of :meth:`restart` (nothing flushed, nothing counted)."""
+        self._new_timeline(timelines)
+        self._clear_estimate()
+
+    def _new_timeline(self, timelines: bool = True) -> None:
+        """Forget the grid, what is buffered and the arrival times (``timelines``: the topic
+        timelines too); the next message starts the time ordering anew."""
         self.buffer.restart()
         if timelines:
             self.timelines.restart()
         self.arrivals.new_timeline(None)
-        self._clear_estimate()
 
     def _reset_state(self) -> None:
         """Reset the estimator and what depends on it, keeping the grid and timelines (counted)."""

@@ -94,9 +94,7 @@ class ManagedTransitions:
         from the next message (time went on while inactive), then :meth:`_activate`."""
         if self.counters.steps:
             with self._lock:
-                self.buffer.restart()
-                self.timelines.restart()
-                self.arrivals.new_timeline(None)
+                self._new_timeline()
                 self.watch.reset()
                 self._tick_last = None
         self._activate()
