@@ -132,6 +132,19 @@ def core(u: np.ndarray, y: np.ndarray, model_file) -> np.ndarray:
     return run(build_estimator("kalman", load_model(model_file)), u, y).y_pred[:, 0]
 
 
+def feed_clean(h: Harness, executor, u: np.ndarray, y: np.ndarray, inject) -> None:
+    """Torque and joint state of step k stamped T0 + k P for every row of ``u`` / ``y``; after
+    each step ``inject(k)`` publishes extra messages and returns how many; waits (bounded) until
+    the node received all of them."""
+    sent = 0
+    for k in range(len(u)):
+        t = T0 + k * P
+        h.torque(t, u[k, 0])
+        h.joints(t, y[k, 0])
+        sent += 2 + inject(k)
+        assert spin_until(executor, lambda n=sent: h.node.counters.received >= n, 10.0), h.node.summary()
+
+
 def test_hostile_stamps_into_a_running_node_cost_no_reset(ros_context, executor):
     """Among 300 clean steps: nanosec = 2^32 - 1 and 1e9, 1 ns stamps, one 2038 message and ten 2038 messages
     on the joint-state topic; every one is rejected as bad_stamp, no time jump, no reset, no output
@@ -142,16 +155,12 @@ def test_hostile_stamps_into_a_running_node_cost_no_reset(ros_context, executor)
     hostile = {50: [(100, 4_294_967_295)], 60: [(100, 1_000_000_000)], 80: [(0, 1)] * 3, 120: [(2_147_483_647, 0)],
                200: [(2_147_483_647, 0)] * 10}
     try:
-        sent = 0
-        for k in range(N):
-            t = T0 + k * P
-            h.torque(t, u[k, 0])
-            h.joints(t, y[k, 0])
-            sent += 2
+        def inject(k: int) -> int:
             for sec, nanosec in hostile.get(k, []):
                 _Stamped.joints(h, sec, nanosec, 1e3)
-                sent += 1
-            assert spin_until(executor, lambda n=sent: h.node.counters.received >= n, 10.0), h.node.summary()
+            return len(hostile.get(k, []))
+
+        feed_clean(h, executor, u, y, inject)
         h.node.flush()
         h.wait_predicted(N)
         spin_for(executor, 0.2)
@@ -173,17 +182,14 @@ def test_a_confirmed_far_future_run_costs_one_reset_each_way(ros_context, execut
     u, y, _ = simulate_linsys2(N, seed=52)
     h = Harness(ros_context, executor, KalmanNode)
     try:
-        sent = 0
-        for k in range(N):
-            t = T0 + k * P
-            h.torque(t, u[k, 0])
-            h.joints(t, y[k, 0])
-            sent += 2
-            if k == 100:
-                h.torque(FUTURE_2038, 0.0)
-                h.torque(FUTURE_2038 + P, 0.0)
-                sent += 2
-            assert spin_until(executor, lambda n=sent: h.node.counters.received >= n, 10.0), h.node.summary()
+        def inject(k: int) -> int:
+            if k != 100:
+                return 0
+            h.torque(FUTURE_2038, 0.0)
+            h.torque(FUTURE_2038 + P, 0.0)
+            return 2
+
+        feed_clean(h, executor, u, y, inject)
         h.node.flush()
         c = h.node.counters
         assert c.time_jumps == 2 and c.resets == 2 and c.rejected_total == 0, h.node.summary()
