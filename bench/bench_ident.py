@@ -16,7 +16,8 @@ Ours: the ``identify`` CLI ``--method ss --order 1:10`` in a subprocess (its ``e
 = order scan + cross-validated candidates + final refinement; wall = the whole command), with the
 default ``--focus auto`` and with ``--focus simulation`` (MATLAB's ``ssestOptions('Focus',
 'simulation')``); and, in process, the former default (AIC order on the one-step criterion, PEM
-with prediction focus: ``ssest(..., selection="aic", focus="prediction")``) as the reference of
+with prediction focus, no feedthrough:
+``ssest(..., selection="aic", focus="prediction", feedthrough=False)``) as the reference of
 the one-step fit. The goals are judged on the default. SIPPY: ``system_identification(...,
 "N4SID", IC="AIC", SS_orders=[1, 10])``; nfoursid: ``NFourSID(num_block_rows=20)`` at our chosen
 order, its Kalman gain from the DARE of its noise covariance (scipy). Every model is validated
@@ -210,7 +211,7 @@ def run() -> dict:
     for c in cs:
         o = ours(c)
         o_sim = ours(c, SIMULATION_FOCUS)
-        o_old = in_process(c, selection="aic", focus="prediction")  # the former default
+        o_old = in_process(c, selection="aic", focus="prediction", feedthrough=False)  # the former default
         o_time = in_process(c)
         s = sippy(c)
         n = nfoursid(c, o.get("chosen_order", 4)) if "error" not in o else {"error": "no order (ours failed)"}

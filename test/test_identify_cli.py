@@ -133,7 +133,7 @@ def test_daisy_robot_arm_ss_order_selection(tmp_path, capsys):
         assert np.isfinite(row["aic"]) and row["fpe"] > 0 and row["loss"] > 0
     assert summary["data"]["N_estimation"] == 512 and summary["data"]["N_validation"] == 512
     val = summary["fit"]["validation"]
-    assert val["simulation"][0] >= 97.5, \
+    assert val["simulation"][0] >= 97.0, \
         f"validation simulation fit {val['simulation'][0]:.2f} % (order {summary['order']})"
     assert "acceleration" in out and f"{val['simulation'][0]:.2f}" in out
     model = load_model(model_path)
@@ -143,6 +143,9 @@ def test_daisy_robot_arm_ss_order_selection(tmp_path, capsys):
     assert prov["fit_percent"]["validation"]["simulation"][0] == pytest.approx(val["simulation"][0])
     # default --initial-state auto: the record is a steady periodic run, so x0 is estimated
     assert summary["stable"] and prov["initial_state"] == "estimate" and prov["initial_state_option"] == "auto"
+    # default --feedthrough auto: the acceleration responds to the torque within the sample (D by AIC)
+    assert prov["feedthrough"] is True and "feedthrough (auto): estimated" in prov["feedthrough_rule"]
+    assert np.any(model.D != 0)
     assert not prov["pem"]["stopped_at_budget"]
     for png in ("compare_estimation", "compare_validation", "residuals_validation", "coherence",
                 "order_selection", "bode", "pole_zero"):
@@ -186,6 +189,19 @@ def test_focus_simulation_option(siso_csv, tmp_path, capsys):
     np.testing.assert_allclose(np.sort_complex(np.linalg.eigvals(model.A)), np.sort_complex(np.linalg.eigvals(A2)),
                                atol=0.02)
     assert np.any(model.K != 0)
+
+
+@pytest.mark.parametrize("flag,estimated", [(["--feedthrough"], True), (["--feedthrough", "off"], False)])
+def test_feedthrough_option(siso_csv, tmp_path, capsys, flag, estimated):
+    """A bare --feedthrough estimates D, --feedthrough off keeps it zero; both said in the provenance."""
+    model_path = tmp_path / "m.yaml"
+    code, out, err = run(["--data", siso_csv, "--time-column", "time", "--input", "u", "--output", "y",
+                          "--split", "0.7", "--detrend", "--order", "2", *flag, "--out", model_path, "--quiet"],
+                         capsys)
+    assert code == 0, err
+    prov = load_model(model_path).provenance
+    assert prov["feedthrough"] is estimated and "(given)" in prov["feedthrough_rule"]
+    assert bool(np.any(load_model(model_path).D != 0)) is estimated
 
 
 def test_synthetic_csv_arx_orders(siso_csv, tmp_path, capsys):

@@ -238,3 +238,58 @@ def test_the_final_measurement_delayed_past_flush_timeout_is_used(ros_context, e
         assert len(h.out["innovation"]) == N
     finally:
         h.close()
+
+
+class _GraphStub:
+    """A node stand-in whose graph answers are scripted (one list of names per look)."""
+
+    def __init__(self, looks: list[list[tuple[str, str]]]) -> None:
+        self.looks, self.warnings, self.timer_cancelled = list(looks), [], False
+        stub = self
+
+        class _Timer:
+            def cancel(self) -> None:
+                stub.timer_cancelled = True
+
+        class _Logger:
+            def warning(self, msg: str) -> None:
+                stub.warnings.append(msg)
+
+        self._timer, self._logger = _Timer(), _Logger()
+
+    def create_timer(self, _period: float, _callback) -> object:
+        return self._timer
+
+    def get_name(self) -> str:
+        return "kalman_node"
+
+    def get_namespace(self) -> str:
+        return "/"
+
+    def get_fully_qualified_name(self) -> str:
+        return "/kalman_node"
+
+    def get_node_names_and_namespaces(self) -> list[tuple[str, str]]:
+        return self.looks.pop(0) if self.looks else [("kalman_node", "/")]
+
+    def get_logger(self) -> object:
+        return self._logger
+
+
+def test_name_clash_needs_two_consecutive_looks():
+    """A stopped node's ghost seen in one look only (a restart under the same name) is not a clash;
+    a twin seen in two looks in a row is, warned once."""
+    from kf_estimator.nodes.intake import NameClash
+
+    me, twin = ("kalman_node", "/"), ("kalman_node", "/")
+    ghost = _GraphStub([[me, twin], [me], [me], [me], [me], [me], [me]])
+    clash = NameClash(ghost)
+    for _ in range(7):
+        clash.check()
+    assert clash.others == 0 and clash.notes() == [] and ghost.warnings == [] and ghost.timer_cancelled
+    real = _GraphStub([[me], [me, twin], [me, twin]])
+    clash = NameClash(real)
+    for _ in range(3):
+        clash.check()
+    assert clash.others == 1 and len(real.warnings) == 1 and real.timer_cancelled
+    assert clash.notes() == ["1 other node(s) named /kalman_node in the graph"]

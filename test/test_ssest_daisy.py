@@ -46,18 +46,18 @@ def _fits(model, val: IOData) -> tuple[float, float]:
 
 @pytest.mark.parametrize("file,ins,outs,one_step", [
     ("cd_player_arm.csv", ["u1", "u2"], ["y1", "y2"], True),
-    ("heat_exchanger.csv", ["flow"], ["temperature"], False),
+    ("heat_exchanger.csv", ["flow"], ["temperature"], True),
 ])
 def test_default_simulates_far_better_than_the_one_step_aic_choice(file, ins, outs, one_step):
-    """The former default's simulation fits are 15 % (CD player, a pole at 0.99987) and -15 %
-    (heat exchanger); the cross-validated default must not be ruined by such poles, and on the
-    CD player keep the one-step fit (within 1 point)."""
+    """The former default's (AIC order, prediction focus, no feedthrough) simulation fits are 15 %
+    (CD player, a pole at 0.99987) and -15 % (heat exchanger); the cross-validated default must
+    not be ruined by such poles, and keep the one-step fit (within 1 point)."""
     import warnings
     est, val = _halves(file, ins, outs)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # the heat exchanger's offset warning
         new = ssest(est, range(1, 11))
-        old = ssest(est, range(1, 11), selection="aic", focus="prediction")
+        old = ssest(est, range(1, 11), selection="aic", focus="prediction", feedthrough=False)
     (sim_new, one_new), (sim_old, one_old) = _fits(new.model, val), _fits(old.model, val)
     assert sim_new >= sim_old + 20.0, (sim_new, sim_old, new.criteria["selection_rule"])
     assert _stable(new.model.A)
@@ -92,7 +92,8 @@ def test_robot_arm_order_sweep_is_stable_and_fits_validation(robot_arm):
     assert all(r["stable"] for r in rows), [(r["order"], r["stable"]) for r in rows]
     assert _stable(model.A) and model.provenance["stable"]
     fit = _validation_fit(model, val)
-    old = _validation_fit(ssest(est, range(1, 11), selection="aic", focus="prediction").model, val)
+    old = _validation_fit(ssest(est, range(1, 11), selection="aic", focus="prediction", feedthrough=False).model,
+                          val)
     assert fit >= 97.0 and fit >= old - 0.5, (
         f"validation simulation fit {fit:.2f} % (former default {old:.2f} %) at chosen order "
         f"{res.criteria['chosen_order']}")

@@ -172,3 +172,30 @@ def test_noise_model_pem_reaches_the_true_innovation_variance_and_leaves_the_pla
     model = StateSpaceModel(A=joined[0], B=joined[1], C=joined[2], D=joined[3], Ts=1.0, K=joined[4],
                             noise_variance=joined[5])
     np.testing.assert_allclose(simulate(model, u)[:, 0], lfilter([0.0, 0.5], [1.0, -0.8], u[:, 0]), atol=1e-12)
+
+
+@pytest.mark.parametrize("direct", [0.0, 1.5])
+def test_feedthrough_auto_estimates_d_exactly_when_the_plant_has_one(direct):
+    """Known truth: an order-2 plant with D = ``direct`` (0: the output is sampled before the input
+    acts). The AIC choice estimates D when the plant has one, and the identified D is the true one;
+    without one, D stays zero."""
+    rng = np.random.default_rng(11)
+    A, B, C = random_stable_system(rng, 2, 1, 1, rmin=0.5, rmax=0.85)
+    N = 2000
+    u = rng.normal(size=(N, 1))
+    y = filter_states(A, B, u) @ C.T + direct * u + 0.05 * rng.normal(size=(N, 1))
+    data = IOData(u=u, y=y, Ts=1.0, name="direct")
+    res = ssest(data, range(1, 5))
+    prov = res.model.provenance
+    assert prov["feedthrough"] is (direct != 0.0), prov["feedthrough_rule"]
+    assert "feedthrough (auto)" in prov["feedthrough_rule"] and "AIC" in prov["feedthrough_rule"]
+    assert res.model.D[0, 0] == pytest.approx(direct, abs=0.02)
+    fixed = ssest(data, range(1, 5), feedthrough=False)
+    assert fixed.model.provenance["feedthrough"] is False and "given" in fixed.model.provenance["feedthrough_rule"]
+    assert np.all(fixed.model.D == 0)
+
+
+def test_feedthrough_option_is_checked():
+    data = IOData(u=np.zeros((10, 1)), y=np.zeros((10, 1)), Ts=1.0)
+    with pytest.raises(ValueError, match="feedthrough must be True, False or 'auto', found 'yes'"):
+        ssest(data, 1, feedthrough="yes")

@@ -19,10 +19,13 @@ the whole record (the one-step criterion's choice).
 
 Choice (one-standard-error rule, Hastie, Tibshirani & Friedman 2009 sec. 7.10): among the
 candidates whose J is within one standard error of the best J, the one with the fewest states
-(plant order plus noise-model order), then the lowest J; the standard error of a mean square of
-N held-out Gaussian errors is sqrt(2 / N) of it. The chosen
-order and kind are then estimated again on the whole estimation record. The validation data
-are never looked at.
+(plant order plus noise-model order), then the lowest J. The standard error of a candidate's J
+is that of the mean of its K fold values, std(J_1..J_K) / sqrt(K) (Hastie et al. 7.10): it
+measures how much the score moves from one part of the record to another, which the errors'
+own spread does not (simulation errors are strongly correlated in time); with one fold it is
+the Gaussian value sqrt(2 / N) J of a mean square of N held-out errors. The chosen order and
+kind are then estimated again on the whole estimation record. The validation data are never
+looked at.
 """
 from __future__ import annotations
 
@@ -85,18 +88,19 @@ def _folds(data: IOData, count: int) -> list[tuple[IOData, IOData]]:
     return out
 
 
-def _merge(parts: Sequence[Candidate], n_held: int) -> Candidate:
-    """One candidate from its folds: fits averaged, J averaged, its standard error from all held-out samples."""
+def _merge(parts: Sequence[Candidate]) -> Candidate:
+    """One candidate from its folds: fits averaged, J averaged, its standard error from the fold values."""
     bad = [c for c in parts if c.status != "ok"]
     if bad:
         return bad[0]
     if len(parts) == 1:
         return parts[0]
     mean = lambda key: np.mean([getattr(c, key) for c in parts], axis=0).tolist()  # noqa: E731
-    J = float(np.mean([c.score for c in parts]))
+    scores = [c.score for c in parts]
     c0 = parts[0]
     return Candidate(c0.order, c0.kind, mean("fit_simulation"), mean("fit_prediction_k"), mean("fit_prediction_1"),
-                     J, J * math.sqrt(2.0 / n_held), max(c.max_pole for c in parts), c0.noise_order)
+                     float(np.mean(scores)), float(np.std(scores, ddof=1) / math.sqrt(len(scores))),
+                     max(c.max_pole for c in parts), c0.noise_order)
 
 
 def score(fitted: Fitted, tail: IOData, k: int) -> Candidate:
@@ -146,7 +150,7 @@ def cross_validate(data: IOData, horizons: tuple[int, int, int], orders: Sequenc
     say(f"cross-validation: {len(folds)} fold(s), each fitted on {folds[0][0].N} samples and scored on the "
         f"{folds[0][1].N} held-out samples (simulation, 1-step and {k}-step prediction)")
     usable = [n for n in orders if all(n <= sb.max_order for sb in subs)]
-    models = [{n: sb.model(n) for n in usable} for sb in subs]
+    models = [{n: sb.model(n, opts.feedthrough) for n in usable} for sb in subs]
     cands: list[Candidate] = []
     fits: dict[tuple[int, str], Fitted] = {}
 
@@ -167,7 +171,7 @@ def cross_validate(data: IOData, horizons: tuple[int, int, int], orders: Sequenc
                 nan = [float("nan")] * data.p
                 parts.append(Candidate(n, kind, nan, nan, nan, float("inf"), float("inf"), float("nan"),
                                        status=f"rejected: {exc}"))
-        c = _merge(parts, sum(t.N for _, t in folds))
+        c = _merge(parts)
         if keep:
             cands.append(c)
         say(f"  candidate order {n:2d} {kind:<10}: held-out fit simulation "

@@ -164,11 +164,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--domain", choices=("discrete", "continuous"), default="discrete",
                    help="ss only: identify a discrete (Ts = data Ts) or continuous-time model. Default: discrete")
     g.add_argument("--order", type=parse_order, default=None, metavar="SPEC",
-                   help="ss only: model order 7, or a range 1:10 (the best order is chosen by AIC and "
-                        "every order's criteria are reported). Default: 1:10")
+                   help="ss only: model order 7, or a range 1:10 (order and kind are chosen by cross-validation "
+                        "on the estimation data and every order's criteria are reported). Default: 1:10")
     g.add_argument("--horizon", type=int, nargs=3, metavar=("R", "SY", "SU"),
                    help="ss only: subspace horizons (MATLAB N4Horizon), e.g. 15 39 39. Default: automatic")
-    g.add_argument("--feedthrough", action="store_true", help="ss only: estimate the feedthrough D")
+    g.add_argument("--feedthrough", nargs="?", choices=("auto", "on", "off"), const="on", default="auto",
+                   help="ss only: the feedthrough D: estimated (on; a bare --feedthrough), zero (off), or auto "
+                        "(estimated when it lowers the order scan's minimum AIC). Default: auto")
     g.add_argument("--initial-state", choices=("auto", "zero", "estimate"), default="auto",
                    help="ss only: initial state of the estimation record: estimated, zero, or auto (MATLAB's "
                         "'auto': estimated when it lowers the AIC, i.e. the record starts in motion). Default: auto")

@@ -44,7 +44,7 @@ class IdentifyOptions:
     domain: str = "discrete"
     order: list[int] | None = None
     horizon: tuple[int, int, int] | None = None
-    feedthrough: bool = False
+    feedthrough: str = "auto"
     initial_state: str = "auto"
     focus: str = "auto"
     pem_budget: float | None = None
@@ -78,7 +78,7 @@ class IdentifyOptions:
             validation_data=ns.validation_data, split=ns.split, ts=ns.ts, time_column=ns.time_column,
             decimate=int(ns.decimate), detrend=bool(ns.detrend), list_topics=bool(ns.list_topics),
             method=ns.method, domain=ns.domain, order=ns.order,
-            horizon=tuple(ns.horizon) if ns.horizon else None, feedthrough=bool(ns.feedthrough),
+            horizon=tuple(ns.horizon) if ns.horizon else None, feedthrough=str(ns.feedthrough),
             initial_state=ns.initial_state, focus=ns.focus,
             pem_budget=None if ns.pem_budget is None else float(ns.pem_budget), no_pem=bool(ns.no_pem),
             orders=list(ns.orders) if ns.orders is not None else None, structure=ns.structure,

@@ -11,6 +11,10 @@ Named steps of :func:`ssest`:
    with d = n (m + 2 p) [+ p m with feedthrough] [+ n estimated initial states] free
    parameters, and its initial-state choice (``initial_state="auto"``, as MATLAB's 'auto':
    x0 estimated where the n extra parameters lower the AIC -- a record that starts in motion);
+   ``feedthrough="auto"`` scans the orders with and without D and keeps the structure with the
+   lower minimum AIC (nested structures compared by AIC, Ljung 1999 sec. 16.4: D is estimated
+   when the direct term is worth its p m parameters, e.g. an output sampled after the input
+   acts on it);
 3. candidate choice: ``selection="cross-validation"`` (the default) scores order x kind
    (subspace, PEM with prediction focus, PEM with simulation focus plus a noise model; see
    :mod:`.refine`) on a held-out tail of the estimation record by simulation and k-step
@@ -67,7 +71,7 @@ class SsestOptions:
     orders          candidate model orders
     domain          "discrete" (model Ts = data Ts) or "continuous"
     horizons        (r, sy, su) as MATLAB's N4Horizon, None: :func:`default_horizons`
-    feedthrough     estimate D
+    feedthrough     estimate D: True, False or "auto" (by AIC, module docstring step 2)
     initial_state   "auto", "zero" or "estimate" (initial state of the estimation record)
     pem             refine by PEM (False: subspace candidates only)
     focus           "auto" (prediction and simulation candidates), "prediction" or "simulation"
@@ -82,7 +86,7 @@ class SsestOptions:
     orders: tuple[int, ...] = tuple(range(1, 11))
     domain: str = "discrete"
     horizons: tuple[int, int, int] | None = None
-    feedthrough: bool = False
+    feedthrough: bool | str = "auto"
     initial_state: str = "auto"
     pem: bool = True
     focus: str = "auto"
@@ -99,6 +103,8 @@ class SsestOptions:
                                      ("focus", self.focus, FOCUSES), ("selection", self.selection, SELECTIONS)):
             if value not in allowed:
                 raise IdentificationError(f"{name} must be one of {', '.join(map(repr, allowed))}, found {value!r}")
+        if self.feedthrough not in (True, False, "auto"):
+            raise IdentificationError(f"feedthrough must be True, False or 'auto', found {self.feedthrough!r}")
         if not self.orders:
             raise IdentificationError("orders is empty: give one order or a range such as 1:10")
         if self.horizons is not None and len(self.horizons) != 3:
@@ -243,12 +249,17 @@ def _ssest(data: IOData, opts: SsestOptions, say: Callable[[str], None]) -> Iden
     t_start = time.perf_counter()
     opts.check()
     order_list = list(opts.orders)
-    _check_data(data, order_list, opts.feedthrough, opts.initial_state == "estimate")
+    _check_data(data, order_list, opts.feedthrough is True, opts.initial_state == "estimate")
     notes = offset_warnings(data)
     for msg in notes:
         warnings.warn(msg, RuntimeWarning, stacklevel=3)
     hz = opts.horizons or default_horizons(data.N, data.m, data.p, max(order_list))
-    sub, rows, models = _order_scan(data, opts, hz, say)
+    sub = _subspace(data, opts, hz, say)
+    scans = {ft: _order_scan(data, opts, sub, ft, say)
+             for ft in ((False, True) if opts.feedthrough == "auto" else (opts.feedthrough,))}
+    feedthrough, ft_rule = _choose_feedthrough(scans, opts.feedthrough, say)
+    opts = replace(opts, feedthrough=feedthrough)
+    rows, models = scans[feedthrough]
     aic_order, aic_rule = _choose(rows, data.m, data.p)
     x0_choice = {r["order"]: r["initial_state"] for r in rows}
     sel = _select(data, opts, hz, aic_order, aic_rule, x0_choice, say)
@@ -258,30 +269,38 @@ def _ssest(data: IOData, opts: SsestOptions, say: Callable[[str], None]) -> Iden
     resolved = _initial_state(data, opts, models[chosen], chosen, kind, x0_choice[chosen], say)
     final = _final(data, opts, _start(models[chosen], sel.get("fitted")), kind, resolved, say)
     result = _assemble(data, opts, final, sel, rows, sub, hz, resolved, notes)
+    result.criteria["feedthrough_rule"] = ft_rule
+    result.model.provenance["feedthrough_rule"] = ft_rule
     result.criteria["seconds"] = time.perf_counter() - t_start
     return result
 
 
-def _order_scan(data: IOData, opts: SsestOptions, hz: tuple, say: Callable[[str], None]
-                ) -> tuple[Subspace, list[dict], dict[int, SubspaceModel]]:
-    """Step 2: the subspace estimate of every order and its one-step criteria on the whole record."""
-    m, p = data.m, data.p
+def _subspace(data: IOData, opts: SsestOptions, hz: tuple, say: Callable[[str], None]) -> Subspace:
+    """The CVA subspace decomposition of the whole record (every order's estimate comes from it)."""
     sub = Subspace(data.u, data.y, hz)
     if max(opts.orders) > sub.max_order:
         raise IdentificationError(
-            f"order {max(opts.orders)} needs a future horizon r > {max(opts.orders) // p}; "
+            f"order {max(opts.orders)} needs a future horizon r > {max(opts.orders) // data.p}; "
             f"horizons are {hz} (raise r)")
     say(f"subspace (CVA) with horizons r, sy, su = {hz}; canonical correlations "
         + " ".join(f"{s:.3f}" for s in sub.singular_values[: max(opts.orders) + 1]))
+    return sub
+
+
+def _order_scan(data: IOData, opts: SsestOptions, sub: Subspace, feedthrough: bool, say: Callable[[str], None]
+                ) -> tuple[list[dict], dict[int, SubspaceModel]]:
+    """Step 2: the subspace estimate of every order (with D when ``feedthrough``) and its one-step
+    criteria on the whole record."""
+    m, p = data.m, data.p
     rows: list[dict] = []
     models: dict[int, SubspaceModel] = {}
     x0_options = {"zero": [False], "estimate": [True], "auto": [False, True]}[opts.initial_state]
     for n in opts.orders:
-        sm = sub.model(n, opts.feedthrough)
+        sm = sub.model(n, feedthrough)
         mats = (sm.A, sm.B, sm.C, sm.D, sm.K, sm.noise_variance)
         scored = []
         for est_x0 in x0_options:
-            d = n_parameters(n, m, p, opts.feedthrough, est_x0)
+            d = n_parameters(n, m, p, feedthrough, est_x0)
             E, _ = one_step(mats, data.Ts, data, est_x0)
             scored.append((metrics.aic(E, d), est_x0, d, E))
         _, est_x0, d, E = min(scored, key=lambda s_: s_[0])
@@ -296,9 +315,26 @@ def _order_scan(data: IOData, opts: SsestOptions, hz: tuple, say: Callable[[str]
             row["aic_zero_x0"], row["aic_estimated_x0"] = float(scored[0][0]), float(scored[1][0])
         rows.append(row)
         models[n] = sm
-        say(f"order {n}: AIC {row['aic']:.1f}, FPE {row['fpe']:.4g}, loss {row['loss']:.4g}"
-            + (" (stabilised)" if sm.stabilised else ""))
-    return sub, rows, models
+        say(f"order {n}{' with D' if feedthrough else ''}: AIC {row['aic']:.1f}, FPE {row['fpe']:.4g}, "
+            f"loss {row['loss']:.4g}" + (" (stabilised)" if sm.stabilised else ""))
+    return rows, models
+
+
+def _choose_feedthrough(scans: dict[bool, tuple[list[dict], dict]], option: bool | str,
+                        say: Callable[[str], None]) -> tuple[bool, str]:
+    """(feedthrough, rule): the given choice, or with ``"auto"`` the structure whose order scan
+    reaches the lower AIC (over its stable orders)."""
+    if option != "auto":
+        return bool(option), f"feedthrough {'estimated' if option else 'zero'} (given)"
+    best = {}
+    for ft, (rows, _models) in scans.items():
+        pool = [r["aic"] for r in rows if r["stable"] and np.isfinite(r["aic"])] or [r["aic"] for r in rows]
+        best[ft] = float(min(pool))
+    chosen = best[True] < best[False]
+    rule = (f"feedthrough (auto): {'estimated' if chosen else 'zero'}, lower minimum AIC over the orders "
+            f"(with D {best[True]:.1f}, without {best[False]:.1f})")
+    say(rule)
+    return chosen, rule
 
 
 def _noise_max(opts: SsestOptions) -> int:

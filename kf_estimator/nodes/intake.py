@@ -318,14 +318,17 @@ def type_mismatches(node: Any, groups: Sequence[TopicGroup]) -> list[str]:
 class NameClash:
     """Another node with the fully qualified name of ``node`` in the graph (two nodes publishing
     the same outputs): looked for by a timer at CHECK_EVERY s until CHECK_FOR s after start-up
-    (discovery takes a moment; start-up does not wait), warned once and named on /diagnostics."""
+    (discovery takes a moment; start-up does not wait), warned once and named on /diagnostics.
+    A clash counts when two consecutive looks see it: a node that has just stopped (a restart
+    under the same name) stays in the graph until its participant's removal has propagated."""
 
     CHECK_EVERY = 0.5
-    CHECK_FOR = 3.0
+    CHECK_FOR = 3.5
 
     def __init__(self, node: Any) -> None:
         self._node = node
         self.others = 0
+        self._previous = 0
         self._checks = int(self.CHECK_FOR / self.CHECK_EVERY)
         self._timer = node.create_timer(self.CHECK_EVERY, self.check)
 
@@ -338,6 +341,7 @@ class NameClash:
         except Exception:   # the context is shutting down
             found = 0
         self._checks -= 1
+        found, self._previous = min(found, self._previous), found
         if found > 0 and not self.others:
             node.get_logger().warning(
                 f"{found} other node(s) named {node.get_fully_qualified_name()} in the graph: their outputs and "
