@@ -16,6 +16,7 @@ otherwise).
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -29,10 +30,13 @@ HERE = Path(__file__).resolve().parent
 def soak(node: str, **kwargs: object) -> SimpleNamespace:
     """:func:`soak_run.soak` in a fresh interpreter, so the resident-memory figures are the
     node's alone and not those of whatever the pytest process ran before (measured: +5.4 MB
-    between two samples in-process after 460 other tests, flat in a process of its own)."""
+    between two samples in-process after 460 other tests, flat in a process of its own). Its own
+    ROS domain too: a node of an earlier test whose participant has not yet left the graph would
+    otherwise be a second /kalman_node there (the name-clash warning)."""
     code = ("import json, sys; sys.path.insert(0, %r); from soak_run import soak; "
             "print(json.dumps(soak(%r, **%r).as_dict()))" % (str(HERE), node, kwargs))
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240)
+    env = dict(os.environ, ROS_DOMAIN_ID=str(110 + os.getpid() % 40))
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=240, env=env)
     assert out.returncode == 0, out.stderr[-3000:]
     return SimpleNamespace(**json.loads(out.stdout.strip().splitlines()[-1]))
 

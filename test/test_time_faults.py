@@ -196,8 +196,8 @@ def test_clock_paused_resumed_and_restarted(ros_context, executor):
     spin_for(executor, 0.6)                        # /clock paused for 0.6 s of wall time
     assert h.node.counters.steps <= n_run + 1
     t = _tick(h, clock, t, 60, 60)                 # resumed where it stopped
+    assert spin_until(executor, lambda: len(h.out["predicted"]) >= n_run + 20, 5.0), h.node.summary()
     n_resumed = len(h.out["predicted"])
-    assert n_resumed >= n_run + 20
     stamps = [s for s, _ in h.out["predicted"]]
     assert all(b > a for a, b in zip(stamps, stamps[1:])) and stamps[-1] <= t
     assert h.node.counters.time_jumps == 0 and h.node.counters.resets == 0

@@ -323,7 +323,7 @@ class NameClash:
     under the same name) stays in the graph until its participant's removal has propagated."""
 
     CHECK_EVERY = 0.5
-    CHECK_FOR = 3.5
+    CHECK_FOR = 3.0
 
     def __init__(self, node: Any) -> None:
         self._node = node
