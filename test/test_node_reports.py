@@ -205,7 +205,8 @@ def test_another_node_with_the_same_name_is_warned_about(ros_context, executor):
 
 
 def test_a_node_alone_under_its_name_does_not_warn(ros_context, executor):
-    h = Harness(ros_context, executor, KalmanNode)
+    # a name of its own: the twin test's /kalman_node can stay in the graph until its participant has left
+    h = Harness(ros_context, executor, KalmanNode, node_name="kalman_alone")
     try:
         spin_for(executor, 1.2)
         assert h.node.name_clash.others == 0 and h.node.name_clash.notes() == []
