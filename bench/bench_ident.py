@@ -22,7 +22,7 @@ the one-step fit. The goals are judged on the default. SIPPY: ``system_identific
 "N4SID", IC="AIC", SS_orders=[1, 10])``; nfoursid: ``NFourSID(num_block_rows=20)`` at our chosen
 order, its Kalman gain from the DARE of its noise covariance (scipy). Every model is validated
 by the same function, :func:`kf_estimator.identification.validation.compare` (initial state
-estimated, MATLAB fit %), on the same validation record: simulation fit and 1-step prediction
+estimated, MATLAB fit %), on the same validation record: simulation fit, 1-step and 10-step prediction
 fit, each the mean over the outputs.
 """
 from __future__ import annotations
@@ -91,12 +91,12 @@ def cases() -> tuple[list[dict], list[str]]:
 
 
 def validate(model: object, val: object) -> dict:
-    """Simulation / 1-step fits (%) on the validation record and stability."""
+    """Simulation / 1-step / 10-step fits (%) on the validation record and stability."""
     from kf_estimator.identification.validation import compare
 
     c = compare(model, val, k=10)
     radius = float(np.max(np.abs(np.linalg.eigvals(model.A))))
-    return {"fit_sim": float(np.mean(c.fit_sim)), "fit_1": float(np.mean(c.fit_1)),
+    return {"fit_sim": float(np.mean(c.fit_sim)), "fit_1": float(np.mean(c.fit_1)), "fit_10": float(np.mean(c.fit_k)),
             "fit_sim_per_output": c.fit_sim.tolist(), "max_abs_pole": radius, "stable": radius < 1.0}
 
 
@@ -262,7 +262,7 @@ def markdown(res: dict) -> str:
                            ("sippy_n4sid_aic", "SIPPY N4SID, AIC 1..10"), ("nfoursid", "nfoursid, our order")):
             v = r[key]
             if "error" in v:
-                rows.append([r["data"], label, "-", "-", "-", "-", "-", f"error: {v['error']}"])
+                rows.append([r["data"], label, "-", "-", "-", "-", "-", "-", f"error: {v['error']}"])
                 continue
             wall = (f" (command {fmt(v['wall_s'])}, CPU {fmt(v['cpu_s'])})" if "wall_s" in v
                     else f" (CPU {fmt(v['cpu_s'])})" if "cpu_s" in v else "")
@@ -270,10 +270,10 @@ def markdown(res: dict) -> str:
             order = f"{v['chosen_order']} ({v['order']} states)" if "chosen_order" in v else v["order"]
             rows.append([r["data"], label, f"{fmt(v['seconds'])}{wall}", order,
                          f"{'yes' if v['stable'] else 'NO'} ({v['max_abs_pole']:.4f})", sim,
-                         f"{v['fit_1']:.2f}", v.get("gain", "") and f"K from {v['gain']}"])
+                         f"{v['fit_1']:.2f}", f"{v['fit_10']:.2f}", v.get("gain", "") and f"K from {v['gain']}"])
     text = ("### 4. Identification (validation fits by the same `compare`, initial state estimated)\n\n"
             + table(["data (est/val)", "method", "time s", "order", "stable (max |pole|)",
-                     "val. fit sim %", "val. fit 1-step %", "note"], rows))
+                     "val. fit sim %", "val. fit 1-step %", "val. fit 10-step %", "note"], rows))
     text += ("\n\nOurs: `python -m kf_estimator.identification.cli <data options> --method ss --order 1:10` "
              "(default `--focus auto`), and the same with `--focus simulation`; the data options per "
              "data set are in `bench/bench_ident.py` (`cases`). Goals are judged on the default command.")

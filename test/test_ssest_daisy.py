@@ -44,11 +44,11 @@ def _fits(model, val: IOData) -> tuple[float, float]:
     return float(np.mean(c.fit_sim)), float(np.mean(c.fit_1))
 
 
-@pytest.mark.parametrize("file,ins,outs,one_step", [
-    ("cd_player_arm.csv", ["u1", "u2"], ["y1", "y2"], True),
-    ("heat_exchanger.csv", ["flow"], ["temperature"], True),
+@pytest.mark.parametrize("file,ins,outs", [
+    ("cd_player_arm.csv", ["u1", "u2"], ["y1", "y2"]),
+    ("heat_exchanger.csv", ["flow"], ["temperature"]),
 ])
-def test_default_simulates_far_better_than_the_one_step_aic_choice(file, ins, outs, one_step):
+def test_default_simulates_far_better_than_the_one_step_aic_choice(file, ins, outs):
     """The former default's (AIC order, prediction focus, no feedthrough) simulation fits are 15 %
     (CD player, a pole at 0.99987) and -15 % (heat exchanger); the cross-validated default must
     not be ruined by such poles, and keep the one-step fit (within 1 point)."""
@@ -61,8 +61,7 @@ def test_default_simulates_far_better_than_the_one_step_aic_choice(file, ins, ou
     (sim_new, one_new), (sim_old, one_old) = _fits(new.model, val), _fits(old.model, val)
     assert sim_new >= sim_old + 20.0, (sim_new, sim_old, new.criteria["selection_rule"])
     assert _stable(new.model.A)
-    if one_step:
-        assert one_new >= one_old - 1.0, (one_new, one_old)
+    assert one_new >= one_old - 1.0, (one_new, one_old)
 
 
 @pytest.fixture(scope="module")

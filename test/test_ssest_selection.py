@@ -15,7 +15,7 @@ from scipy.signal import lfilter
 from ss_truth import frf, frf_error, oe_record, random_stable_system
 
 from kf_estimator.data.dataset import IOData
-from kf_estimator.identification.candidates import format_candidates
+from kf_estimator.identification.candidates import Candidate, _merge, choose, format_candidates
 from kf_estimator.identification.metrics import fit_percent
 from kf_estimator.identification.pem_ss import PemOptions, pem
 from kf_estimator.identification.refine import join_noise_model, noise_model, refine_noise_model
@@ -52,10 +52,9 @@ def test_near_unit_disturbance_pole_does_not_win_the_simulation():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         res = ssest(est, range(1, 8))
-        former = ssest(est, range(1, 8), selection="aic", focus="prediction")
-    fit_true, fit_new, fit_old = (_sim_fit(m, val) for m in (truth, res.model, former.model))
+    fit_true, fit_new = (_sim_fit(m, val) for m in (truth, res.model))
     # not ruined: within a few points of the true plant's own simulation fit on fresh data
-    assert fit_new >= fit_true - 5.0, (fit_new, fit_true, fit_old, res.criteria["selection_rule"])
+    assert fit_new >= fit_true - 5.0, (fit_new, fit_true, res.criteria["selection_rule"])
     # the table carries every candidate and marks the one chosen
     rows = res.criteria["candidates"]
     assert sum(r["chosen"] for r in rows) == 1 and {r["kind"] for r in rows} == {"prediction", "simulation"}
@@ -199,3 +198,32 @@ def test_feedthrough_option_is_checked():
     data = IOData(u=np.zeros((10, 1)), y=np.zeros((10, 1)), Ts=1.0)
     with pytest.raises(ValueError, match="feedthrough must be True, False or 'auto', found 'yes'"):
         ssest(data, 1, feedthrough="yes")
+
+
+def _cand(order: int, kind: str, score: float, se: float = 0.0, noise_order: int = 0,
+          status: str = "ok") -> Candidate:
+    return Candidate(order, kind, [90.0], [90.0], [95.0], score, se, 0.9, noise_order, status)
+
+
+def test_merge_takes_the_standard_error_from_the_fold_scores():
+    """J of two folds is their mean and its standard error |J1 - J2| / 2 (std / sqrt K); a
+    rejected fold rejects the candidate."""
+    merged = _merge([_cand(3, "prediction", 0.10), _cand(3, "prediction", 0.30)])
+    assert merged.score == pytest.approx(0.20) and merged.se == pytest.approx(0.10)
+    bad = _cand(3, "prediction", float("inf"), float("inf"), status="rejected: unstable (max |pole| 1.00100)")
+    assert _merge([_cand(3, "prediction", 0.10), bad]).status.startswith("rejected")
+
+
+def test_choose_takes_the_fewest_states_within_one_standard_error_of_the_best():
+    best = _cand(6, "simulation", 0.100, se=0.020, noise_order=4)     # 10 states
+    near_small = _cand(5, "prediction", 0.115)                         # 5 states, within 0.02 of the best
+    near_same = _cand(5, "simulation", 0.110, noise_order=0)           # 5 states, lower J
+    far = _cand(2, "prediction", 0.130)                                # 2 states, beyond one standard error
+    rejected = _cand(1, "prediction", float("inf"), status="rejected: simulation not finite")
+    chosen, rule = choose([best, near_small, near_same, far, rejected])
+    assert chosen is near_same, rule            # fewest states within one SE, then the lower J
+    assert "lowest J 0.1 (order 6 simulation)" in rule and "order 5 simulation, 5 states" in rule
+    alone, _ = choose([best, far])
+    assert alone is best
+    with pytest.raises(ValueError, match="every candidate was rejected"):
+        choose([rejected])

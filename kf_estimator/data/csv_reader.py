@@ -113,16 +113,6 @@ def _header(path: Path, rows: Iterator[tuple[int, list[str]]]) -> list[str]:
     return header
 
 
-def csv_columns(path: str | os.PathLike) -> list[str]:
-    """The column names in the header row of ``path``."""
-    path = Path(path)
-    rows = _rows(path)
-    try:
-        return _header(path, rows)
-    finally:
-        rows.close()
-
-
 def read_csv(
     path: str | os.PathLike,
     inputs: Sequence[str],

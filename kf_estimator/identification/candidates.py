@@ -39,7 +39,7 @@ from ..data.dataset import IOData
 from ..linalg import sym
 from ..model.statespace import StateSpaceModel
 from .errors import IdentificationError
-from .pem_ss import PemOptions
+from .pem_ss import PemOptions, spectral_radius
 from .refine import Fitted, fit_candidate
 from .subspace import Subspace
 from .validation import compare
@@ -107,8 +107,7 @@ def score(fitted: Fitted, tail: IOData, k: int) -> Candidate:
     """Held-out figures of one fitted candidate on ``tail`` (initial state by least squares)."""
     model = StateSpaceModel(A=fitted.A, B=fitted.B, C=fitted.C, D=fitted.D, Ts=fitted.Ts, K=fitted.K,
                             noise_variance=sym(fitted.noise_variance))
-    A = fitted.A if fitted.Ts is not None else None
-    radius = float(np.max(np.abs(np.linalg.eigvals(A)))) if A is not None and A.size else 0.0
+    radius = spectral_radius(fitted.A, False) if fitted.Ts is not None else 0.0
     order = fitted.A.shape[0] - fitted.noise_order
     nan = [float("nan")] * tail.p
     rejected = Candidate(order, fitted.kind, nan, nan, nan, float("inf"), float("inf"), radius,

@@ -19,8 +19,8 @@ from typing import Any, Callable, Sequence
 
 from ..data.bag_reader import list_topics
 from ..data.errors import DataError
+from ..data.sources import is_recording
 from ..errors import KfEstimatorError
-from .identify_data import is_bag
 from .identify_options import BJ_SEED_ORDERS, DEFAULT_MONTE_CARLO, METHODS, IdentifyOptions
 from .identify_run import run
 
@@ -233,8 +233,9 @@ def _one_line(err: BaseException) -> str:
 def list_bag_topics(paths: Sequence[str]) -> None:
     """Print the topics of each bag in ``paths`` (name, type, message count)."""
     for path in paths:
-        if not is_bag(Path(path)):
-            raise DataError(f"--list-topics: '{path}' is not a rosbag2 folder")
+        if not is_recording(Path(path)):
+            raise DataError(f"--list-topics: '{path}' is not a recording "
+                            "(expected a rosbag2 folder, a ROS 1 bag or an mcap file)")
         for t in list_topics(path):
             print(f"{t.name}  {t.msgtype}  {t.count} messages")
 

@@ -47,11 +47,6 @@ class Records:
         return self.experiments[0] if len(self.experiments) == 1 else list(self.experiments)
 
 
-def is_bag(path: Path) -> bool:
-    """True when ``path`` holds a recording (rosbag2 folder, mcap, ROS 1 bag; told by content), False for CSV."""
-    return is_recording(path)
-
-
 def read_record(path: str, inputs: Sequence[str], outputs: Sequence[str], ts: float | None,
                 time_column: str | None) -> IOData:
     """One record from a bag folder or a CSV file (DataError when neither)."""
@@ -59,7 +54,7 @@ def read_record(path: str, inputs: Sequence[str], outputs: Sequence[str], ts: fl
     if not p.exists():
         raise DataError(f"data '{p}': no such file or folder "
                         "(expected a rosbag2 folder, a ROS 1 bag, an mcap file or a .csv file)")
-    if is_bag(p):
+    if is_recording(p):
         if time_column:
             raise DataError(f"data '{p}': --time-column is for CSV files; a bag is stamped by its headers")
         return read_bag(p, inputs, outputs, ts=ts)
@@ -68,7 +63,7 @@ def read_record(path: str, inputs: Sequence[str], outputs: Sequence[str], ts: fl
             if ":" in ch and ch.startswith("/"):
                 raise DataError(f"data '{p}' is a CSV file: channels are column names, found the bag channel {ch!r}")
         return read_csv(p, inputs, outputs, ts=ts, time_column=time_column)
-    raise DataError(f"data '{p}': expected a rosbag2 folder or a .csv file")
+    raise DataError(f"data '{p}': expected a rosbag2 folder, a ROS 1 bag, an mcap file or a .csv file")
 
 
 def _check_channels(opts: IdentifyOptions) -> None:
@@ -99,7 +94,7 @@ def _read_validation(opts: IdentifyOptions, Ts: float, say: Progress) -> IOData 
     if not opts.validation_data:
         return None
     say(f"reading {opts.validation_data}")
-    bag = is_bag(Path(opts.validation_data))
+    bag = is_recording(Path(opts.validation_data))
     val = check_finite(read_record(opts.validation_data, opts.inputs, opts.outputs,
                                    opts.ts if opts.ts else (Ts if bag else None), opts.time_column))
     if not np.isclose(val.Ts, Ts, rtol=1e-6):

@@ -27,7 +27,8 @@ class IdentifyOptions:
     """The options of one ``identify`` run (see ``identify --help`` for each).
 
     Sample times are in seconds; ``split`` is a fraction in (0, 1); channel strings are
-    ``TOPIC:FIELD[@world]`` for bags and column names for CSV files.
+    ``TOPIC:FIELD[@world]`` for bags and column names for CSV files; ``feedthrough`` is True,
+    False or "auto" (``--feedthrough on / off / auto``), as :class:`~.ssest.SsestOptions` takes it.
     """
 
     data: list[str]
@@ -44,7 +45,7 @@ class IdentifyOptions:
     domain: str = "discrete"
     order: list[int] | None = None
     horizon: tuple[int, int, int] | None = None
-    feedthrough: str = "auto"
+    feedthrough: bool | str = "auto"
     initial_state: str = "auto"
     focus: str = "auto"
     pem_budget: float | None = None
@@ -78,7 +79,8 @@ class IdentifyOptions:
             validation_data=ns.validation_data, split=ns.split, ts=ns.ts, time_column=ns.time_column,
             decimate=int(ns.decimate), detrend=bool(ns.detrend), list_topics=bool(ns.list_topics),
             method=ns.method, domain=ns.domain, order=ns.order,
-            horizon=tuple(ns.horizon) if ns.horizon else None, feedthrough=str(ns.feedthrough),
+            horizon=tuple(ns.horizon) if ns.horizon else None,
+            feedthrough={"on": True, "off": False}.get(ns.feedthrough, "auto"),
             initial_state=ns.initial_state, focus=ns.focus,
             pem_budget=None if ns.pem_budget is None else float(ns.pem_budget), no_pem=bool(ns.no_pem),
             orders=list(ns.orders) if ns.orders is not None else None, structure=ns.structure,

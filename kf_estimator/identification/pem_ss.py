@@ -296,7 +296,7 @@ class _Problem:
         self.unpack = unpacker(self.n, m, self.p, opts.feedthrough)
         self.theta0 = _pack({"A": T @ As @ Ti, "B": T @ Bs, "C": Cs @ Ti, "K": T @ Ks, "D": Ds}, self.layout)
         self.free = np.concatenate([np.full(r * c, k not in opts.fixed) for k, (r, c) in self.layout])
-        self.stable_start = _radius(T @ As @ Ti, self.cont) < 1.0
+        self.stable_start = spectral_radius(T @ As @ Ti, self.cont) < 1.0
 
     def predictor(self, mats: Matrices) -> Matrices:
         """(A, B, C, D, K) of the discrete predictor of scaled matrices ``mats``."""
@@ -367,14 +367,14 @@ def _residual_function(prob: _Problem, search: _Search, Lam_d: np.ndarray, F_max
         if E is None or not np.all(np.isfinite(E)):
             return bad
         r = (E @ Wh.T).ravel()
-        excess = max(0.0, _radius(mats[0], prob.cont) - MAX_RADIUS) if prob.stable_start else 0.0
+        excess = max(0.0, spectral_radius(mats[0], prob.cont) - MAX_RADIUS) if prob.stable_start else 0.0
         excess += max(0.0, rho_F - F_max)
         return np.append(r, 1e3 * np.sqrt(N) * excess)
 
     return residual, Qb
 
 
-def _run_passes(prob: _Problem, max_nfev: int | None) -> _Search:
+def _run_passes(prob: _Problem) -> _Search:
     """Weighted least-squares passes until det(E'E/N) settles (see module docstring)."""
     opts = prob.opts
     search = _Search(theta=prob.theta0.copy())
@@ -406,7 +406,7 @@ def _run_passes(prob: _Problem, max_nfev: int | None) -> _Search:
         search.passes += 1
         try:
             sol = least_squares(fun, np.zeros(dz), method="trf", ftol=TOLERANCE, xtol=1e-9, gtol=1e-9,
-                                max_nfev=max_nfev or int(opts.max_iterations))
+                                max_nfev=int(opts.max_iterations))
         except _BudgetExhausted:
             zeta = best["zeta"]
             search.budget_hit, search.message = True, "stopped at budget"
@@ -437,7 +437,7 @@ def _run_passes(prob: _Problem, max_nfev: int | None) -> _Search:
 
 def pem(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, K: np.ndarray,
         u: np.ndarray, y: np.ndarray, Ts: float, options: PemOptions | None = None,
-        noise_variance: np.ndarray | None = None, max_nfev: int | None = None) -> PemFit:
+        noise_variance: np.ndarray | None = None) -> PemFit:
     """Refine (A, B, C, D, K) (in the domain's own time; continuous per second) on u (N, m), y (N, p).
 
     Parameters
@@ -447,7 +447,6 @@ def pem(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, K: np.ndarra
     options : :class:`PemOptions` (domain, fixed matrices, iteration bounds, ...)
     noise_variance : (p, p) start innovation covariance in the domain's own convention (used for
         the continuous model's sampling; estimated if None)
-    max_nfev : override of ``options.max_iterations`` (kept for callers that count iterations)
 
     Returns
     -------
@@ -456,7 +455,7 @@ def pem(A: np.ndarray, B: np.ndarray, C: np.ndarray, D: np.ndarray, K: np.ndarra
     opts = options or PemOptions()
     opts.check()
     prob = _Problem((A, B, C, D, K), u, y, Ts, opts, noise_variance)
-    search = _run_passes(prob, max_nfev)
+    search = _run_passes(prob)
     return _finish(prob, search)
 
 
@@ -470,7 +469,7 @@ def _finish(prob: _Problem, search: _Search) -> PemFit:
     mats = prob.unpack(search.theta)
     E, x0, Ad, _ = prob.errors(mats)
     notes = list(search.notes)
-    if _radius(mats[0], prob.cont) >= 1.0:
+    if spectral_radius(mats[0], prob.cont) >= 1.0:
         notes.append(f"PEM model is unstable (spectral radius of the sampled A "
                      f"{np.max(np.abs(np.linalg.eigvals(Ad))):.4f})")
     theta, cov = prob.to_user_units(search.theta, cov_s)
@@ -487,7 +486,7 @@ def _finish(prob: _Problem, search: _Search) -> PemFit:
                   state_transform=prob.T)
 
 
-def _radius(A: np.ndarray, cont: bool) -> float:
+def spectral_radius(A: np.ndarray, cont: bool) -> float:
     """Spectral radius of the discrete A, or of expm(A) for continuous A in sample-time units."""
     if A.size == 0:
         return 0.0

@@ -63,7 +63,8 @@ class Fitted(InnovationsForm):
         return self.A, self.B, self.C, self.D, self.K, self.noise_variance
 
 
-def _stable(A: np.ndarray, continuous: bool) -> bool:
+def is_stable(A: np.ndarray, continuous: bool) -> bool:
+    """All poles of A inside the unit circle (discrete) or in the open left half-plane (continuous)."""
     lam = np.linalg.eigvals(A) if A.size else np.zeros(0)
     return bool(np.all(lam.real < 0)) if continuous else bool(np.all(np.abs(lam) < 1))
 
@@ -138,7 +139,7 @@ def noise_model(v: np.ndarray, n_max: int) -> tuple[tuple[np.ndarray, ...], int,
                                                                                             Ts=1.0), False)
         a = metrics.aic(E, 2 * n * p)
         rows.append({"order": n, "aic": a})
-        if np.isfinite(a) and a < best[0] and _stable(me.A - me.K @ me.C, False):
+        if np.isfinite(a) and a < best[0] and is_stable(me.A - me.K @ me.C, False):
             best = (a, n, (me.A, me.C, me.K, me.noise_variance))
     return best[2], best[1], rows
 
@@ -219,7 +220,7 @@ def fit_candidate(data: IOData, sm: SubspaceModel, kind: str, opts: PemOptions, 
 
 def _keep(fit: PemFit, start_A: np.ndarray, start_E: np.ndarray, cont: bool, notes: list[str]) -> bool:
     keep = metrics.loss_function(fit.residuals) <= metrics.loss_function(start_E) * (1 + 1e-9)
-    if keep and not _stable(fit.A, cont) and _stable(start_A, cont):
+    if keep and not is_stable(fit.A, cont) and is_stable(start_A, cont):
         notes.append("PEM optimum unstable: the stable subspace estimate is kept")
         return False
     return keep

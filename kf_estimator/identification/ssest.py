@@ -49,7 +49,7 @@ from . import metrics
 from .candidates import cross_validate
 from .errors import IdentificationError
 from .pem_ss import MAX_ITERATIONS, MAX_PASSES, PemOptions, theta_names, unpacker
-from .refine import Fitted, fit_candidate, one_step
+from .refine import Fitted, fit_candidate, is_stable, one_step
 from .result import IdentResult
 from .subspace import Subspace, SubspaceModel, hankel_rows
 
@@ -193,11 +193,6 @@ def _model(mats: tuple, Ts: float | None, data: IOData, name: str) -> StateSpace
         name=name)
 
 
-def _stable(A: np.ndarray, continuous: bool) -> bool:
-    lam = np.linalg.eigvals(A)
-    return bool(np.all(lam.real < 0)) if continuous else bool(np.all(np.abs(lam) < 1))
-
-
 def offset_warnings(data: IOData) -> list[str]:
     """One message per channel whose |mean| exceeds ``OFFSET_STDS`` standard deviations."""
     msgs = []
@@ -268,9 +263,7 @@ def _ssest(data: IOData, opts: SsestOptions, say: Callable[[str], None]) -> Iden
         r["chosen"] = r["order"] == chosen
     resolved = _initial_state(data, opts, models[chosen], chosen, kind, x0_choice[chosen], say)
     final = _final(data, opts, _start(models[chosen], sel.get("fitted")), kind, resolved, say)
-    result = _assemble(data, opts, final, sel, rows, sub, hz, resolved, notes)
-    result.criteria["feedthrough_rule"] = ft_rule
-    result.model.provenance["feedthrough_rule"] = ft_rule
+    result = _assemble(data, opts, final, sel, rows, sub, hz, resolved, notes, ft_rule)
     result.criteria["seconds"] = time.perf_counter() - t_start
     return result
 
@@ -308,7 +301,7 @@ def _order_scan(data: IOData, opts: SsestOptions, sub: Subspace, feedthrough: bo
             "order": n, "hankel_sv": float(sub.singular_values[n - 1]),
             "loss": metrics.loss_function(E), "aic": metrics.aic(E, d), "fpe": metrics.fpe(E, d),
             "n_parameters": d, "fit_prediction": [float(f) for f in metrics.fit_percent(data.y, data.y - E)],
-            "stable": _stable(sm.A, False), "stabilised": sm.stabilised,
+            "stable": is_stable(sm.A, False), "stabilised": sm.stabilised,
             "initial_state": "estimate" if est_x0 else "zero",
         }
         if len(scored) == 2:
@@ -326,10 +319,7 @@ def _choose_feedthrough(scans: dict[bool, tuple[list[dict], dict]], option: bool
     reaches the lower AIC (over its stable orders)."""
     if option != "auto":
         return bool(option), f"feedthrough {'estimated' if option else 'zero'} (given)"
-    best = {}
-    for ft, (rows, _models) in scans.items():
-        pool = [r["aic"] for r in rows if r["stable"] and np.isfinite(r["aic"])] or [r["aic"] for r in rows]
-        best[ft] = float(min(pool))
+    best = {ft: float(min(r["aic"] for r in _aic_pool(rows))) for ft, (rows, _models) in scans.items()}
     chosen = best[True] < best[False]
     rule = (f"feedthrough (auto): {'estimated' if chosen else 'zero'}, lower minimum AIC over the orders "
             f"(with D {best[True]:.1f}, without {best[False]:.1f})")
@@ -418,7 +408,7 @@ def _final(data: IOData, opts: SsestOptions, sm: SubspaceModel, kind: str, initi
 
 
 def _assemble(data: IOData, opts: SsestOptions, final: Fitted, sel: dict, rows: list[dict], sub: Subspace,
-              hz: tuple, resolved: str, notes: list[str]) -> IdentResult:
+              hz: tuple, resolved: str, notes: list[str], ft_rule: str) -> IdentResult:
     """Step 6: model with provenance, parameter vector and covariance, and the criteria."""
     m, p = data.m, data.p
     cont = opts.domain == "continuous"
@@ -445,7 +435,7 @@ def _assemble(data: IOData, opts: SsestOptions, final: Fitted, sel: dict, rows: 
             Kj = K
         return base.with_changes(A=Aj, B=Bj, C=Cj, D=D, K=Kj, provenance=dict(base.provenance))
 
-    stable = _stable(model.A, cont)
+    stable = is_stable(model.A, cont)
     if not stable:
         msg = (f"ssest: the identified order-{chosen} model is unstable "
                f"(poles {np.round(np.linalg.eigvals(model.A), 4).tolist()})")
@@ -469,18 +459,25 @@ def _assemble(data: IOData, opts: SsestOptions, final: Fitted, sel: dict, rows: 
     }
     if estimate_x0:
         model.provenance["x0_estimation"] = [float(v) for v in x0]
+    model.provenance["feedthrough_rule"] = ft_rule
     return IdentResult(
         model=model, theta=theta, theta_names=names, covariance=cov, rebuild=rebuild, residuals=E,
         criteria={"orders": rows, "chosen_order": chosen, "order_rule": sel["rule"],
                   "aic_order": sel["aic_order"], "candidate_kind": final.kind,
                   "candidates": sel["candidates"], "selection_rule": sel["rule"] if sel["candidates"] else None,
                   "k_step": int(opts.k_step), "canonical_correlations": [float(s) for s in sub.singular_values],
-                  "horizons": list(hz), "x0": [float(v) for v in x0], "pem": final.pem})
+                  "horizons": list(hz), "x0": [float(v) for v in x0], "pem": final.pem,
+                  "feedthrough_rule": ft_rule})
+
+
+def _aic_pool(rows: list[dict]) -> list[dict]:
+    """The order-scan rows the AIC choices look at: the stable orders with a finite AIC (all rows if none)."""
+    return [r for r in rows if r["stable"] and np.isfinite(r["aic"])] or rows
 
 
 def _choose(rows: list[dict], m: int, p: int) -> tuple[int, str]:
     """Chosen order and the rule text (see module docstring, step 3)."""
-    pool = [r for r in rows if r["stable"] and np.isfinite(r["aic"])] or rows
+    pool = _aic_pool(rows)
     best = min(pool, key=lambda r: r["aic"])
     # one order's worth of parameters: m + 2 p, plus one initial state when x0 is estimated
     margin = 2.0 * (m + 2 * p + (1 if best.get("initial_state") == "estimate" else 0))

@@ -99,7 +99,8 @@ class Subspace:
         Rq = qr(H.T, mode="r", check_finite=False)[0]
         L = Rq[: H.shape[0]].T
         i1, i2 = r * m, r * m + self._Wp.shape[0]
-        self._L22 = L[i1:i2, i1:i2]
+        # pinv(L22) by SVD with a relative cut-off: the same for every order
+        self._L22_pinv = np.linalg.pinv(L[i1:i2, i1:i2], rcond=1e-10)
         L32, L33 = L[i2:, i1:i2], L[i2:, i2:]
         self._W1, self._W1inv = _inv_sqrt(L32 @ L32.T + L33 @ L33.T)
         U, sv, Vt = svd(self._W1 @ L32, full_matrices=False, check_finite=False)
@@ -117,8 +118,8 @@ class Subspace:
         m, p, M, s = self.m, self.p, self._M, self._s
         Un, sn = self._U[:, :n], self.singular_values[:n]
         sn = np.maximum(sn, 1e-12 * max(self.singular_values[0], 1e-300))
-        # state map J: X = J Wp (steps 4); pinv(L22) by SVD with a relative cut-off
-        J = (Un.T / np.sqrt(sn)[:, None]) @ self._W1 @ self._L32 @ np.linalg.pinv(self._L22, rcond=1e-10)
+        # state map J: X = J Wp (steps 4)
+        J = (Un.T / np.sqrt(sn)[:, None]) @ self._W1 @ self._L32 @ self._L22_pinv
         X = J @ self._Wp  # (n, M), columns t = s .. s+M-1
         us, ys = self._us[s: s + M], self._ys[s: s + M]
         Z = np.vstack([X[:, :-1], us[:-1].T])
