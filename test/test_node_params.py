@@ -259,6 +259,22 @@ def test_the_other_changeable_parameters_are_taken_by_the_next_steps(harness):
     assert client.set(mahalanobis_gate=0.0).successful and h.node.gate is None
 
 
+def test_the_diagnostics_timer_remade_at_runtime_counts_a_failing_report(harness):
+    h, client = harness
+
+    def boom() -> None:
+        raise RuntimeError("report failed")
+
+    h.node.publish_diagnostics = boom   # an instance attribute: what either timer calls from now on
+    try:
+        assert client.set(diagnostics_period=0.05).successful
+        before = h.node.counters.callback_errors
+        spin_for(h.executor, 0.5)        # an unguarded timer's exception would escape spin_once here
+        assert h.node.counters.callback_errors - before >= 3
+    finally:
+        del h.node.publish_diagnostics
+
+
 def test_descriptors_are_the_docs_tables(harness):
     """``ros2 param describe`` (DescribeParameters) shows the ParamSpec: description, what it accepts,
     read-only, and the range."""

@@ -216,9 +216,7 @@ class EstimatorNode(DataOrdering, TypedSubscriptions, RuntimeParameters, Managed
         """Subscriptions and timers: the node steps and publishes from now on."""
         v = self.values
         self._subscribe_typed()
-        self._diagnostics_timer = self.create_timer(v["diagnostics_period"],
-                                                    lambda: self._guarded("diagnostics", self.publish_diagnostics))
-        self._activity.append(self._diagnostics_timer)
+        self._start_diagnostics_timer(v["diagnostics_period"])
         if self._timer_mode:
             self._activity.append(self.create_timer(self.estimator.Ts, lambda: self._guarded("timer", self._on_tick)))
         elif v["flush_timeout"] > 0:
@@ -234,6 +232,13 @@ class EstimatorNode(DataOrdering, TypedSubscriptions, RuntimeParameters, Managed
             f"outputs {[c.text for c in self.output_channels]}; messages read by "
             f"{ {g.topic: g.decoder.kind for g in self.groups.values() if g.decoder is not None} }")
         self._log_intake()
+
+    def _start_diagnostics_timer(self, period: float) -> None:
+        """The /diagnostics timer at ``period`` s (guarded: an error in a report is counted, not
+        fatal), kept in the activity that deactivation drops."""
+        self._diagnostics_timer = self.create_timer(period,
+                                                    lambda: self._guarded("diagnostics", self.publish_diagnostics))
+        self._activity.append(self._diagnostics_timer)
 
     def _read_parameters(self) -> dict[str, Any]:
         """Declare every parameter, refuse unknown names, validate; the values (name -> value)."""

@@ -110,8 +110,7 @@ class RuntimeParameters:
         if "diagnostics_period" in changed and self.active:
             self._activity.remove(self._diagnostics_timer)
             self.destroy_timer(self._diagnostics_timer)
-            self._diagnostics_timer = self.create_timer(v["diagnostics_period"], self.publish_diagnostics)
-            self._activity.append(self._diagnostics_timer)
+            self._start_diagnostics_timer(v["diagnostics_period"])
 
     def _swap_estimator(self: Any, estimator: Any) -> None:
         """Go on from the running state with ``estimator`` (same model; new Q / R)."""
