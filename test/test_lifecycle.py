@@ -185,3 +185,19 @@ def test_a_managed_console_script_waits_unconfigured_and_shuts_down_on_sigint():
             proc.kill()
     assert proc.returncode == 0, rest
     assert "not configured (managed node)" in rest and "shutdown: done" in rest and "Traceback" not in rest, rest
+
+
+def test_cleanup_drops_the_publishers_a_retyping_made_and_keeps_the_nodes_own(ros_context, executor):
+    d = Driver(ros_context, executor)
+    try:
+        predicted = "/kalman_node/predicted/joint_states_velocity_0"
+        unconfigured = d.own_topics()
+        assert "/parameter_events" in unconfigured
+        assert d.transition("configure") and predicted in d.own_topics()
+        d.node.outputs.retype(d.node.groups["/robot_arm/joint_states"])   # what a type from the graph does
+        assert predicted in d.own_topics()
+        assert d.transition("cleanup") and d.state() == "unconfigured"
+        assert d.own_topics() == unconfigured
+        assert d.transition("configure") and predicted in d.own_topics()
+    finally:
+        d.close()

@@ -205,9 +205,10 @@ class EstimatorNode(DataOrdering, TypedSubscriptions, RuntimeParameters, Managed
         self._pending_y = np.full(self.model.p, np.nan)
         self._p = self.model.p
 
-        known = {id(pub) for pub in self.publishers}
+        # the node's publishers before its configured ones (parameter events): cleanup destroys every
+        # other, those a later retyping (StepOutputs.retype) makes included
+        self._unconfigured_publishers = list(self.publishers)
         self._make_publishers()
-        self._configured_publishers = [pub for pub in self.publishers if id(pub) not in known]
         self._reset_service = self.create_service(Trigger, "~/reset", self._on_reset, qos_profile=service_qos())
         self.name_clash = NameClash(self)
         self.configured = True

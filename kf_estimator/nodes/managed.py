@@ -115,9 +115,10 @@ class ManagedTransitions:
     def _cleanup(self: Any) -> None:
         """Deactivate if active, then drop the publishers, the reset service and the estimator."""
         self._deactivate()
-        for pub in getattr(self, "_configured_publishers", []):
-            self.destroy_publisher(pub)
-        self._configured_publishers = []
+        before = getattr(self, "_unconfigured_publishers", None)
+        if before is not None:   # None: never configured, no configured publisher to drop
+            for pub in [p for p in self.publishers if p not in before]:
+                self.destroy_publisher(pub)
         service = getattr(self, "_reset_service", None)
         if service is not None:
             self.destroy_service(service)
