@@ -60,7 +60,7 @@ class TopicGroup:
         for ch in self.channels:
             messages.check_field(cls, ch)
         self.type_name, self.cls, self.guessed = type_name, cls, guessed
-        self.stamped = messages.has_header(cls)
+        self.stamped = messages.has_header_stamp(type_name)   # the start-up log's rule: a std_msgs/Header
         self.decoder = messages.Decoder(type_name, cls)
         self.joint_state = type_name == "sensor_msgs/msg/JointState"
         self.readers, self._plan, self.frame_id = {}, None, ""
@@ -163,7 +163,7 @@ def read_message(group: TopicGroup, msg: Any, clock_ns: Callable[[], int]) -> tu
             raise Rejected("non_finite", f"no finite value in {[x for _, x in ins + outs]}")
         ins = [(i, x) for i, x in ins if isfinite(x)]
         outs = [(i, x) for i, x in outs if isfinite(x)]
-    if group.stamped:   # the type has a header (has_header at start-up)
+    if group.stamped:   # the type has a std_msgs/Header (has_header_stamp in set_type)
         t = msg.header.stamp
         nanosec = t.nanosec
         if nanosec >= 1_000_000_000:

@@ -31,7 +31,6 @@ from rclpy.serialization import deserialize_message
 from ..data.channels import (
     Channel,
     ChannelError,
-    field_names,
     orientation_path,
     read_channel,
     rotate_to_world,
@@ -303,11 +302,6 @@ def graph_types(node: Any, topics: Sequence[str]) -> dict[str, str]:
         if types:
             out[topic] = normalise_type(types[0])
     return out
-
-
-def has_header(cls: type) -> bool:
-    """True when messages of ``cls`` carry a std_msgs/Header."""
-    return "header" in field_names(cls())
 
 
 def has_header_stamp(type_name: str) -> bool:
