@@ -8,6 +8,7 @@ from __future__ import annotations
 from typing import Any, Mapping
 
 from .params import ParameterError, ParamSpec
+from .scheduler import seconds_to_ns
 
 DEFAULT_MODEL = "config/models/robot_arm_demo.yaml"
 DEFAULT_INPUTS = ["/robot_arm/motor_torque:wrench.torque.z"]
@@ -78,7 +79,7 @@ def check_period(seconds: float, source: str) -> int:
     """The prediction period in ns of an estimator whose period comes from ``source`` (e.g. the
     model's Ts); ParameterError naming ``prediction_period`` outside its range, so that no grid
     step, rate or timer is ever computed from a period that rounds to 0 ns."""
-    ns = int(round(float(seconds) * 1e9))
+    ns = seconds_to_ns(seconds)
     if not (SHORTEST_PERIOD_S <= seconds <= LONGEST_PERIOD_S and ns > 0):
         raise ParameterError("prediction_period", f"a period in [{SHORTEST_PERIOD_S:g}, {LONGEST_PERIOD_S:g}] s "
                              f"(it is {source})", seconds)
