@@ -187,7 +187,7 @@ def test_a_managed_console_script_waits_unconfigured_and_shuts_down_on_sigint():
     assert "not configured (managed node)" in rest and "shutdown: done" in rest and "Traceback" not in rest, rest
 
 
-def test_cleanup_drops_the_publishers_a_retyping_made_and_keeps_the_nodes_own(ros_context, executor):
+def test_cleanup_drops_the_retyped_publishers_and_the_name_clash_timer_and_keeps_the_nodes_own(ros_context, executor):
     d = Driver(ros_context, executor)
     try:
         predicted = "/kalman_node/predicted/joint_states_velocity_0"
@@ -196,8 +196,10 @@ def test_cleanup_drops_the_publishers_a_retyping_made_and_keeps_the_nodes_own(ro
         assert d.transition("configure") and predicted in d.own_topics()
         d.node.outputs.retype(d.node.groups["/robot_arm/joint_states"])   # what a type from the graph does
         assert predicted in d.own_topics()
+        clash = d.node.name_clash._timer
+        assert clash in list(d.node.timers)
         assert d.transition("cleanup") and d.state() == "unconfigured"
-        assert d.own_topics() == unconfigured
+        assert d.own_topics() == unconfigured and clash not in list(d.node.timers)
         assert d.transition("configure") and predicted in d.own_topics()
     finally:
         d.close()

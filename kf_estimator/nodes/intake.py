@@ -350,6 +350,10 @@ class NameClash:
         if self.others or self._checks <= 0:
             self._timer.cancel()
 
+    def stop(self) -> None:
+        """Destroy the timer (lifecycle cleanup); a cancelled or already destroyed one is fine."""
+        self._node.destroy_timer(self._timer)
+
     def notes(self) -> list[str]:
         """The standing problem for /diagnostics, if any."""
         if not self.others:

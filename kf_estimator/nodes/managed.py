@@ -8,7 +8,8 @@ unconfigured; the transitions map onto the node's parts::
     activate    subscriptions and timers: the node steps and publishes
     deactivate  process what the reorder buffer holds, then stop stepping (subscriptions and
                 timers go); the estimator keeps its state
-    cleanup     drop the estimator and the publishers (back to unconfigured)
+    cleanup     drop the estimator, the publishers, the reset service and the name-clash
+                timer (back to unconfigured)
     shutdown    from any state: deactivate and clean up as needed, then finalized
     error       (an unexpected exception in a transition) clean up, back to unconfigured
 
@@ -113,7 +114,8 @@ class ManagedTransitions:
         self.active = False
 
     def _cleanup(self: Any) -> None:
-        """Deactivate if active, then drop the publishers, the reset service and the estimator."""
+        """Deactivate if active, then drop the publishers, the reset service, the name-clash timer
+        and the estimator."""
         self._deactivate()
         before = getattr(self, "_unconfigured_publishers", None)
         if before is not None:   # None: never configured, no configured publisher to drop
@@ -123,5 +125,8 @@ class ManagedTransitions:
         if service is not None:
             self.destroy_service(service)
             self._reset_service = None
+        clash = getattr(self, "name_clash", None)
+        if clash is not None:
+            clash.stop()
         self.estimator = None
         self.configured = False
