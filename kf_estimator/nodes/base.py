@@ -156,7 +156,7 @@ class EstimatorNode(DataOrdering, TypedSubscriptions, RuntimeParameters, Managed
         self.configured = self.active = False
         self.model_swaps = 0
         self._lock = threading.RLock()
-        self._activity: list[Any] = []    # what activation made: subscriptions and timers
+        self._activity: list[Any] = []    # the timers activation made (the subscriptions: _topic_subs)
         try:
             self.values = self._read_parameters()
             self.managed = bool(self.values["managed"])

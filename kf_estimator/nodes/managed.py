@@ -24,14 +24,11 @@ import traceback
 from typing import Any, Callable
 
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
-from rclpy.timer import Timer
 
-from ..data.channels import ChannelError
 from ..errors import KfEstimatorError
-from ..model.model_file import ModelFileError
 
-#: the user errors a set-up step raises (the model and data layers' own besides the root)
-USER_ERRORS = (KfEstimatorError, ModelFileError, ChannelError)
+#: the user errors a set-up step raises (the model and data layers' own derive from the root)
+USER_ERRORS = (KfEstimatorError,)
 
 
 class ManagedTransitions:
@@ -104,11 +101,8 @@ class ManagedTransitions:
         """Process the reorder buffer, then drop the subscriptions and timers (the state stays)."""
         if self.active:
             self.flush()
-        for entity in self._activity:
-            if isinstance(entity, Timer):
-                self.destroy_timer(entity)
-            else:
-                self.destroy_subscription(entity)
+        for timer in self._activity:
+            self.destroy_timer(timer)
         self._activity = []
         self._unsubscribe_all()
         self.active = False
