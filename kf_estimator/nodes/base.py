@@ -156,7 +156,7 @@ class EstimatorNode(DataOrdering, TypedSubscriptions, RuntimeParameters, Managed
         self.configured = self.active = False
         self.model_swaps = 0
         self._lock = threading.RLock()
-        self._activity: list[Any] = []    # what activation made: subscriptions and timers
+        self._activity: list[Any] = []    # the timers activation made (the subscriptions: _topic_subs)
         try:
             self.values = self._read_parameters()
             self.managed = bool(self.values["managed"])
@@ -205,9 +205,10 @@ class EstimatorNode(DataOrdering, TypedSubscriptions, RuntimeParameters, Managed
         self._pending_y = np.full(self.model.p, np.nan)
         self._p = self.model.p
 
-        known = {id(pub) for pub in self.publishers}
+        # the node's publishers before its configured ones (parameter events): cleanup destroys every
+        # other, those a later retyping (StepOutputs.retype) makes included
+        self._unconfigured_publishers = list(self.publishers)
         self._make_publishers()
-        self._configured_publishers = [pub for pub in self.publishers if id(pub) not in known]
         self._reset_service = self.create_service(Trigger, "~/reset", self._on_reset, qos_profile=service_qos())
         self.name_clash = NameClash(self)
         self.configured = True
@@ -216,9 +217,7 @@ class EstimatorNode(DataOrdering, TypedSubscriptions, RuntimeParameters, Managed
         """Subscriptions and timers: the node steps and publishes from now on."""
         v = self.values
         self._subscribe_typed()
-        self._diagnostics_timer = self.create_timer(v["diagnostics_period"],
-                                                    lambda: self._guarded("diagnostics", self.publish_diagnostics))
-        self._activity.append(self._diagnostics_timer)
+        self._start_diagnostics_timer(v["diagnostics_period"])
         if self._timer_mode:
             self._activity.append(self.create_timer(self.estimator.Ts, lambda: self._guarded("timer", self._on_tick)))
         elif v["flush_timeout"] > 0:
@@ -234,6 +233,13 @@ class EstimatorNode(DataOrdering, TypedSubscriptions, RuntimeParameters, Managed
             f"outputs {[c.text for c in self.output_channels]}; messages read by "
             f"{ {g.topic: g.decoder.kind for g in self.groups.values() if g.decoder is not None} }")
         self._log_intake()
+
+    def _start_diagnostics_timer(self, period: float) -> None:
+        """The /diagnostics timer at ``period`` s (guarded: an error in a report is counted, not
+        fatal), kept in the activity that deactivation drops."""
+        self._diagnostics_timer = self.create_timer(period,
+                                                    lambda: self._guarded("diagnostics", self.publish_diagnostics))
+        self._activity.append(self._diagnostics_timer)
 
     def _read_parameters(self) -> dict[str, Any]:
         """Declare every parameter, refuse unknown names, validate; the values (name -> value)."""

@@ -8,7 +8,8 @@ unconfigured; the transitions map onto the node's parts::
     activate    subscriptions and timers: the node steps and publishes
     deactivate  process what the reorder buffer holds, then stop stepping (subscriptions and
                 timers go); the estimator keeps its state
-    cleanup     drop the estimator and the publishers (back to unconfigured)
+    cleanup     drop the estimator, the publishers, the reset service and the name-clash
+                timer (back to unconfigured)
     shutdown    from any state: deactivate and clean up as needed, then finalized
     error       (an unexpected exception in a transition) clean up, back to unconfigured
 
@@ -23,14 +24,11 @@ import traceback
 from typing import Any, Callable
 
 from rclpy.lifecycle import LifecycleState, TransitionCallbackReturn
-from rclpy.timer import Timer
 
-from ..data.channels import ChannelError
 from ..errors import KfEstimatorError
-from ..model.model_file import ModelFileError
 
-#: the user errors a set-up step raises (the model and data layers' own besides the root)
-USER_ERRORS = (KfEstimatorError, ModelFileError, ChannelError)
+#: the user errors a set-up step raises (the model and data layers' own derive from the root)
+USER_ERRORS = (KfEstimatorError,)
 
 
 class ManagedTransitions:
@@ -103,24 +101,26 @@ class ManagedTransitions:
         """Process the reorder buffer, then drop the subscriptions and timers (the state stays)."""
         if self.active:
             self.flush()
-        for entity in self._activity:
-            if isinstance(entity, Timer):
-                self.destroy_timer(entity)
-            else:
-                self.destroy_subscription(entity)
+        for timer in self._activity:
+            self.destroy_timer(timer)
         self._activity = []
         self._unsubscribe_all()
         self.active = False
 
     def _cleanup(self: Any) -> None:
-        """Deactivate if active, then drop the publishers, the reset service and the estimator."""
+        """Deactivate if active, then drop the publishers, the reset service, the name-clash timer
+        and the estimator."""
         self._deactivate()
-        for pub in getattr(self, "_configured_publishers", []):
-            self.destroy_publisher(pub)
-        self._configured_publishers = []
+        before = getattr(self, "_unconfigured_publishers", None)
+        if before is not None:   # None: never configured, no configured publisher to drop
+            for pub in [p for p in self.publishers if p not in before]:
+                self.destroy_publisher(pub)
         service = getattr(self, "_reset_service", None)
         if service is not None:
             self.destroy_service(service)
             self._reset_service = None
+        clash = getattr(self, "name_clash", None)
+        if clash is not None:
+            clash.stop()
         self.estimator = None
         self.configured = False
