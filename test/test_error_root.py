@@ -15,7 +15,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
-from conftest import write_arm_bag
+from conftest import LINSYS2, TORQUE, write_arm_bag
 
 from kf_estimator.data.channels import ChannelError
 from kf_estimator.data.csv_reader import read_csv
@@ -170,6 +170,47 @@ def test_replay_unreadable_bag_is_a_data_error(tmp_path):
     db.write_bytes(b"not an sqlite file" * 10)
     with pytest.raises(DataError, match=r"bag '.*arm'"):
         feed_bag(_fake_node(lambda raw: None), bag)
+
+
+def _ros1_bag_with_a_truncated_message(folder: Path) -> Path:
+    """A ROS 1 bag of three WrenchStamped on the arm's torque topic, the second cut to 10 bytes:
+    the bag reads, the message's ROS 1 -> CDR conversion fails."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    store = get_typestore(Stores.ROS1_NOETIC)
+    T, name = store.types, "geometry_msgs/msg/WrenchStamped"
+    path = folder / "arm.bag"
+    with Writer(path) as w:
+        conn = w.add_connection(TORQUE, name, typestore=store)
+        for k in range(3):
+            t = 100_000_000_000 + k * 5_000_000
+            v = T["geometry_msgs/msg/Vector3"]
+            msg = T[name](header=T["std_msgs/msg/Header"](seq=k, stamp=T["builtin_interfaces/msg/Time"](
+                sec=t // 1_000_000_000, nanosec=t % 1_000_000_000), frame_id="arm"),
+                wrench=T["geometry_msgs/msg/Wrench"](force=v(x=0.0, y=0.0, z=0.0), torque=v(x=0.0, y=0.0, z=0.01)))
+            raw = store.serialize_ros1(msg, name)
+            w.write(conn, t, raw[:10] if k == 1 else raw)
+    return path
+
+
+def test_replay_truncated_ros1_message_is_a_data_error(tmp_path):
+    """A ROS 1 message that rosbags cannot convert to CDR is a damaged bag, not a traceback."""
+    bag = _ros1_bag_with_a_truncated_message(tmp_path)
+    got: list[bytes] = []
+    with pytest.raises(DataError, match=r"bag '.*arm\.bag': damaged or truncated \(Could not convert"):
+        feed_bag(_fake_node(got.append), bag)
+    assert len(got) == 1   # the message before the damaged one
+
+
+def test_replay_command_truncated_ros1_message_is_one_line_and_exit_2(tmp_path):
+    bag = _ros1_bag_with_a_truncated_message(tmp_path)
+    proc = subprocess.run([sys.executable, "-m", "kf_estimator.tools.replay", "kalman_node", str(bag),
+                           "--ros-args", "-p", f"model_file:={LINSYS2}"], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2, proc.stdout + proc.stderr
+    assert f"replay: error: bag '{bag}': damaged or truncated (Could not convert" in proc.stderr, proc.stderr
+    assert "Traceback" not in proc.stderr, proc.stderr
 
 
 def test_replay_callback_bug_is_not_a_bag_error(tmp_path):

@@ -106,11 +106,10 @@ class OutputBag:
         entry = self._conns.get(id(pub))
         ts = self._typestore
         if entry is None:
-            from ..nodes.messages import rosbags_reader
+            from ..nodes.messages import class_type_name, rosbags_reader
             from .ros_env import qos_to_rosbags
 
-            cls = type(msg)
-            type_name = f"{cls.__module__.split('.')[0]}/msg/{cls.__name__}"
+            type_name = class_type_name(type(msg))
             conn = self._writer.add_connection(pub.topic_name, type_name, typestore=ts,
                                                offered_qos_profiles=[qos_to_rosbags(pub.qos_profile)])
             entry = self._conns[id(pub)] = (conn, type_name, rosbags_reader(type_name))
@@ -158,7 +157,7 @@ def recording_types(bag: Path | str, remap: dict[str, str] | None = None) -> dic
 def _open_bag(bag: Path | str) -> Iterator[Any]:
     """The open rosbags AnyReader of ``bag``; one that cannot be opened raises DataError naming it.
     Unlike :func:`~kf_estimator.data.bag_reader.open_bag`, errors raised in the ``with`` body (the
-    node's callback) pass unchanged: only the reading itself is guarded (:func:`_messages`)."""
+    node's callback) pass unchanged: only the reading and conversion are guarded (:func:`_messages`)."""
     try:
         opened = open_reader(bag)
         reader = opened.__enter__()
@@ -175,22 +174,26 @@ def _first_line(err: BaseException) -> str:
     return text.splitlines()[0]
 
 
-def _messages(reader: Any, bag: Path | str, conns: list[Any], start: int) -> Iterator[tuple[Any, int, bytes]]:
-    """The reader's (AnyReader) messages on ``conns`` from log time ``start`` (ns); a damaged bag raises
-    DataError.
+def _messages(reader: Any, bag: Path | str, conns: list[Any], start: int,
+              cdr: dict[int, Callable[[Any], bytes]]) -> Iterator[tuple[Any, int, bytes]]:
+    """The reader's (AnyReader) messages on ``conns`` from log time ``start`` (ns), as (connection,
+    log time, ROS 2 CDR bytes by ``cdr[id(connection)]``, :func:`~kf_estimator.data.sources.ros2_cdr`);
+    a damaged bag raises DataError.
 
-    Only the reading is guarded: an error of the node's callback, run by the caller between two
-    messages, is not one of the bag's and keeps its traceback.
+    Only the reading and the conversion are guarded: the ROS 1 -> CDR conversion is where a damaged
+    ROS 1 message fails (rosbags' SerdeError), while an error of the node's callback, run by the
+    caller between two messages, is not one of the bag's and keeps its traceback.
     """
     messages = reader.messages(connections=conns, start=start)   # (connection, log time, raw bytes)
     while True:
         try:
-            item = next(messages)
+            conn, stamp, raw = next(messages)
+            data = cdr[id(conn)](raw)
         except StopIteration:
             return
         except _BAG_ERRORS as err:
             raise DataError(f"bag '{bag}': damaged or truncated ({_first_line(err)})") from None
-        yield item
+        yield conn, stamp, data
 
 
 def feed_bag(node: Any, bag: Path | str, *, remap: dict[str, str] | None = None, start_offset: float = 0.0,
@@ -209,7 +212,7 @@ def feed_bag(node: Any, bag: Path | str, *, remap: dict[str, str] | None = None,
     wanted = _callbacks(node)
     stats = ReplayStats()
     with _open_bag(bag) as reader:
-        conns, plan = [], {}
+        conns, plan, cdr = [], {}, {}
         for c in reader.connections:
             topic = remap.get(c.topic, c.topic)
             if topic not in wanted:
@@ -220,7 +223,8 @@ def feed_bag(node: Any, bag: Path | str, *, remap: dict[str, str] | None = None,
                 raise ReplayError(f"bag {bag}: topic {c.topic} is {c.msgtype}, node {node.get_name()} reads "
                                   f"{topic} as {type_name}")
             conns.append(c)
-            plan[id(c)] = (topic, callback, ros2_cdr(reader, c.msgtype))
+            plan[id(c)] = (topic, callback)
+            cdr[id(c)] = ros2_cdr(reader, c.msgtype)
             stats.fed.setdefault(topic, 0)
         if not conns:
             raise ReplayError(f"bag {bag}: none of the node's input topics {sorted(wanted)} "
@@ -231,11 +235,11 @@ def feed_bag(node: Any, bag: Path | str, *, remap: dict[str, str] | None = None,
         fed = stats.fed
         clock = time.perf_counter
         t0 = next_spin = clock()
-        for conn, stamp, raw in _messages(reader, bag, conns, start):
-            topic, callback, cdr = plan[id(conn)]
+        for conn, stamp, data in _messages(reader, bag, conns, start, cdr):
+            topic, callback = plan[id(conn)]
             if arrive is not None:
                 arrive(stamp)
-            callback(cdr(raw))
+            callback(data)
             fed[topic] += 1
             if first is None:
                 first = stamp
