@@ -385,7 +385,7 @@ class ParticleFilter(ModelBasedEstimator):
             X, moved = self._draw_posterior(X0, V, q, gain), True
         else:
             X, moved = X0, False
-            st.particles, st.draw, st.buffer = X, None, None
+            self._set_particles(X)
         st.noise_key = None
         st.moments = moments   # the step's estimate (before resampling: the lower variance one)
         if moved:   # V and A X no longer belong to the particles: the residuals (decorrelation) are recomputed
@@ -469,7 +469,7 @@ class ParticleFilter(ModelBasedEstimator):
         st = self._cloud
         if W is None:
             X = X0 + gain.LF.dot(Z)
-            st.particles, st.draw, st.buffer = X, None, None
+            self._set_particles(X)
         else:
             X = W[:n]
             st.particles, st.draw, st.draw_gain, st.buffer = X, W, gain, None
