@@ -140,10 +140,3 @@ class CloudState:
         self.pending_AX: np.ndarray | None = None
         self.moments: CloudMoments | None = None
         self.restarted = False
-
-    def __getstate__(self) -> dict:
-        return {name: getattr(self, name) for name in self.__slots__}
-
-    def __setstate__(self, state: dict) -> None:
-        for name, value in state.items():
-            setattr(self, name, value)
