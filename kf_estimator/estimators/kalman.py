@@ -89,7 +89,7 @@ class KalmanFilter(ModelBasedEstimator):
             else:
                 self.design = dare_design(sys.A, sys.C, sys.G, sys.Q, sys.R, sys.N)
                 self._P_fixed = self.design.P
-            self._mode = SteadyState(self._P_fixed, self.use_model_gain)
+            self._mode = SteadyState(self._P_fixed)
         else:
             self._mode = ModelGain() if self.use_model_gain else TimeVarying()
         self._joseph_ok = isinstance(self._mode, TimeVarying)   # the time-varying Joseph filter

@@ -91,8 +91,6 @@ def _rows(kf: KalmanFilter, mask: np.ndarray, key: bytes | None) -> tuple[np.nda
 class TimeVarying:
     """The time-varying Riccati filter; its gains are frozen by the filter once P has converged."""
 
-    model_gain = False
-
     def fixed_gains(self, kf: KalmanFilter, mask: np.ndarray, key: bytes | None) -> FixedGains | None:
         return kf._frozen if key is None else None
 
@@ -128,9 +126,8 @@ class TimeVarying:
 class SteadyState:
     """P fixed at ``P_fixed`` (n, n); the constant gains of each measurement mask from it, computed once."""
 
-    def __init__(self, P_fixed: np.ndarray, model_gain: bool) -> None:
+    def __init__(self, P_fixed: np.ndarray) -> None:
         self.P_fixed = P_fixed
-        self.model_gain = model_gain
         self._cache: dict[bytes, FixedGains] = {}
 
     def fixed_gains(self, kf: KalmanFilter, mask: np.ndarray, key: bytes | None) -> FixedGains:
@@ -154,8 +151,6 @@ class SteadyState:
 class ModelGain:
     """The model's innovations gain K, with the time-varying covariance of that fixed-gain predictor
     (its gains frozen by the filter once P has converged, like :class:`TimeVarying`)."""
-
-    model_gain = True
 
     def __init__(self) -> None:
         self._terms: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
