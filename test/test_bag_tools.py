@@ -156,6 +156,22 @@ def test_player_options_offset_topics_remap_clock(tmp_path, short_bag):
     assert 100.5 - 1e-6 <= clock[0] and clock[-1] <= 101.0
 
 
+def test_clock_while_sleeping_keeps_the_bag_time_to_the_nanosecond(monkeypatch):
+    """/clock at rate > 0 is the bag time where playing started plus the scaled wall time since, in
+    integer ns: an epoch-ns stamp (about 1.7e18) taken through a float lands on a 256 ns grid."""
+    from types import SimpleNamespace
+
+    from kf_estimator.tools import bag_player
+
+    sent = []
+    node = SimpleNamespace(create_publisher=lambda *_a: SimpleNamespace(publish=sent.append))
+    clock = bag_player.ClockPublisher(node, 100.0, 2.0)
+    clock.bag0, clock.wall0 = 1_700_000_000_123_456_789, 50.0
+    monkeypatch.setattr(bag_player.time, "monotonic", lambda: 50.25)
+    clock.tick()
+    assert [(m.clock.sec, m.clock.nanosec) for m in sent] == [(1_700_000_000, 623_456_789)]
+
+
 def test_looping_player_stops_on_sigterm_and_recorder_on_duration(tmp_path, short_bag):
     bag, _, _ = short_bag
     out = tmp_path / "rec"

@@ -198,7 +198,8 @@ class ClockPublisher:
         self.pub = node.create_publisher(Clock, "/clock", 10) if hz else None
         self.period_s = 1.0 / hz if hz else 0.0
         self.rate = rate
-        self.bag0 = self.wall0 = 0.0
+        self.bag0 = 0          # bag time (ns, int) of wall0; set by play
+        self.wall0 = 0.0
         self._last_wall = 0.0
         self._last_bag: int | None = None
 
@@ -214,7 +215,8 @@ class ClockPublisher:
         now = time.monotonic()
         if now - self._last_wall >= self.period_s:
             self._last_wall = now
-            self.publish(int(self.bag0 + (now - self.wall0) * self.rate * 1e9))
+            # only the elapsed part is a float: a float holds an epoch-ns stamp only to 256 ns
+            self.publish(self.bag0 + int((now - self.wall0) * self.rate * 1e9))
 
     def at_message(self, stamp: int) -> None:
         """Before each message at rate 0."""
