@@ -13,8 +13,6 @@ README = REPO / "README.md"
 PAGES = [README, *sorted((REPO / "docs").glob("*.md"))]
 README_LIMIT = 15_000
 SETUP_COMMANDS = {"scripts/demo.sh", "scripts/test.sh"}
-# Written on another branch; until it is merged a link to it is reported as a skip, not a failure.
-PENDING_PAGES = {REPO / "docs" / "nodes.md"}
 
 _FENCE = re.compile(r"^```.*?^```", re.DOTALL | re.MULTILINE)
 _CODE = re.compile(r"`[^`\n]*`")
@@ -54,22 +52,20 @@ def relative_links(path: Path) -> list[tuple[str, Path, str]]:
 def test_pages_exist() -> None:
     names = {p.name for p in PAGES}
     for page in ("index.md", "identification.md", "model_file.md", "time.md", "tools.md", "examples.md",
-                 "estimators.md", "reliability.md"):
+                 "estimators.md", "reliability.md", "nodes.md"):
         assert page in names, f"docs/{page} is missing"
 
 
 @pytest.mark.parametrize("page", PAGES, ids=lambda p: str(p.relative_to(REPO)))
 def test_relative_links_resolve(page: Path) -> None:
-    broken, pending = [], []
+    broken = []
     for target, resolved, anchor in relative_links(page):
         if not resolved.exists():
-            (pending if resolved in PENDING_PAGES else broken).append(target)
+            broken.append(target)
             continue
         if anchor and resolved.suffix == ".md" and anchor not in anchors(resolved):
             broken.append(f"{target} (no heading with anchor '{anchor}')")
     assert not broken, f"{page.relative_to(REPO)}: broken links {broken}"
-    if pending:
-        pytest.skip(f"{page.relative_to(REPO)}: links to pages of another branch, not merged yet: {pending}")
 
 
 def test_slug_rule() -> None:
