@@ -7,6 +7,11 @@ limited to this machine (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST). Subprocesses 
 from __future__ import annotations
 
 import os
+import re
+import signal
+import subprocess
+import sys
+import threading
 import time
 from pathlib import Path
 from typing import Callable, Iterator
@@ -66,6 +71,60 @@ def spin_for(executor: object, seconds: float) -> None:
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
         executor.spin_once(timeout_sec=0.01)
+
+
+def call_service(executor: object, client: object, request: object, timeout: float = 10.0) -> object:
+    """The response of ``client`` to ``request``, spinning ``executor`` at most ``timeout`` seconds."""
+    future = client.call_async(request)
+    assert spin_until(executor, future.done, timeout), f"no answer within {timeout:g} s"
+    return future.result()
+
+
+class Proc:
+    """A ``python -m`` subprocess whose stdout/stderr lines are collected by threads, so that
+    waits on its output are bounded even while it is alive and silent."""
+
+    def __init__(self, *args: str) -> None:
+        self.p = subprocess.Popen([sys.executable, "-m", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                  text=True)
+        self.out: list[str] = []
+        self.err: list[str] = []
+        self.readers = [threading.Thread(target=lambda s=stream, k=sink: [k.append(ln.rstrip("\n")) for ln in s],
+                                         daemon=True)
+                        for stream, sink in ((self.p.stdout, self.out), (self.p.stderr, self.err))]
+        for reader in self.readers:
+            reader.start()
+
+    def wait_line(self, pattern: str, timeout: float) -> bool:
+        """Whether a line of stdout or stderr matches ``pattern`` within ``timeout`` seconds."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if any(re.search(pattern, ln) for ln in self.out + self.err):
+                return True
+            if self.p.poll() is not None:
+                time.sleep(0.1)
+                return any(re.search(pattern, ln) for ln in self.out + self.err)
+            time.sleep(0.02)
+        return False
+
+    def stop(self, timeout: float = 15.0, sig: int = signal.SIGINT) -> int:
+        """Send ``sig`` (if running) and return the exit code; killed (-9) if not ended within ``timeout``."""
+        if self.p.poll() is None:
+            self.p.send_signal(sig)
+        try:
+            return self.p.wait(timeout)
+        except subprocess.TimeoutExpired:   # never leave a process behind; the caller sees -9
+            self.p.kill()
+            return self.p.wait(5)
+
+    def text(self) -> str:
+        """stdout and stderr lines so far (all of them once the process has ended)."""
+        if self.p.poll() is None:
+            time.sleep(0.05)
+        else:
+            for reader in self.readers:
+                reader.join(timeout=2.0)
+        return "\n".join(self.out + self.err)
 
 
 def simulate_linsys2(N: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, object]:

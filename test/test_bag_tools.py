@@ -9,7 +9,6 @@ import re
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -21,6 +20,7 @@ from conftest import (
     REPO,
     TORQUE,
     Harness,
+    Proc,
     short_arm_bag,
     simulate_linsys2,
     spin_for,
@@ -39,42 +39,6 @@ PY = sys.executable
 VALIDATION = REPO / "bags/robot_arm_validation"
 PREDICTED = "/kalman_node/predicted/joint_states_velocity_0"
 INNOVATION = "/kalman_node/innovation/joint_states_velocity_0"
-
-
-class Proc:
-    """A tool subprocess whose stdout/stderr lines are collected by threads (for bounded waits)."""
-
-    def __init__(self, *args: str) -> None:
-        self.p = subprocess.Popen([PY, "-m", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        self.out: list[str] = []
-        self.err: list[str] = []
-        for stream, sink in ((self.p.stdout, self.out), (self.p.stderr, self.err)):
-            threading.Thread(target=lambda s=stream, k=sink: [k.append(ln.rstrip("\n")) for ln in s],
-                             daemon=True).start()
-
-    def wait_line(self, pattern: str, timeout: float) -> bool:
-        deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline:
-            if any(re.search(pattern, ln) for ln in self.out + self.err):
-                return True
-            if self.p.poll() is not None:
-                time.sleep(0.1)
-                return any(re.search(pattern, ln) for ln in self.out + self.err)
-            time.sleep(0.02)
-        return False
-
-    def stop(self, timeout: float = 15.0, sig: int = signal.SIGINT) -> int:
-        if self.p.poll() is None:
-            self.p.send_signal(sig)
-        try:
-            return self.p.wait(timeout)
-        except subprocess.TimeoutExpired:   # never leave a process behind; the caller sees -9
-            self.p.kill()
-            return self.p.wait(5)
-
-    def text(self) -> str:
-        time.sleep(0.05)
-        return "\n".join(self.out + self.err)
 
 
 def player(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:

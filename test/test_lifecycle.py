@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import pytest
-from conftest import LINSYS2, simulate_linsys2, spin_for, spin_until
+from conftest import LINSYS2, Proc, call_service, simulate_linsys2, spin_for, spin_until
 
 rclpy = pytest.importorskip("rclpy")
 lifecycle_msgs = pytest.importorskip("lifecycle_msgs")
@@ -49,21 +49,17 @@ class Driver:
         """The topics the node itself publishes or subscribes now."""
         return {p.topic_name for p in self.node.publishers} | {s.topic_name for s in self.node.subscriptions}
 
-    def _call(self, client, request):
-        future = client.call_async(request)
-        assert spin_until(self.executor, future.done, 10.0), "no answer within 10 s"
-        return future.result()
-
     def state(self) -> str:
         from lifecycle_msgs.srv import GetState
 
-        return self._call(self.get, GetState.Request()).current_state.label
+        return call_service(self.executor, self.get, GetState.Request()).current_state.label
 
     def transition(self, label: str) -> bool:
         from lifecycle_msgs.msg import Transition
         from lifecycle_msgs.srv import ChangeState
 
-        return self._call(self.change, ChangeState.Request(transition=Transition(label=label))).success
+        request = ChangeState.Request(transition=Transition(label=label))
+        return call_service(self.executor, self.change, request).success
 
     def feed(self, n: int, t0: float) -> None:
         from conftest import stamp_of
@@ -164,24 +160,20 @@ def test_a_configure_that_fails_returns_failure_and_the_node_stays_usable(ros_co
 
 
 def test_a_managed_console_script_waits_unconfigured_and_shuts_down_on_sigint():
-    import os
-    import signal
-    import subprocess
-    import sys
-    import time
-
-    proc = subprocess.Popen([sys.executable, "-m", "kf_estimator.nodes.kalman_node", "--ros-args", "-p",
-                             "managed:=true"], stderr=subprocess.PIPE, text=True)
+    # Proc's reader threads keep the wait bounded while the child is alive and silent
+    proc = Proc("kf_estimator.nodes.kalman_node", "--ros-args", "-p", "managed:=true")
     try:
-        lines = []
-        deadline = time.monotonic() + 30.0
-        while time.monotonic() < deadline and not any("spinning" in ln for ln in lines):
-            lines.append(proc.stderr.readline())
+        assert proc.wait_line("spinning", 30.0), proc.text()
+        spun = next((i for i, ln in enumerate(proc.err) if "spinning" in ln), None)
+        assert spun is not None, f"'spinning' not on stderr: {proc.text()}"
+        lines = proc.err[:spun + 1]
         assert any("managed node, unconfigured" in ln for ln in lines), lines
-        os.kill(proc.pid, signal.SIGINT)
-        rest = proc.communicate(timeout=30)[1]
+        returncode = proc.stop(30.0)   # SIGINT; killed (-9) if not ended within 30 s
+        proc.text()                    # the reader threads have read everything
+        rest = "\n".join(proc.err[spun + 1:])
     finally:
-        if proc.poll() is None:
-            proc.kill()
-    assert proc.returncode == 0, rest
+        if proc.p.poll() is None:
+            proc.p.kill()
+            proc.p.wait(5)
+    assert returncode == 0, rest
     assert "not configured (managed node)" in rest and "shutdown: done" in rest and "Traceback" not in rest, rest

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import LINSYS2, Harness, simulate_linsys2, spin_for, spin_until
+from conftest import LINSYS2, Harness, call_service, simulate_linsys2, spin_for, spin_until
 
 from kf_estimator.errors import KfEstimatorError
 from kf_estimator.nodes.common_params import COMMON, check_common
@@ -107,11 +107,6 @@ class ParamClient:
         assert spin_until(h.executor, lambda: self.set_client.service_is_ready()
                           and self.describe_client.service_is_ready(), 10.0), "parameter services not ready"
 
-    def _call(self, client, request):
-        future = client.call_async(request)
-        assert spin_until(self.h.executor, future.done, 10.0), "no answer within 10 s"
-        return future.result()
-
     def set(self, **values):
         """The SetParametersResult of one set_parameters call per name (in order)."""
         from rcl_interfaces.srv import SetParameters
@@ -120,13 +115,14 @@ class ParamClient:
         out = []
         for name, value in values.items():
             request = SetParameters.Request(parameters=[Parameter(name, value=value).to_parameter_msg()])
-            out.append(self._call(self.set_client, request).results[0])
+            out.append(call_service(self.h.executor, self.set_client, request).results[0])
         return out[0] if len(out) == 1 else out
 
     def describe(self, *names):
         from rcl_interfaces.srv import DescribeParameters
 
-        return self._call(self.describe_client, DescribeParameters.Request(names=list(names))).descriptors
+        request = DescribeParameters.Request(names=list(names))
+        return call_service(self.h.executor, self.describe_client, request).descriptors
 
 
 @pytest.fixture
