@@ -52,7 +52,7 @@ def relative_links(path: Path) -> list[tuple[str, Path, str]]:
 def test_pages_exist() -> None:
     names = {p.name for p in PAGES}
     for page in ("index.md", "identification.md", "model_file.md", "time.md", "tools.md", "examples.md",
-                 "estimators.md", "reliability.md", "nodes.md"):
+                 "estimators.md", "reliability.md", "nodes.md", "install.md"):
         assert page in names, f"docs/{page} is missing"
 
 
