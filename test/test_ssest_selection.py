@@ -108,6 +108,25 @@ def test_outputs_of_very_different_scales_give_the_same_model_in_user_units():
     assert frf_error(G2, frf(A, B, S @ C, np.zeros((2, 1)), W)) < 0.03
 
 
+def test_short_record_scans_the_orders_it_supports():
+    """A 100-sample record of a 5-input 3-output plant (the shape of DaISy's power plant half):
+    orders 1..10 ask for more parameters and excitation than it holds, so the scan leaves out
+    the top orders with a warning saying why and identifies a stable model from the rest, whose
+    validation simulation fit is close to the true system's."""
+    rng = np.random.default_rng(71)
+    A, B, C = random_stable_system(rng, 3, 5, 3)
+    u, y, _ = oe_record(rng, A, B, C, 200)
+    est, val = IOData(u=u, y=y, Ts=1.0).split(0.5)
+    with pytest.warns(RuntimeWarning, match=r"orders \d+\.\.10 left out of the scan.*too high"):
+        res = ssest(est, range(1, 11))
+    kept = [r["order"] for r in res.criteria["orders"]]
+    assert kept == list(range(1, max(kept) + 1)) and 3 <= max(kept) < 10
+    assert any("left out of the scan" in w for w in res.model.provenance["warnings"])
+    assert np.all(np.abs(np.linalg.eigvals(res.model.A)) < 1)
+    truth = StateSpaceModel(A=A, B=B, C=C, D=np.zeros((3, 5)), Ts=1.0)
+    assert _sim_fit(res.model, val) > _sim_fit(truth, val) - 10.0
+
+
 def test_multi_output_pem_minimises_the_determinant_criterion():
     """At the PEM optimum no re-weighting lowers det(E'E/N): a further pass from the result
     changes the determinant by less than the tolerance."""

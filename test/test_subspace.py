@@ -132,7 +132,9 @@ def test_bad_inputs_raise_clear_errors():
     with pytest.raises(IdentificationError, match="NaN.*index 17"):
         ssest(IOData(u=u, y=y_nan, Ts=1.0), 2)
     with pytest.raises(IdentificationError, match=r"order 60 .*300"):
-        ssest(IOData(u=u, y=y, Ts=1.0), [2, 60])
+        ssest(IOData(u=u, y=y, Ts=1.0), 60)
+    with pytest.raises(IdentificationError, match=r"no asked order fits.*order 60 .*300"):
+        ssest(IOData(u=u, y=y, Ts=1.0), [60, 61])
     t = np.arange(300)
     u_sine = np.sin(0.3 * t).reshape(-1, 1)  # persistently exciting of order 2 only
     _, y_sine, _ = dlsim((A, B, C, np.zeros((1, 1)), 1.0), u_sine)

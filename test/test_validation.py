@@ -32,6 +32,26 @@ def test_perfect_model_fits_100_with_estimated_initial_state():
     assert compare(_model(), IOData(u, y, 0.1), initial="zero").fit_sim[0] < 99.9
 
 
+def test_fits_do_not_depend_on_the_outputs_units():
+    """The least-squares x0 weighs each output by its spread: rescaling one output (its units)
+    leaves every fit unchanged, also for a model that does not match the data."""
+    rng = np.random.default_rng(7)
+    A2 = np.array([[0.95, 0.0, 0.0], [0.0, 0.7, 0.3], [0.0, -0.3, 0.7]])
+    B2 = np.array([[0.2], [1.0], [0.0]])
+    C2 = np.array([[1.0, 1.0, 0.0], [0.5, 0.0, 1.0]])
+    D2 = np.zeros((2, 1))
+    u = rng.standard_normal((400, 1))
+    _, y, _ = dlsim((A2, B2, C2, D2, 1.0), u, x0=[5.0, -2.0, 1.0])
+    y = y + 0.2 * rng.standard_normal(y.shape)
+    wrong = 0.9 * A2  # a model that fits neither output exactly, so x0 trades one output against the other
+    fits = []
+    for scale in (np.array([1.0, 1.0]), np.array([1.0, 1e4])):
+        model = StateSpaceModel(wrong, B2, C2 * scale[:, None], D2, Ts=1.0)
+        c = compare(model, IOData(u, y * scale, 1.0), k=5)
+        fits.append(np.concatenate([c.fit_sim, c.fit_1, c.fit_k]))
+    np.testing.assert_allclose(fits[1], fits[0], atol=1e-6)
+
+
 def test_continuous_model_is_sampled_at_the_data_rate():
     Ac = np.array([[0.0, 1.0], [-4.0, -0.8]])
     Bc, Cc, Dc = np.array([[0.0], [4.0]]), np.array([[1.0, 0.0]]), np.zeros((1, 1))

@@ -184,7 +184,10 @@ def estimate_initial_state(model: StateSpaceModel, u: np.ndarray, y: np.ndarray,
     """x0 (n,) minimising the k-step prediction error on (u, y) (MATLAB ``compare``'s ``'e'``).
 
     ``k = inf`` fits the simulation (output error), ``k = 1`` the one-step predictor. Linear
-    least squares: the output is affine in x0, yhat = yhat(x0 = 0) + Phi x0.
+    least squares: the output is affine in x0, yhat = yhat(x0 = 0) + Phi x0. Each output's errors
+    are weighted by the inverse of its spread, so x0 minimises the sum of the outputs' normalised
+    errors (what the mean fit % measures) whatever the units: unweighted, the output with the
+    largest numbers would set x0 alone and spoil the others' fits.
     """
     u = _2d(u, cols=model.m, what="estimate_initial_state: inputs u")
     y = _2d(y, N=u.shape[0], cols=model.p, what="estimate_initial_state: outputs y")
@@ -200,4 +203,6 @@ def estimate_initial_state(model: StateSpaceModel, u: np.ndarray, y: np.ndarray,
         else:
             Phi = np.stack([predict(model, np.zeros_like(u), np.zeros_like(y), k, x0=e, Ts=Ts)
                             for e in np.eye(model.n)], axis=2)
-    return np.linalg.lstsq(Phi.reshape(-1, model.n), E.ravel(), rcond=None)[0]
+    spread = np.std(y, axis=0)
+    w = 1.0 / np.where(spread > 0, spread, 1.0)
+    return np.linalg.lstsq((Phi * w[None, :, None]).reshape(-1, model.n), (E * w).ravel(), rcond=None)[0]

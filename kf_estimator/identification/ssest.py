@@ -51,7 +51,7 @@ from .errors import IdentificationError
 from .pem_ss import MAX_ITERATIONS, MAX_PASSES, PemOptions, theta_names, unpacker
 from .refine import Fitted, fit_candidate, is_stable, one_step
 from .result import IdentResult
-from .subspace import Subspace, SubspaceModel, hankel_rows
+from .subspace import Subspace, SubspaceModel, hankel_rows, subspace_samples
 
 try:  # optional: single-threaded BLAS (thin matrices; threads only contend on a loaded machine)
     from threadpoolctl import threadpool_limits
@@ -129,7 +129,8 @@ def n_parameters(n: int, m: int, p: int, feedthrough: bool, estimate_x0: bool) -
     return n * (m + 2 * p) + (p * m if feedthrough else 0) + (n if estimate_x0 else 0)
 
 
-def _check_data(data: IOData, orders: list[int], feedthrough: bool, estimate_x0: bool) -> None:
+def _check_data(data: IOData, orders: list[int]) -> None:
+    """Raise IdentificationError for data no order can use (NaN/Inf rows, no output, orders < 1)."""
     bad = ~np.all(np.isfinite(np.hstack([data.u, data.y])), axis=1)
     if bad.any():
         rows = np.flatnonzero(bad)
@@ -140,21 +141,24 @@ def _check_data(data: IOData, orders: list[int], feedthrough: bool, estimate_x0:
         raise IdentificationError(f"data '{data.name}' has no output channel")
     if any(n < 1 for n in orders):
         raise IdentificationError(f"model orders must be >= 1, found {orders}")
-    n_max = max(orders)
-    d = n_parameters(n_max, data.m, data.p, feedthrough, estimate_x0)
+
+
+def _too_high(data: IOData, n: int, feedthrough: bool, estimate_x0: bool,
+              horizons: tuple[int, int, int] | None) -> str | None:
+    """Why order n is too high for the record (parameter count, input excitation, subspace
+    horizons), None when it is not."""
+    d = n_parameters(n, data.m, data.p, feedthrough, estimate_x0)
     need = MIN_SAMPLES_PER_PARAMETER * d // data.p + 1
     if data.N < need:
-        raise IdentificationError(
-            f"order {n_max} is too high for data '{data.name}': {d} free parameters need at least "
-            f"{need} samples, the record has {data.N}; lower the order or use more data")
+        return (f"order {n} is too high for data '{data.name}': {d} free parameters need at least "
+                f"{need} samples, the record has {data.N}; lower the order or use more data")
     if data.m:
-        # persistent excitation of order 2 n_max: rank of the input block Hankel matrix
-        depth = 2 * n_max
+        # persistent excitation of order 2 n: rank of the input block Hankel matrix
+        depth = 2 * n
         M = data.N - depth + 1
         if M < depth * data.m:
-            raise IdentificationError(
-                f"order {n_max} is too high for data '{data.name}': {data.N} samples cannot show the "
-                f"input is persistently exciting of order {depth}")
+            return (f"order {n} is too high for data '{data.name}': {data.N} samples cannot show the "
+                    f"input is persistently exciting of order {depth}")
         us = data.u - data.u.mean(axis=0)
         scale = np.where(us.std(axis=0) > 0, us.std(axis=0), 1.0)
         H = hankel_rows(data.u / scale, 0, depth, M, 1)
@@ -162,14 +166,49 @@ def _check_data(data: IOData, orders: list[int], feedthrough: bool, estimate_x0:
         rank = int(np.sum(s > 1e-8 * s[0])) if s[0] > 0 else 0
         if rank < depth * data.m:
             pe = rank // max(data.m, 1)
-            raise IdentificationError(
-                f"inputs of data '{data.name}' are not persistently exciting enough for order {n_max}: "
-                f"the input Hankel matrix of depth {depth} has rank {rank} < {depth * data.m} "
-                f"(excitation order about {pe}); use a richer input or orders <= {max(pe // 2, 0)}")
+            return (f"inputs of data '{data.name}' are not persistently exciting enough for order {n}: "
+                    f"the input Hankel matrix of depth {depth} has rank {rank} < {depth * data.m} "
+                    f"(excitation order about {pe}); use a richer input or orders <= {max(pe // 2, 0)}")
+    r, sy, su = horizons or default_horizons(data.N, data.m, data.p, n)
+    if r * data.p < n:
+        return f"order {n} needs a future horizon r >= {-(-n // data.p)}; horizons are {(r, sy, su)} (raise r)"
+    need = subspace_samples(data.m, data.p, (r, sy, su))
+    if data.N < need:
+        return (f"order {n} is too high for data '{data.name}': its subspace horizons (r, sy, su) = "
+                f"{(r, sy, su)} need at least {need} samples, the record has {data.N}")
+    return None
+
+
+def _usable_orders(data: IOData, opts: "SsestOptions") -> tuple[list[int], list[str]]:
+    """(orders, notes): the asked orders the record supports. A range loses its orders that are
+    too high (said in a note, as the data cannot support their parameters); a single order, or a
+    range with none left, raises IdentificationError with the reason."""
+    orders = sorted(opts.orders)
+    _check_data(data, orders)
+    ft = opts.feedthrough is not False  # "auto" may choose D: count its parameters
+    reasons = {}
+    for n in reversed(orders):  # the excitation and parameter limits fall with the order
+        why = _too_high(data, n, ft, opts.initial_state == "estimate", opts.horizons)
+        if why is None:
+            break
+        reasons[n] = why
+    usable = [n for n in orders if n not in reasons]
+    if not usable:
+        raise IdentificationError(reasons[min(reasons)] if len(orders) == 1 else
+                                  f"no asked order fits the record: {reasons[min(reasons)]}")
+    notes = []
+    if reasons:
+        dropped = sorted(reasons)
+        which = f"order {dropped[0]}" if len(dropped) == 1 else f"orders {dropped[0]}..{dropped[-1]}"
+        notes.append(f"{which} left out of the scan, the record supports orders up to {usable[-1]}: "
+                     f"{reasons[dropped[0]]}")
+    return usable, notes
 
 
 def default_horizons(N: int, m: int, p: int, n_max: int) -> tuple[int, int, int]:
-    """(r, sy, su): r = max(15, n_max + 1), past = round(2.6 r) (the seed's 15 39 39), shrunk to fit N."""
+    """(r, sy, su): r = max(15, n_max + 1), past = round(2.6 r) (the seed's 15 39 39), shrunk until the
+    Hankel matrices have four columns per row; on a record too short for that, the longest horizons
+    with r p > n_max that the subspace step takes."""
     r = max(15, n_max + 1)
     past = int(round(2.6 * r))
 
@@ -181,6 +220,17 @@ def default_horizons(N: int, m: int, p: int, n_max: int) -> tuple[int, int, int]
     while not fits(r, past) and r > n_max + 1:
         r -= 1
         past = min(past, int(round(2.6 * r)))
+    if N >= subspace_samples(m, p, (r, past, past)):
+        return r, past, past
+    # a short record: the longest horizons the subspace step takes at all, r p > n_max kept,
+    # the past at least as long as the future where possible
+    r_min = max(1, -(-(n_max + 1) // p))
+    for shortest_past in ("future", "any"):
+        for rr in range(r, r_min - 1, -1):
+            low = rr if shortest_past == "future" else 1
+            for pp in range(min(past, int(round(2.6 * rr))), low - 1, -1):
+                if N >= subspace_samples(m, p, (rr, pp, pp)) and pp * (m + p) >= n_max:
+                    return rr, pp, pp
     return r, past, past
 
 
@@ -243,9 +293,9 @@ def ssest(data: IOData, orders: int | Sequence[int] | None = None, *, options: S
 def _ssest(data: IOData, opts: SsestOptions, say: Callable[[str], None]) -> IdentResult:
     t_start = time.perf_counter()
     opts.check()
-    order_list = list(opts.orders)
-    _check_data(data, order_list, opts.feedthrough is True, opts.initial_state == "estimate")
-    notes = offset_warnings(data)
+    order_list, notes = _usable_orders(data, opts)
+    opts = replace(opts, orders=tuple(order_list))
+    notes += offset_warnings(data)
     for msg in notes:
         warnings.warn(msg, RuntimeWarning, stacklevel=3)
     hz = opts.horizons or default_horizons(data.N, data.m, data.p, max(order_list))
@@ -357,7 +407,7 @@ def _select(data: IOData, opts: SsestOptions, hz: tuple, aic_order: int, aic_rul
             data, hz, list(opts.orders), kinds, aic_order, x0_choice, _pem_options(opts, "discrete", "zero"),
             int(opts.k_step), _noise_max(opts), say)
     except IdentificationError as exc:  # a record too short to hold a part out: the one-step AIC decides
-        return by_aic(f" (no cross-validation: {exc})")
+        return by_aic(f" (no {exc})")
     say(f"chosen order {chosen.order}, {chosen.kind} ({rule})")
     return {"order": chosen.order, "kind": chosen.kind, "rule": rule, "aic_order": aic_order,
             "aic_rule": aic_rule, "candidates": [c.as_dict() for c in cands], "fitted": fitted}

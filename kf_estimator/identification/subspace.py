@@ -51,6 +51,14 @@ class SubspaceModel(InnovationsForm):
     notes: list[str] = field(default_factory=list)
 
 
+def subspace_samples(m: int, p: int, horizons: tuple[int, int, int]) -> int:
+    """Fewest samples :class:`Subspace` takes with horizons (r, sy, su): as many Hankel columns
+    as the data matrix has rows."""
+    r, sy, su = horizons
+    rows = r * m + su * m + sy * p + r * p
+    return rows + max(sy, su) + r - 1
+
+
 def hankel_rows(x: np.ndarray, start: int, count: int, M: int, step: int) -> np.ndarray:
     """Stacked block rows x[start + step*i : start + step*i + M].T for i = 0..count-1 ((count*q), M)."""
     if count == 0:
@@ -81,11 +89,10 @@ class Subspace:
         p = y.shape[1]
         s = max(sy, su)
         M = N - s - r + 1
-        rows = r * m + su * m + sy * p + r * p
-        if M < rows:
+        if N < subspace_samples(m, p, (r, sy, su)):
             raise IdentificationError(
                 f"{N} samples are too few for the subspace horizons (r, sy, su) = {horizons}: "
-                f"need at least {rows + s + r - 1} samples; use shorter horizons or more data")
+                f"need at least {subspace_samples(m, p, (r, sy, su))} samples; use shorter horizons or more data")
         self.N, self.m, self.p, self.horizons = N, m, p, (r, sy, su)
         self.u_scale = np.where(u.std(axis=0) > 0, u.std(axis=0), 1.0) if m else np.ones(0)
         self.y_scale = np.where(y.std(axis=0) > 0, y.std(axis=0), 1.0)

@@ -2,7 +2,8 @@
 
 * :func:`compare` — simulation fit and 1-step / k-step prediction fit per output
   (:func:`kf_estimator.identification.metrics.fit_percent`, NRMSE %), with the initial
-  state estimated by least squares like MATLAB's ``compare`` default.
+  state estimated by least squares like MATLAB's ``compare`` default, each output weighted by
+  the inverse of its spread (:func:`~kf_estimator.identification.simulate.estimate_initial_state`).
 * :func:`resid` — residual autocorrelation and residual/input cross-correlation with
   confidence bounds (99 % by default, as MATLAB ``resid``).
 * :func:`coherence` — squared coherence u -> y and the input spectrum (``scipy.signal``
@@ -13,7 +14,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 from scipy.signal import coherence as _coherence
@@ -23,7 +24,7 @@ from scipy.stats import norm
 from ..data.dataset import IOData
 from ..model.statespace import StateSpaceModel
 from .metrics import fit_percent
-from .simulate import predict, residuals, simulate
+from .simulate import estimate_initial_state, predict, residuals, simulate
 
 #: seed 001: Welch segment length floor(N / SEGMENT_DIVISOR)
 SEGMENT_DIVISOR = 4.5
@@ -65,17 +66,6 @@ def _check_sizes(model: StateSpaceModel, data: IOData) -> None:
         )
 
 
-def estimate_x0(model: StateSpaceModel, response: Callable[[np.ndarray], np.ndarray], y: np.ndarray) -> np.ndarray:
-    """Least-squares initial state (n,) for an output ``response(x0)`` (N, p) affine in x0."""
-    n = model.n
-    base = response(np.zeros(n))
-    cols = np.column_stack([(response(np.eye(n)[i]) - base).ravel() for i in range(n)]) if n else None
-    if cols is None:
-        return np.zeros(0)
-    x0, *_ = np.linalg.lstsq(cols, (y - base).ravel(), rcond=None)
-    return x0
-
-
 def compare(model: StateSpaceModel, data: IOData, k: int = 10, initial: str = "estimate") -> Comparison:
     """Simulation, 1-step and ``k``-step prediction of ``model`` on ``data`` and their fits.
 
@@ -90,18 +80,15 @@ def compare(model: StateSpaceModel, data: IOData, k: int = 10, initial: str = "e
     Ts = _data_ts(model, data)
     u, y = data.u, data.y
 
-    def run(fn: Callable[[np.ndarray | None], np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    def start(horizon: float) -> np.ndarray:
         if initial == "estimate":
-            x0 = estimate_x0(model, fn, y)
-        elif initial == "zero":
-            x0 = np.zeros(model.n)
-        else:
-            x0 = model.initial_state()[0]
-        return fn(x0), x0
+            return estimate_initial_state(model, u, y, horizon, Ts=Ts)
+        return np.zeros(model.n) if initial == "zero" else model.initial_state()[0]
 
-    y_sim, x0 = run(lambda x: simulate(model, u, x0=x, Ts=Ts))
-    y_1, _ = run(lambda x: predict(model, u, y, 1, x0=x, Ts=Ts))
-    y_k, _ = run(lambda x: predict(model, u, y, int(k), x0=x, Ts=Ts))
+    x0 = start(math.inf)
+    y_sim = simulate(model, u, x0=x0, Ts=Ts)
+    y_1 = predict(model, u, y, 1, x0=start(1), Ts=Ts)
+    y_k = predict(model, u, y, int(k), x0=start(int(k)), Ts=Ts)
     return Comparison(
         name=data.name, k=int(k), fit_sim=fit_percent(y, y_sim), fit_1=fit_percent(y, y_1),
         fit_k=fit_percent(y, y_k), y=y, y_sim=y_sim, y_1=y_1, y_k=y_k, x0=x0, t=data.t,
@@ -188,8 +175,7 @@ def resid(model: StateSpaceModel, data: IOData, max_lag: int = 25, confidence: f
         Ts = _data_ts(model, data)
         x0 = np.zeros(model.n)
         if initial == "estimate":
-            y_1 = lambda x: data.y - residuals(model, data.u, data.y, x0=x, Ts=Ts)  # noqa: E731
-            x0 = estimate_x0(model, y_1, data.y)
+            x0 = estimate_initial_state(model, data.u, data.y, 1, Ts=Ts)
         elif initial != "zero":
             raise ValueError(f"resid: initial must be 'estimate' or 'zero', found {initial!r}")
         e = residuals(model, data.u, data.y, x0=x0, Ts=Ts)
