@@ -3,9 +3,11 @@
 Named steps of :func:`ssest`:
 
 1. options check (:meth:`SsestOptions.check`) and data check (finite values, enough samples for
-   every order, persistently exciting input; channels whose mean is far from zero relative to
-   their spread are warned about, naming the channel and suggesting ``--detrend``: the model
-   has no offset term, so such a record needs its means removed);
+   every order, persistently exciting input, subspace horizons that fit; a range of orders on a
+   record too short for its top orders keeps the orders the record supports, with a warning
+   saying why; channels whose mean is far from zero relative to their spread are warned about,
+   naming the channel and suggesting ``--detrend``: the model has no offset term, so such a
+   record needs its means removed);
 2. order scan: CVA subspace estimate (:mod:`.subspace`) of every order in ``orders``, each
    scored on the estimation data by its one-step prediction errors: loss det(E'E/N), FPE, AIC
    with d = n (m + 2 p) [+ p m with feedthrough] [+ n estimated initial states] free
