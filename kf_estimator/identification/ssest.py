@@ -53,7 +53,7 @@ from .errors import IdentificationError
 from .pem_ss import MAX_ITERATIONS, MAX_PASSES, PemOptions, theta_names, unpacker
 from .refine import Fitted, fit_candidate, is_stable, one_step
 from .result import IdentResult
-from .subspace import Subspace, SubspaceModel, hankel_rows, subspace_samples
+from .subspace import Subspace, SubspaceModel, hankel_rows, subspace_max_order, subspace_samples
 
 try:  # optional: single-threaded BLAS (thin matrices; threads only contend on a loaded machine)
     from threadpoolctl import threadpool_limits
@@ -171,13 +171,15 @@ def _too_high(data: IOData, n: int, feedthrough: bool, estimate_x0: bool,
             return (f"inputs of data '{data.name}' are not persistently exciting enough for order {n}: "
                     f"the input Hankel matrix of depth {depth} has rank {rank} < {depth * data.m} "
                     f"(excitation order about {pe}); use a richer input or orders <= {max(pe // 2, 0)}")
-    r, sy, su = horizons or default_horizons(data.N, data.m, data.p, n)
-    if r * data.p < n:
-        return f"order {n} needs a future horizon r >= {-(-n // data.p)}; horizons are {(r, sy, su)} (raise r)"
-    need = subspace_samples(data.m, data.p, (r, sy, su))
+    hz = horizons or default_horizons(data.N, data.m, data.p, n)
+    top = subspace_max_order(data.m, data.p, hz)
+    if top < n:
+        return (f"order {n} is too high for the subspace horizons (r, sy, su) = {hz}: they support orders up "
+                f"to {top} (r p future and su m + sy p past rows); raise the horizons")
+    need = subspace_samples(data.m, data.p, hz)
     if data.N < need:
         return (f"order {n} is too high for data '{data.name}': its subspace horizons (r, sy, su) = "
-                f"{(r, sy, su)} need at least {need} samples, the record has {data.N}")
+                f"{hz} need at least {need} samples, the record has {data.N}")
     return None
 
 
@@ -202,8 +204,7 @@ def _usable_orders(data: IOData, opts: "SsestOptions") -> tuple[list[int], list[
     if reasons:
         dropped = sorted(reasons)
         which = f"order {dropped[0]}" if len(dropped) == 1 else f"orders {dropped[0]}..{dropped[-1]}"
-        notes.append(f"{which} left out of the scan, the record supports orders up to {usable[-1]}: "
-                     f"{reasons[dropped[0]]}")
+        notes.append(f"{which} left out of the scan (orders up to {usable[-1]} fit): {reasons[dropped[0]]}")
     return usable, notes
 
 
@@ -227,12 +228,12 @@ def default_horizons(N: int, m: int, p: int, n_max: int) -> tuple[int, int, int]
     # a short record: the longest horizons the subspace step takes at all, r p > n_max kept,
     # the past at least as long as the future where possible
     r_min = max(1, -(-(n_max + 1) // p))
-    for shortest_past in ("future", "any"):
+    for past_below_future in (False, True):
         for rr in range(r, r_min - 1, -1):
-            low = rr if shortest_past == "future" else 1
-            for pp in range(min(past, int(round(2.6 * rr))), low - 1, -1):
-                if N >= subspace_samples(m, p, (rr, pp, pp)) and pp * (m + p) >= n_max:
-                    return rr, pp, pp
+            for pp in range(min(past, int(round(2.6 * rr))), 0 if past_below_future else rr - 1, -1):
+                hz = (rr, pp, pp)
+                if N >= subspace_samples(m, p, hz) and subspace_max_order(m, p, hz) >= n_max:
+                    return hz
     return r, past, past
 
 
@@ -322,11 +323,7 @@ def _ssest(data: IOData, opts: SsestOptions, say: Callable[[str], None]) -> Iden
 
 def _subspace(data: IOData, opts: SsestOptions, hz: tuple, say: Callable[[str], None]) -> Subspace:
     """The CVA subspace decomposition of the whole record (every order's estimate comes from it)."""
-    sub = Subspace(data.u, data.y, hz)
-    if max(opts.orders) > sub.max_order:
-        raise IdentificationError(
-            f"order {max(opts.orders)} needs a future horizon r > {max(opts.orders) // data.p}; "
-            f"horizons are {hz} (raise r)")
+    sub = Subspace(data.u, data.y, hz)  # every order it is asked for passed _too_high with these horizons
     say(f"subspace (CVA) with horizons r, sy, su = {hz}; canonical correlations "
         + " ".join(f"{s:.3f}" for s in sub.singular_values[: max(opts.orders) + 1]))
     return sub

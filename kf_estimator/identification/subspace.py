@@ -59,6 +59,13 @@ def subspace_samples(m: int, p: int, horizons: tuple[int, int, int]) -> int:
     return rows + max(sy, su) + r - 1
 
 
+def subspace_max_order(m: int, p: int, horizons: tuple[int, int, int]) -> int:
+    """Highest order :class:`Subspace` estimates with horizons (r, sy, su): the number of
+    canonical correlations between the r p future outputs and the su m + sy p past data."""
+    r, sy, su = horizons
+    return int(min(r * p, su * m + sy * p))
+
+
 def hankel_rows(x: np.ndarray, start: int, count: int, M: int, step: int) -> np.ndarray:
     """Stacked block rows x[start + step*i : start + step*i + M].T for i = 0..count-1 ((count*q), M)."""
     if count == 0:
@@ -114,7 +121,7 @@ class Subspace:
         self._U, self.singular_values = U, sv
         self._L32 = L32
         self._us, self._ys, self._s, self._M = us, ys, s, M
-        self.max_order = int(min(len(sv), r * p))
+        self.max_order = subspace_max_order(m, p, (r, sy, su))
 
     def model(self, n: int, feedthrough: bool = False) -> SubspaceModel:
         """The innovations model of order n (1 <= n <= max_order), in original signal units."""
