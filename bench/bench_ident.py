@@ -73,10 +73,10 @@ def daisy_sets() -> list[tuple[str, list[str], list[str], str]]:
     return sets or list(DAISY_SETS)
 
 
-def write_csv(path: Path, data: object) -> Path:
-    """``data`` (IOData, m = p = 1) as a CSV with columns torque, motor_speed."""
+def write_csv(path: Path, data: object, inputs: list[str], outputs: list[str]) -> Path:
+    """``data`` (IOData) as a CSV with the columns ``inputs`` then ``outputs`` (header row)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    np.savetxt(path, np.column_stack([data.u[:, 0], data.y[:, 0]]), delimiter=",", header="torque,motor_speed",
+    np.savetxt(path, np.column_stack([data.u, data.y]), delimiter=",", header=",".join(inputs + outputs),
                comments="", fmt="%.17g")
     return path
 
@@ -100,17 +100,24 @@ def cases() -> tuple[list[dict], list[str]]:
             notes.append(f"DaISy {label} skipped: {exc}")
             continue
         est, val = full.split(0.5)
-        argv = ["--data", str(csv)] + [a for c in ins for a in ("--input", c)] \
-            + [a for c in outs for a in ("--output", c)] + ["--ts", "1", "--split", "0.5"]
-        out.append({"name": f"DaISy {label} (half split)", "est": est, "val": val, "argv": argv})
+        channels = [a for c in ins for a in ("--input", c)] + [a for c in outs for a in ("--output", c)]
+        out.append({"name": f"DaISy {label} (half split)", "est": est, "val": val,
+                    "argv": ["--data", str(csv), *channels, "--ts", "1", "--split", "0.5"]})
+        # the same halves swapped (information: a second look at a split, where one half split
+        # decides a goal by a fraction of a point)
+        stem = OUT / "ident" / Path(file).stem
+        second, first = write_csv(Path(f"{stem}_second_half.csv"), val, ins, outs), \
+            write_csv(Path(f"{stem}_first_half.csv"), est, ins, outs)
+        out.append({"name": f"DaISy {label} (halves swapped)", "est": val, "val": est, "information": True,
+                    "argv": ["--data", str(second), "--validation-data", str(first), *channels, "--ts", "1"]})
     est = read_bag(BAGS / "robot_arm_estimation", [ARM_IN], [ARM_OUT])
     val = read_bag(BAGS / "robot_arm_validation", [ARM_IN], [ARM_OUT])
     out.append({"name": "robot-arm demo bags", "est": est, "val": val,
                 "argv": ["--data", str(BAGS / "robot_arm_estimation"), "--validation-data",
                          str(BAGS / "robot_arm_validation"), "--input", ARM_IN, "--output", ARM_OUT]})
     sim = robot_arm_sim.simulate(robot_arm_sim.estimation_reference(duration=20.0), seed=0, name="arm_20s")
-    e_csv = write_csv(OUT / "ident" / "arm_est_20s.csv", sim.data)
-    v_csv = write_csv(OUT / "ident" / "arm_val.csv", val)
+    e_csv = write_csv(OUT / "ident" / "arm_est_20s.csv", sim.data, ["torque"], ["motor_speed"])
+    v_csv = write_csv(OUT / "ident" / "arm_val.csv", val, ["torque"], ["motor_speed"])
     est4 = read_csv(e_csv, ["torque"], ["motor_speed"], ts=est.Ts)
     val4 = read_csv(v_csv, ["torque"], ["motor_speed"], ts=est.Ts)
     out.append({"name": f"robot arm, {est4.N} samples (20 s simulated)", "est": est4, "val": val4,
@@ -250,33 +257,43 @@ def run() -> dict:
     rows, notes = [], []
     cs, notes = cases()
     for c in cs:
+        info = c.get("information", False)
         o = ours(c)
-        o_sim = ours(c, SIMULATION_FOCUS)
-        o_old = in_process(c, selection="aic", focus="prediction", feedthrough=False)  # the former default
-        o_time = in_process(c)
         s = sippy(c)
         n = nfoursid(c, o.get("chosen_order", 4)) if "error" not in o else {"error": "no order (ours failed)"}
-        rows.append({"data": c["name"], "est_samples": c["est"].N, "val_samples": c["val"].N,
-                     "ours": o, "ours_simulation_focus": o_sim, "former_default": o_old, "ours_in_process": o_time,
-                     "sippy_n4sid_aic": s, "nfoursid": n})
+        row = {"data": c["name"], "est_samples": c["est"].N, "val_samples": c["val"].N, "information": info,
+               "ours": o, "sippy_n4sid_aic": s, "nfoursid": n}
+        if not info:  # the goals' further figures
+            row.update(ours_simulation_focus=ours(c, SIMULATION_FOCUS),
+                       former_default=in_process(c, selection="aic", focus="prediction", feedthrough=False),
+                       ours_in_process=in_process(c))
+        rows.append(row)
     goals = {}
-    ok = [r for r in rows if "error" not in r["ours"]]
-    goals["stable"] = {"value": all(r["ours"]["stable"] for r in ok) and len(ok) == len(rows), "target": "all",
-                       "met": all(r["ours"]["stable"] for r in ok) and len(ok) == len(rows)}
+    judged = [r for r in rows if not r["information"]]
+    ok = [r for r in judged if "error" not in r["ours"]]
+    goals["stable"] = {"value": all(r["ours"]["stable"] for r in ok) and len(ok) == len(judged), "target": "all",
+                       "met": all(r["ours"]["stable"] for r in ok) and len(ok) == len(judged)}
     at_least, one_step = [], []
     for r in ok:
         at_least.append(r["ours"]["fit_sim"] >= best_stable_peer(r["sippy_n4sid_aic"], r["nfoursid"]))
         one_step.append(r["ours"]["fit_1"] >= r["former_default"]["fit_1"] - 1.0)
     goals["validation_sim_fit_at_least_best_stable_peer"] = {
-        "value": f"{sum(at_least)} of {len(rows)} data sets", "target": "all",
-        "met": all(at_least) and len(ok) == len(rows)}
+        "value": f"{sum(at_least)} of {len(judged)} data sets", "target": "all",
+        "met": all(at_least) and len(ok) == len(judged)}
+    swapped = [r for r in rows if r["information"]]
+    swapped_ok = [r["ours"].get("fit_sim", -np.inf) >= best_stable_peer(r["sippy_n4sid_aic"], r["nfoursid"])
+                  for r in swapped]
+    if swapped:
+        goals["at_least_best_stable_peer_halves_swapped"] = {
+            "value": f"{sum(swapped_ok)} of {len(swapped)} data sets", "target": "information (a second split)",
+            "met": all(swapped_ok)}
     goals["one_step_fit_within_1_point_of_former_default"] = {
-        "value": f"{sum(one_step)} of {len(rows)} data sets", "target": "all",
-        "met": all(one_step) and len(ok) == len(rows)}
+        "value": f"{sum(one_step)} of {len(judged)} data sets", "target": "all",
+        "met": all(one_step) and len(ok) == len(judged)}
     sim_better = [r["ours_simulation_focus"].get("fit_sim", -np.inf)
-                  >= best_stable_peer(r["sippy_n4sid_aic"], r["nfoursid"]) for r in rows]
+                  >= best_stable_peer(r["sippy_n4sid_aic"], r["nfoursid"]) for r in judged]
     goals["at_least_best_stable_peer_with_focus_simulation"] = {
-        "value": f"{sum(sim_better)} of {len(rows)} data sets", "target": "information (not the default)",
+        "value": f"{sum(sim_better)} of {len(judged)} data sets", "target": "information (not the default)",
         "met": all(sim_better)}
     big = [r for r in ok if r["est_samples"] >= 4000]
     # judged on the in-process ssest's CPU time (the machine is shared: wall time is inflated by the load)
@@ -298,6 +315,8 @@ def markdown(res: dict) -> str:
                            ("former_default", "former default (AIC order, prediction focus)"),
                            ("ours_in_process", "ours default, ssest in process (time: wall, CPU)"),
                            ("sippy_n4sid_aic", "SIPPY N4SID, AIC 1..10"), ("nfoursid", "nfoursid, our order")):
+            if key not in r:
+                continue
             v = r[key]
             if "error" in v:
                 rows.append([r["data"], label, "-", "-", "-", "-", "-", "-", f"error: {v['error']}"])
@@ -314,7 +333,9 @@ def markdown(res: dict) -> str:
                      "val. fit sim %", "val. fit 1-step %", "val. fit 10-step %", "note"], rows))
     text += ("\n\nOurs: `python -m kf_estimator.identification.cli <data options> --method ss --order 1:10` "
              "(default `--focus auto`), and the same with `--focus simulation`; the data options per "
-             "data set are in `bench/bench_ident.py` (`cases`). Goals are judged on the default command.")
+             "data set are in `bench/bench_ident.py` (`cases`). Goals are judged on the default command and the "
+             "half splits; the rows \"halves swapped\" estimate on the second half and validate on the first "
+             "(information).")
     if res["notes"]:
         text += "\n\n" + "\n".join(f"- {n}" for n in res["notes"])
     return text + "\n"

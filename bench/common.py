@@ -20,7 +20,9 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 OUT = REPO / "bench" / "out"
 MODEL_FILE = REPO / "config" / "models" / "seed000_linsys2.yaml"
-DAISY = REPO.parent / "shared" / "data" / "daisy"
+#: the measured data sets (``KF_DAISY_DIR`` replaces the shared folder: the same bench on another folder
+#: whose README has the same table)
+DAISY = Path(os.environ.get("KF_DAISY_DIR", REPO.parent / "shared" / "data" / "daisy"))
 BAGS = REPO / "bags"
 
 
