@@ -228,3 +228,35 @@ def test_pem_fixed_matrices_stay_at_their_start_values():
     assert np.mean(nk.residuals ** 2) <= np.mean(oe.residuals ** 2)
     with pytest.raises(IdentificationError, match="fixed: matrix names"):
         pem(sm.A, sm.B, sm.C, sm.D, K0, u, y, 1.0, PemOptions(fixed=("Q",)))
+
+
+@pytest.mark.parametrize("initial_state", ["zero", "estimate"])
+@pytest.mark.parametrize("feedthrough", [True, False])
+def test_pem_sensitivity_jacobian_matches_central_differences(initial_state, feedthrough):
+    from kf_estimator.identification import pem_ss
+
+    rng, A, B, C, K = _innovations_system(7)
+    n, m, p, N = 4, 2, 2, 300
+    D = 0.5 * rng.normal(size=(p, m)) if feedthrough else np.zeros((p, m))
+    u, y = rng.normal(size=(N, m)), rng.normal(size=(N, p))
+    opts = pem_ss.PemOptions(feedthrough=feedthrough, initial_state=initial_state)
+    prob = pem_ss._Problem((A, B, C, D, K), u, y, 1.0, opts, None)
+    theta = prob.theta0 + 1e-3 * rng.normal(size=prob.theta0.size)
+    J = prob.jacobian(prob.unpack(theta))
+    E, x0, _, _ = prob.errors(prob.unpack(theta))
+
+    def errors_x0_held(th):  # the errors with the initial state held at its value at theta
+        A_, B_, C_, D_, K_ = prob.unpack(th)
+        X = pem_ss.filter_states(A_ - K_ @ C_, np.hstack([B_ - K_ @ D_, K_]), prob.z, x0)
+        return (prob.ys - X @ C_.T - prob.us @ D_.T).ravel()
+
+    h = 1e-6
+    Jd = np.column_stack([(errors_x0_held(theta + h * e) - errors_x0_held(theta - h * e)) / (2 * h)
+                          for e in np.eye(theta.size)])
+    if initial_state == "estimate":  # variable projection: orthogonal to the free responses
+        A_, _, C_, _, K_ = prob.unpack(theta)
+        Phi = pem_ss.free_response(A_ - K_ @ C_, C_, N).reshape(N * p, n)
+        Jd = Jd - Phi @ np.linalg.lstsq(Phi, Jd, rcond=None)[0]
+    assert J.shape == (N * p, theta.size)
+    assert np.allclose(E.ravel(), errors_x0_held(theta))
+    assert np.max(np.abs(J - Jd)) < 1e-6 * np.max(np.abs(Jd))

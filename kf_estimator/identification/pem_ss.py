@@ -7,9 +7,11 @@ pass and the weighted least-squares fit repeated (at most ``PemOptions.max_passe
 until a pass lowers det(E'E/N) by less than ``TOLERANCE``; at that fixed point the weighted and
 the determinant criteria share their minimiser. Signals are scaled to unit standard deviation
 inside (outputs of very different scales weigh alike), the result is in the user's units.
-Each pass is ``scipy.optimize.least_squares`` (trust-region reflective, finite-difference
-Jacobian), until an iteration lowers the loss by less than ``TOLERANCE`` (MATLAB's default
-0.01 %) or after ``max_iterations`` iterations.
+Each pass is ``scipy.optimize.least_squares`` (trust-region reflective), until an iteration
+lowers the loss by less than ``TOLERANCE`` (MATLAB's default 0.01 %) or after ``max_iterations``
+iterations. Its Jacobian comes from the predictor's sensitivity equations for discrete models
+(:meth:`_Problem.jacobian`: one pass of first-order filters instead of one simulation per
+parameter) and from finite differences for continuous ones.
 
 Parameterisation: all entries of (A, B, C, K[, D]) -- the full parameterisation -- in
 a well-conditioned realisation (signals scaled to unit standard deviation, states scaled to
@@ -38,17 +40,19 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Callable
 
 import numpy as np
 from scipy.linalg import expm, logm
 from scipy.optimize import approx_fprime, least_squares
+from scipy.signal import lfilter
 
 from ..estimators.design import dare_design
 from ..linalg import sym
 from .errors import IdentificationError
 from .innovations import InnovationsForm
-from .simulate import filter_states, free_response
+from .simulate import MODAL_COND_LIMIT, filter_states, free_response
 from .subspace import MAX_RADIUS
 
 #: predictor spectral radius allowed without penalty (or the start model's, if larger)
@@ -298,6 +302,10 @@ class _Problem:
         self.free = np.concatenate([np.full(r * c, k not in opts.fixed) for k, (r, c) in self.layout])
         self.stable_start = spectral_radius(T @ As @ Ti, self.cont) < 1.0
 
+    def layout_shape(self, name: str) -> tuple[int, int]:
+        """Shape of matrix ``name`` in the parameter layout."""
+        return dict(self.layout)[name]
+
     def predictor(self, mats: Matrices) -> Matrices:
         """(A, B, C, D, K) of the discrete predictor of scaled matrices ``mats``."""
         if not self.cont:
@@ -322,6 +330,57 @@ class _Problem:
             x0 = np.linalg.lstsq(Phi, E.ravel(), rcond=None)[0]
             E = E - (Phi @ x0).reshape(N, p)
         return E, x0, Ad, rho_F
+
+    def jacobian(self, mats: Matrices) -> np.ndarray | None:
+        """(N p, d) derivative of the errors ``E.ravel()`` of :meth:`errors` with respect to the
+        scaled parameters (layout order), discrete models only; None where the sensitivities
+        are not computed here (continuous model, predictor not safely diagonalisable).
+
+        Sensitivity equations of the predictor x(t+1) = F x + (B - K D) u + K y, e = y - C x - D u
+        (F = A - K C): a parameter's state sensitivity is F-filtered forcing, dA_ab: x_b e_a,
+        dB_ab: u_b e_a, dK_ab: e_b e_a, dC_ab: -x_b K[:, a], dD_ab: -u_b K[:, a], so every column is
+        C Z_s(t) g with Z_s(t) = sum_{tau<t} F^(t-1-tau) s(tau) for one of the n + m + p signals s
+        (states, inputs, errors): n first-order filters per signal in the modal form of F. An
+        estimated x0 is held at its least-squares value and the columns are projected orthogonal
+        to its free responses (variable projection, Kaufman 1975).
+        """
+        if self.cont:
+            return None
+        A, B, C, D, K = mats
+        n, m, p, N = self.n, self.m, self.p, self.N
+        F = A - K @ C
+        E, x0, _, _ = self.errors(mats)
+        if E is None:
+            return None
+        if n == 0:  # nothing to filter (finite differences of the trivial predictor)
+            return None
+        lam, V = np.linalg.eig(F)
+        if not (np.all(np.isfinite(lam)) and np.linalg.cond(V) < MODAL_COND_LIMIT):
+            return None
+        X = filter_states(F, np.hstack([B - K @ D, K]), self.z, x0)
+        offset, d = {}, 0
+        for k, (r, c) in self.layout:
+            offset[k] = d
+            d += r * c
+        J = np.zeros((N, p, d))
+        M = ((C @ V)[:, None, :] * np.linalg.inv(V).T[None, :, :]).reshape(p * n, n)  # [(q, a), i]
+        eye = np.eye(p)
+        # signal s -> (its matrix, column b): states x_b drive A[:, b] (and C[:, b]), inputs u_b
+        # drive B[:, b] (and D[:, b]), errors e_b drive K[:, b]
+        for s_t, name, b in ([(X[:, b], "A", b) for b in range(n)] + [(self.us[:, b], "B", b) for b in range(m)]
+                             + [(E[:, b], "K", b) for b in range(p)]):
+            W = np.array([lfilter([0.0, 1.0], [1.0, -mode], s_t) for mode in lam])  # (n, N)
+            Z = (M @ W).real.reshape(p, n, N).transpose(2, 0, 1)  # (N, q, a): C Z_s e_a
+            cols = self.layout_shape(name)[1]
+            J[:, :, offset[name] + np.arange(n) * cols + b] = -Z
+            paired = {"A": "C", "B": "D"}.get(name)
+            if paired and paired in offset:  # dC[a, b] / dD[a, b]: C Z_s K[:, a] - e_a s
+                J[:, :, offset[paired] + np.arange(p) * cols + b] = Z @ K - eye[None] * s_t[:, None, None]
+        J = J.reshape(N * p, -1)
+        if self.opts.initial_state == "estimate" and n:
+            Phi = free_response(F, C, N).reshape(N * p, n)
+            J = J - Phi @ np.linalg.lstsq(Phi, J, rcond=None)[0]
+        return J
 
     def to_user_units(self, theta_s: np.ndarray, cov_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(theta, covariance) of scaled parameters back in the user's units (per second if continuous)."""
@@ -351,14 +410,19 @@ class _Search:
 
 
 def _residual_function(prob: _Problem, search: _Search, Lam_d: np.ndarray, F_max: float):
-    """(residual(zeta), basis): whitened, penalised errors along the search directions at search.theta."""
+    """(residual(zeta), jacobian(zeta), basis): whitened, penalised errors along the search
+    directions at search.theta, and their derivative (N p + 1, f)."""
     theta0 = search.theta
     mats0 = prob.unpack(theta0)
     M = similarity_directions(mats0[0], mats0[1], mats0[2], mats0[4], prob.opts.feedthrough)
     Qb = search_basis(M, prob.free)
     Wh = _whitener(Lam_d)
-    N = prob.N
-    bad = np.full(N * prob.p + 1, 1e3)
+    N, p = prob.N, prob.p
+    bad = np.full(N * p + 1, 1e3)
+
+    def penalty(mats: Matrices, rho_F: float) -> float:
+        excess = max(0.0, spectral_radius(mats[0], prob.cont) - MAX_RADIUS) if prob.stable_start else 0.0
+        return 1e3 * np.sqrt(N) * (excess + max(0.0, rho_F - F_max))
 
     def residual(zeta: np.ndarray) -> np.ndarray:
         search.evaluations += 1
@@ -366,12 +430,27 @@ def _residual_function(prob: _Problem, search: _Search, Lam_d: np.ndarray, F_max
         E, _, _, rho_F = prob.errors(mats)
         if E is None or not np.all(np.isfinite(E)):
             return bad
-        r = (E @ Wh.T).ravel()
-        excess = max(0.0, spectral_radius(mats[0], prob.cont) - MAX_RADIUS) if prob.stable_start else 0.0
-        excess += max(0.0, rho_F - F_max)
-        return np.append(r, 1e3 * np.sqrt(N) * excess)
+        return np.append((E @ Wh.T).ravel(), penalty(mats, rho_F))
 
-    return residual, Qb
+    def jacobian(zeta: np.ndarray, f: Callable[[np.ndarray], np.ndarray] = residual) -> np.ndarray:
+        mats = prob.unpack(theta0 + Qb @ zeta)
+        J = prob.jacobian(mats)
+        if J is None:  # continuous model or a defective predictor: finite differences of f
+            return np.atleast_2d(approx_fprime(zeta, f, 1.49e-8 * np.maximum(1.0, np.abs(zeta))))
+        J = np.einsum("qr,trd->tqd", Wh, J.reshape(N, p, -1)).reshape(N * p, -1) @ Qb
+
+        def pen(mt: Matrices) -> float:
+            return penalty(mt, spectral_radius(mt[0] - mt[4] @ mt[2], False) if prob.n else 0.0)
+
+        row = np.zeros((1, Qb.shape[1]))
+        here = pen(mats)
+        if here > 0.0:  # the active penalty's slope, by differences (eigenvalues only, no simulation)
+            h = 1.49e-8 * np.maximum(1.0, np.abs(zeta))
+            for j in range(Qb.shape[1]):
+                row[0, j] = (pen(prob.unpack(theta0 + Qb @ zeta + h[j] * Qb[:, j])) - here) / h[j]
+        return np.vstack([J, row])
+
+    return residual, jacobian, Qb
 
 
 def _run_passes(prob: _Problem) -> _Search:
@@ -389,7 +468,7 @@ def _run_passes(prob: _Problem) -> _Search:
     deadline = None if opts.budget_seconds is None else time.perf_counter() + float(opts.budget_seconds)
     loss = float(np.linalg.det(Lam_d))
     for _ in range(passes):
-        residual, Qb = _residual_function(prob, search, Lam_d, F_max)
+        residual, jacobian, Qb = _residual_function(prob, search, Lam_d, F_max)
         search.basis = Qb
         dz = Qb.shape[1]
         best = {"cost": float(np.sum(residual(np.zeros(dz)) ** 2)), "zeta": np.zeros(dz)}
@@ -405,13 +484,13 @@ def _run_passes(prob: _Problem) -> _Search:
 
         search.passes += 1
         try:
-            sol = least_squares(fun, np.zeros(dz), method="trf", ftol=TOLERANCE, xtol=1e-9, gtol=1e-9,
-                                max_nfev=int(opts.max_iterations))
+            sol = least_squares(fun, np.zeros(dz), jac=partial(jacobian, f=fun), method="trf", ftol=TOLERANCE,
+                                xtol=1e-9, gtol=1e-9, max_nfev=int(opts.max_iterations))
         except _BudgetExhausted:
             zeta = best["zeta"]
             search.budget_hit, search.message = True, "stopped at budget"
             # the covariance needs the Jacobian at the kept point (outside the budget: d + 1 evaluations)
-            search.jac = np.atleast_2d(approx_fprime(zeta, residual, 1.49e-8 * np.maximum(1.0, np.abs(zeta))))
+            search.jac = jacobian(zeta)
             search.fun = residual(zeta)
             search.notes.append(f"PEM stopped at budget ({opts.budget_seconds:g} s wall clock, "
                                 f"{search.evaluations} evaluations): the best parameters evaluated so far are kept")

@@ -31,7 +31,7 @@ from ..model.discretise import discretise
 from ..model.statespace import StateSpaceModel
 
 #: above this eigenvector condition number the modal (lfilter) fast path is not trusted
-_MODAL_COND_LIMIT = 1e8
+MODAL_COND_LIMIT = 1e8
 
 
 def _2d(a: np.ndarray, N: int | None = None, cols: int | None = None, what: str = "signal") -> np.ndarray:
@@ -88,7 +88,7 @@ def filter_states(F: np.ndarray, G: np.ndarray, z: np.ndarray, x0: np.ndarray | 
     lam, V = np.linalg.eig(F)
     # (matrix products through BLAS: ssest runs them single-threaded, see its threadpool limit;
     # complex einsum here is about ten times slower)
-    if np.all(np.isfinite(lam)) and np.linalg.cond(V) < _MODAL_COND_LIMIT:
+    if np.all(np.isfinite(lam)) and np.linalg.cond(V) < MODAL_COND_LIMIT:
         W = np.linalg.solve(V, G.astype(complex)) @ z.T  # (n, N) modal inputs
         xi0 = np.linalg.solve(V, x0.astype(complex))
         Xi = np.empty((n, N), dtype=complex)
@@ -112,7 +112,7 @@ def free_response(F: np.ndarray, C: np.ndarray, N: int) -> np.ndarray:
     if n == 0 or N == 0:
         return Phi
     lam, V = np.linalg.eig(F)
-    if np.all(np.isfinite(lam)) and np.linalg.cond(V) < _MODAL_COND_LIMIT:
+    if np.all(np.isfinite(lam)) and np.linalg.cond(V) < MODAL_COND_LIMIT:
         powers = np.empty((N, n), dtype=complex)
         powers[0] = 1.0
         powers[1:] = lam[None, :]
