@@ -161,14 +161,19 @@ def test_synthetic_csv_recovers_poles_and_offsets(siso_csv, tmp_path, capsys):
     assert "[identify" in err and "chosen order" in err  # progress on stderr
     summary = json.loads((report / "summary.json").read_text())
     assert summary["order"] == 2 and summary["k_step"] == 5 and summary["Ts"] == pytest.approx(0.1)
-    poles = np.sort_complex(np.array([complex(*p) for p in summary["poles"]]))
+    model = load_model(model_path)
+    # the plant's poles: its first `order` states (a simulation-kind model appends its noise model's)
+    n = summary["order"]
+    assert model.n == n + model.provenance["noise_model_order"]
+    poles = np.sort_complex(np.linalg.eigvals(model.A[:n, :n]))
     truth = np.sort_complex(np.linalg.eigvals(A2))
     np.testing.assert_allclose(poles, truth, atol=0.02)
+    assert np.allclose(np.sort_complex(np.array([complex(*p) for p in summary["poles"]])),
+                       np.sort_complex(np.linalg.eigvals(model.A)))
     fit = summary["fit"]["validation"]
     assert fit["prediction_1"][0] > fit["prediction_5"][0] > fit["simulation"][0] > 90.0
     assert summary["stable"] is True
     assert summary["residuals"]["validation"]["auto_outside"][0] <= 2, summary["residuals"]
-    model = load_model(model_path)
     assert model.extra["input_offset"][0] == pytest.approx(3.0, abs=0.1)
     assert model.extra["output_offset"][0] == pytest.approx(5.0 + 0.0, abs=0.5)
     assert model.provenance["detrend"] is True and model.provenance["fpe"] == pytest.approx(summary["fpe"])

@@ -294,16 +294,36 @@ def test_merge_takes_the_standard_error_from_the_fold_scores():
     assert _merge([_cand(3, "prediction", 0.10), bad]).status.startswith("rejected")
 
 
-def test_choose_takes_the_fewest_states_within_one_standard_error_of_the_best():
-    best = _cand(6, "simulation", 0.100, se=0.020, noise_order=4)     # 10 states
-    near_small = _cand(5, "prediction", 0.115)                         # 5 states, within 0.02 of the best
-    near_same = _cand(5, "simulation", 0.110, noise_order=0)           # 5 states, lower J
-    far = _cand(2, "prediction", 0.130)                                # 2 states, beyond one standard error
+def test_choose_takes_the_lowest_plant_order_within_one_standard_error_of_the_best():
+    best = _cand(6, "simulation", 0.100, se=0.020, noise_order=4)     # plant order 6
+    near_pred = _cand(5, "prediction", 0.115)                          # order 5, within 0.02 of the best
+    near_sim = _cand(5, "simulation", 0.110, noise_order=3)            # order 5 (8 states), lower J
+    far = _cand(2, "prediction", 0.130)                                # order 2, beyond one standard error
     rejected = _cand(1, "prediction", float("inf"), status="rejected: simulation not finite")
-    chosen, rule = choose([best, near_small, near_same, far, rejected])
-    assert chosen is near_same, rule            # fewest states within one SE, then the lower J
-    assert "lowest J 0.1 (order 6 simulation)" in rule and "order 5 simulation, 5 states" in rule
+    chosen, rule = choose([best, near_pred, near_sim, far, rejected])
+    assert chosen is near_sim, rule             # lowest plant order within one SE, then the lower J
+    assert "lowest J 0.1 (order 6 simulation)" in rule and "order 5 simulation, 8 states" in rule
     alone, _ = choose([best, far])
     assert alone is best
     with pytest.raises(ValueError, match="every candidate was rejected"):
         choose([rejected])
+
+
+def test_final_estimate_keeps_the_start_with_the_lower_focus_criterion():
+    """The chosen candidate is refined on the whole record from its cross-validation fit and from
+    the whole record's subspace estimate; the kept one has the lower criterion of its kind."""
+    from kf_estimator.identification.refine import Fitted
+    from kf_estimator.identification.ssest import focus_loss
+
+    data, *_ = _drifting_record(3, 1200)
+    res = ssest(data, range(1, 5))
+    pem_info = res.criteria["pem"]
+    starts = pem_info["starts"]
+    assert set(starts) == {"warm start", "subspace start"}
+    assert starts[pem_info["start"]] == min(starts.values())
+    m = res.model
+    n_noise = res.model.provenance["noise_model_order"]
+    kept = Fitted(m.A, m.B, m.C, m.D, m.K, m.noise_variance, m.Ts, res.criteria["candidate_kind"], "", res.residuals,
+                  np.zeros(m.n), noise_order=n_noise)
+    assert np.isclose(focus_loss(kept, data, m.provenance["initial_state"] == "estimate"), starts[pem_info["start"]],
+                      rtol=1e-6)

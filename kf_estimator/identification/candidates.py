@@ -20,8 +20,10 @@ the whole record (the one-step criterion's choice), among the orders the caller 
 are candidates too.
 
 Choice (one-standard-error rule, Hastie, Tibshirani & Friedman 2009 sec. 7.10): among the
-candidates whose J is within one standard error of the best J, the one with the fewest states
-(plant order plus noise-model order), then the lowest J. The standard error of a candidate's J
+candidates whose J is within one standard error of the best J, the lowest plant order, and of
+that order's kinds the lowest J. Parsimony is the plant's: the noise model of the simulation kind
+is fitted to its simulation errors afterwards (by AIC), leaves the simulation alone, and its
+one-step and k-step quality is already in J. The standard error of a candidate's J
 is that of the mean of its K fold values, std(J_1..J_K) / sqrt(K) (Hastie et al. 7.10): it
 measures how much the score moves from one part of the record to another, which the errors'
 own spread does not (simulation errors are strongly correlated in time); with one fold it is
@@ -207,13 +209,13 @@ def choose(cands: Sequence[Candidate]) -> tuple[Candidate, str]:
     if not ok:
         raise IdentificationError("cross-validation: every candidate was rejected (unstable or not finite): "
                                   + "; ".join(f"order {c.order} {c.kind}: {c.status}" for c in cands))
-    states = lambda c: c.order + c.noise_order  # noqa: E731
-    best = min(ok, key=lambda c: (c.score, states(c)))
+    best = min(ok, key=lambda c: (c.score, c.order))
     near = [c for c in ok if c.score <= best.score + best.se]
-    chosen = min(near, key=lambda c: (states(c), c.score))
+    chosen = min(near, key=lambda c: (c.order, c.score))
     rule = (f"cross-validation on held-out parts of the estimation data: lowest J {best.score:.4g} "
-            f"(order {best.order} {best.kind}); fewest states within one standard error ({best.se:.2g}) of it: "
-            f"order {chosen.order} {chosen.kind}, {states(chosen)} states (J {chosen.score:.4g})")
+            f"(order {best.order} {best.kind}); lowest order within one standard error ({best.se:.2g}) of it, "
+            f"then the lower J: order {chosen.order} {chosen.kind}, {chosen.order + chosen.noise_order} states "
+            f"(J {chosen.score:.4g})")
     return chosen, rule
 
 

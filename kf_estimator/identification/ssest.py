@@ -366,7 +366,8 @@ def _ssest(data: IOData, opts: SsestOptions, say: Callable[[str], None]) -> Iden
     for r in rows:
         r["chosen"] = r["order"] == chosen
     resolved = _initial_state(data, opts, models[chosen], chosen, kind, x0_choice[chosen], say)
-    final = _final(data, opts, _start(models[chosen], sel.get("fitted")), kind, resolved, say)
+    final = _final(data, opts, models[chosen], _warm_start(models[chosen], sel.get("fitted")), kind,
+                   resolved, say)
     result = _assemble(data, opts, final, sel, rows, sub, hz, resolved, notes, ft_rule)
     result.criteria["seconds"] = time.perf_counter() - t_start
     return result
@@ -497,27 +498,50 @@ def _initial_state(data: IOData, opts: SsestOptions, sm: SubspaceModel, n: int, 
     return resolved
 
 
-def _start(sm: SubspaceModel, fitted: Fitted | None) -> SubspaceModel:
-    """The final refinement's start: the chosen candidate's PEM fit on the cross-validation's fit
-    part when there is one (near the optimum on the whole record: few iterations), else the
-    subspace estimate of the whole record."""
+def _warm_start(sm: SubspaceModel, fitted: Fitted | None) -> SubspaceModel | None:
+    """The chosen candidate's PEM fit on the cross-validation's fit part, as a start on the whole
+    record (near an optimum there: few iterations); None when the candidate has none."""
     if fitted is None or fitted.fit is None:
-        return sm
+        return None
     f = fitted.fit
     return SubspaceModel(A=f.A, B=f.B, C=f.C, D=f.D, K=f.K, noise_variance=f.noise_variance,
                          notes=[nt for nt in sm.notes if "stopped at budget" not in nt])
 
 
-def _final(data: IOData, opts: SsestOptions, sm: SubspaceModel, kind: str, initial_state: str,
-           say: Callable[[str], None]) -> Fitted:
-    """Step 5: the chosen candidate estimated on the whole record, in the asked domain."""
-    t0 = time.perf_counter()
-    fitted = fit_candidate(data, sm, kind, _pem_options(opts, opts.domain, initial_state), _noise_max(opts))
-    if fitted.pem:
-        info = fitted.pem
-        say(f"PEM ({kind} focus): {info['iterations']} iterations, {info['evaluations']} evaluations, "
-            f"{time.perf_counter() - t0:.2f} s, kept={fitted.method != 'CVA subspace'}"
-            + (f" (stopped at budget {opts.budget_seconds:g} s)" if info["stopped_at_budget"] else ""))
+def focus_loss(fitted: Fitted, data: IOData, estimate_x0: bool) -> float:
+    """The criterion the kind minimises, on ``data``: det(E'E/N) of the one-step prediction
+    errors, for the simulation kind of the plant's simulation errors (its noise states left out)."""
+    if fitted.kind != "simulation":
+        return metrics.loss_function(fitted.residuals)
+    n = fitted.A.shape[0] - fitted.noise_order
+    plant = (fitted.A[:n, :n], fitted.B[:n], fitted.C[:, :n], fitted.D, np.zeros((n, data.p)),
+             fitted.noise_variance)
+    return metrics.loss_function(one_step(plant, fitted.Ts, data, estimate_x0)[0])
+
+
+def _final(data: IOData, opts: SsestOptions, sm: SubspaceModel, warm: SubspaceModel | None, kind: str,
+           initial_state: str, say: Callable[[str], None]) -> Fitted:
+    """Step 5: the chosen candidate estimated on the whole record, in the asked domain, from the
+    whole record's subspace estimate and, when there is one, the candidate's warm start; the
+    start whose result has the lower focus criterion is kept (a local search from two starts,
+    Ljung 1999 sec. 10.5), the warm start on a tie."""
+    results = []
+    for label, start in (("warm start", warm), ("subspace start", sm)):
+        if start is None:
+            continue
+        t0 = time.perf_counter()
+        fitted = fit_candidate(data, start, kind, _pem_options(opts, opts.domain, initial_state), _noise_max(opts))
+        loss = focus_loss(fitted, data, initial_state == "estimate")
+        results.append((loss, label, fitted))
+        if fitted.pem:
+            info = fitted.pem
+            say(f"PEM ({kind} focus, {label}): {info['iterations']} iterations, {info['evaluations']} evaluations, "
+                f"{time.perf_counter() - t0:.2f} s, kept={fitted.method != 'CVA subspace'}, criterion {loss:.6g}"
+                + (f" (stopped at budget {opts.budget_seconds:g} s)" if info["stopped_at_budget"] else ""))
+    loss, label, fitted = min(results, key=lambda r: r[0])  # min keeps the first (warm) on a tie
+    if len(results) > 1:
+        say(f"final estimate: the {label}'s (lower {kind} criterion on the estimation record)")
+        fitted.pem = dict(fitted.pem, start=label, starts={lb: ls for ls, lb, _ in results})
     return fitted
 
 
