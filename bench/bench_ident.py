@@ -105,7 +105,7 @@ def cases() -> tuple[list[dict], list[str]]:
                     "argv": ["--data", str(csv), *channels, "--ts", "1", "--split", "0.5"]})
         # the same halves swapped (information: a second look at a split, where one half split
         # decides a goal by a fraction of a point)
-        stem = OUT / "ident" / Path(file).stem
+        stem = OUT / "ident" / re.sub(r"[^a-z0-9]+", "_", label.lower()).strip("_")
         second, first = write_csv(Path(f"{stem}_second_half.csv"), val, ins, outs), \
             write_csv(Path(f"{stem}_first_half.csv"), est, ins, outs)
         out.append({"name": f"DaISy {label} (halves swapped)", "est": val, "val": est, "information": True,
