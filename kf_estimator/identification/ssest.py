@@ -538,7 +538,8 @@ def _final(data: IOData, opts: SsestOptions, sm: SubspaceModel, warm: SubspaceMo
             say(f"PEM ({kind} focus, {label}): {info['iterations']} iterations, {info['evaluations']} evaluations, "
                 f"{time.perf_counter() - t0:.2f} s, kept={fitted.method != 'CVA subspace'}, criterion {loss:.6g}"
                 + (f" (stopped at budget {opts.budget_seconds:g} s)" if info["stopped_at_budget"] else ""))
-    loss, label, fitted = min(results, key=lambda r: r[0])  # min keeps the first (warm) on a tie
+    # a non-finite criterion never wins; min keeps the first (the warm start) on a tie
+    loss, label, fitted = min(results, key=lambda r: (not np.isfinite(r[0]), r[0]))
     if len(results) > 1:
         say(f"final estimate: the {label}'s (lower {kind} criterion on the estimation record)")
         fitted.pem = dict(fitted.pem, start=label, starts={lb: ls for ls, lb, _ in results})
