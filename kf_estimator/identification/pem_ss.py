@@ -302,10 +302,6 @@ class _Problem:
         self.free = np.concatenate([np.full(r * c, k not in opts.fixed) for k, (r, c) in self.layout])
         self.stable_start = spectral_radius(T @ As @ Ti, self.cont) < 1.0
 
-    def layout_shape(self, name: str) -> tuple[int, int]:
-        """Shape of matrix ``name`` in the parameter layout."""
-        return dict(self.layout)[name]
-
     def predictor(self, mats: Matrices) -> Matrices:
         """(A, B, C, D, K) of the discrete predictor of scaled matrices ``mats``."""
         if not self.cont:
@@ -316,20 +312,25 @@ class _Problem:
 
     def errors(self, mats: Matrices):
         """(E (N, p) or None when the predictor is unstable, x0 (n,), sampled A, predictor radius)."""
+        return self._errors(mats)[:4]
+
+    def _errors(self, mats: Matrices):
+        """:meth:`errors` plus the free responses Phi (N p, n) its Jacobian reuses when x0 is
+        estimated (None otherwise)."""
         Ad, Bd, Cd, Dd, Kd = self.predictor(mats)
         F = Ad - Kd @ Cd
         n, N, p = self.n, self.N, self.p
         rho_F = np.max(np.abs(np.linalg.eigvals(F))) if n else 0.0
         if not rho_F < 1.0 - 1e-9:
-            return None, None, Ad, rho_F
+            return None, None, Ad, rho_F, None
         X = filter_states(F, np.hstack([Bd - Kd @ Dd, Kd]), self.z)
         E = self.ys - X @ Cd.T - self.us @ Dd.T
-        x0 = np.zeros(n)
+        x0, Phi = np.zeros(n), None
         if self.opts.initial_state == "estimate" and n:
             Phi = free_response(F, Cd, N).reshape(N * p, n)
             x0 = np.linalg.lstsq(Phi, E.ravel(), rcond=None)[0]
             E = E - (Phi @ x0).reshape(N, p)
-        return E, x0, Ad, rho_F
+        return E, x0, Ad, rho_F, Phi
 
     def jacobian(self, mats: Matrices) -> np.ndarray | None:
         """(N p, d) derivative of the errors ``E.ravel()`` of :meth:`errors` with respect to the
@@ -344,26 +345,25 @@ class _Problem:
         estimated x0 is held at its least-squares value and the columns are projected orthogonal
         to its free responses (variable projection, Kaufman 1975).
         """
-        if self.cont:
+        n, m, p, N = self.n, self.m, self.p, self.N
+        if self.cont or n == 0:  # (n = 0: nothing to filter; finite differences of the trivial predictor)
             return None
         A, B, C, D, K = mats
-        n, m, p, N = self.n, self.m, self.p, self.N
         F = A - K @ C
-        E, x0, _, _ = self.errors(mats)
+        E, x0, _, _, Phi = self._errors(mats)
         if E is None:
-            return None
-        if n == 0:  # nothing to filter (finite differences of the trivial predictor)
             return None
         lam, V = np.linalg.eig(F)
         if not (np.all(np.isfinite(lam)) and np.linalg.cond(V) < MODAL_COND_LIMIT):
             return None
-        X = filter_states(F, np.hstack([B - K @ D, K]), self.z, x0)
-        offset, d = {}, 0
+        Vi = np.linalg.inv(V)
+        X = filter_states(F, np.hstack([B - K @ D, K]), self.z, x0)  # the states from x0
+        shapes, offset, d = dict(self.layout), {}, 0
         for k, (r, c) in self.layout:
             offset[k] = d
             d += r * c
         J = np.zeros((N, p, d))
-        M = ((C @ V)[:, None, :] * np.linalg.inv(V).T[None, :, :]).reshape(p * n, n)  # [(q, a), i]
+        M = ((C @ V)[:, None, :] * Vi.T[None, :, :]).reshape(p * n, n)  # [(q, a), i]
         eye = np.eye(p)
         # signal s -> (its matrix, column b): states x_b drive A[:, b] (and C[:, b]), inputs u_b
         # drive B[:, b] (and D[:, b]), errors e_b drive K[:, b]
@@ -371,14 +371,13 @@ class _Problem:
                              + [(E[:, b], "K", b) for b in range(p)]):
             W = np.array([lfilter([0.0, 1.0], [1.0, -mode], s_t) for mode in lam])  # (n, N)
             Z = (M @ W).real.reshape(p, n, N).transpose(2, 0, 1)  # (N, q, a): C Z_s e_a
-            cols = self.layout_shape(name)[1]
+            cols = shapes[name][1]
             J[:, :, offset[name] + np.arange(n) * cols + b] = -Z
             paired = {"A": "C", "B": "D"}.get(name)
             if paired and paired in offset:  # dC[a, b] / dD[a, b]: C Z_s K[:, a] - e_a s
                 J[:, :, offset[paired] + np.arange(p) * cols + b] = Z @ K - eye[None] * s_t[:, None, None]
         J = J.reshape(N * p, -1)
-        if self.opts.initial_state == "estimate" and n:
-            Phi = free_response(F, C, N).reshape(N * p, n)
+        if Phi is not None:
             J = J - Phi @ np.linalg.lstsq(Phi, J, rcond=None)[0]
         return J
 

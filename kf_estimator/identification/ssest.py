@@ -27,8 +27,10 @@ Named steps of :func:`ssest`:
    subspace estimate, said in a warning. A record without inputs (a time series) has the
    prediction kind only: its simulation is zero;
 4. initial state of the chosen order (the order scan's choice);
-5. refinement of the chosen candidate on the whole estimation record (:mod:`.refine`), in
-   discrete time or, for ``domain="continuous"``, from a discrete warm start;
+5. refinement of the chosen candidate on the whole estimation record (:mod:`.refine`) from
+   its fold fit and from the whole record's subspace estimate, the result with the lower
+   criterion of its kind kept (:func:`focus_loss`); in discrete time or, for
+   ``domain="continuous"``, from a discrete warm start;
 6. provenance: every figure that led to the model, with no wall-clock time in the model
    (timings go to ``criteria["seconds"]``), so the same data give the same model file.
 
