@@ -17,13 +17,13 @@ from ss_truth import frf, frf_error, oe_record, random_stable_system
 from kf_estimator.data.dataset import IOData
 from kf_estimator.data.errors import DataError
 from kf_estimator.identification.candidates import (
-    BLOCKS,
     Candidate,
     _merge,
-    block_losses,
     choose,
     difference_se,
     format_candidates,
+    sample_losses,
+    variance_of_sum,
 )
 from kf_estimator.identification.errors import IdentificationError
 from kf_estimator.identification.metrics import fit_percent
@@ -289,74 +289,117 @@ def test_feedthrough_option_is_checked():
         ssest(data, 1, feedthrough="yes")
 
 
-def _cand(order: int, kind: str, blocks: list[list[float]], noise_order: int = 0, status: str = "ok") -> Candidate:
-    score = float(np.mean([np.sum(b) for b in blocks])) if blocks else float("inf")
-    return Candidate(order, kind, [90.0], [90.0], [95.0], score, blocks, 0.9, noise_order, status)
+def _cand(order: int, kind: str, losses: list, noise_order: int = 0, status: str = "ok") -> Candidate:
+    losses = [np.asarray(x, dtype=float) for x in losses]
+    score = float(np.mean([x.sum() for x in losses])) if losses else float("inf")
+    return Candidate(order, kind, [90.0], [90.0], [95.0], score, losses, 0.9, noise_order, status)
 
 
-def test_merge_averages_the_folds_and_keeps_their_blocks():
-    """J of two folds is their mean; the folds' block losses are kept side by side; a rejected
-    fold rejects the candidate."""
+def test_merge_averages_the_folds_and_keeps_their_losses():
+    """J of two folds is their mean; the folds' per-sample losses are kept side by side; a rejected
+    fold rejects the candidate; the losses stay out of the candidate's dict (summary.json)."""
     merged = _merge([_cand(3, "prediction", [[0.04, 0.06]]), _cand(3, "prediction", [[0.1, 0.2]])])
-    assert merged.score == pytest.approx(0.20) and merged.blocks == [[0.04, 0.06], [0.1, 0.2]]
+    assert merged.score == pytest.approx(0.20)
+    assert [x.tolist() for x in merged.losses] == [[0.04, 0.06], [0.1, 0.2]]
+    assert "losses" not in merged.as_dict() and merged.as_dict()["score"] == pytest.approx(0.20)
     bad = _cand(3, "prediction", [], status="rejected: unstable (max |pole| 1.00100)")
     assert _merge([_cand(3, "prediction", [[0.1]]), bad]).status.startswith("rejected")
 
 
-def test_block_losses_sum_to_the_nmse_score_of_the_fits():
-    """The blocks of a comparison sum to J = mean over outputs of the simulation, 1-step and
-    k-step NMSE, (1 - fit / 100)^2 each."""
+def test_sample_losses_sum_to_the_nmse_score_of_the_fits():
+    """The per-sample losses of a comparison sum to J = mean over outputs of the simulation,
+    1-step and k-step NMSE, (1 - fit / 100)^2 each."""
     rng = np.random.default_rng(5)
     y = rng.normal(size=(103, 2)) * [1.0, 30.0]
     c = Comparison(name="x", k=10, fit_sim=np.zeros(2), fit_1=np.zeros(2), fit_k=np.zeros(2),
                    y=y, y_sim=y + rng.normal(size=y.shape), y_1=y + 0.1 * rng.normal(size=y.shape),
                    y_k=y + 0.5 * rng.normal(size=y.shape), x0=np.zeros(1), t=np.arange(103.0))
-    blocks = block_losses(c)
+    losses = sample_losses(c)
     nmse = lambda f: (1.0 - fit_percent(y, f) / 100.0) ** 2  # noqa: E731
     J = np.mean((nmse(c.y_sim) + nmse(c.y_1) + nmse(c.y_k)) / 3.0)
-    assert len(blocks) == BLOCKS and sum(blocks) == pytest.approx(J, rel=1e-12)
+    assert losses.shape == (103,) and losses.sum() == pytest.approx(J, rel=1e-12)
 
 
-def test_difference_standard_error_is_the_batch_means_value():
-    """K folds of B blocks: J_c - J_best = sum(d) / K over the M = K B block differences d, its
-    standard error sqrt(M) std(d) / K."""
-    best = _cand(6, "simulation", [[0.01, 0.02, 0.03], [0.02, 0.02, 0.02]])
-    c = _cand(5, "prediction", [[0.02, 0.02, 0.04], [0.02, 0.05, 0.02]])
-    d = np.array([0.01, 0.0, 0.01, 0.0, 0.03, 0.0])
-    assert difference_se(c, best) == pytest.approx(np.sqrt(6) * np.std(d, ddof=1) / 2)
-    assert c.score - best.score == pytest.approx(d.sum() / 2)
+def _ar1(rho: float, N: int, rng: np.random.Generator) -> np.ndarray:
+    return lfilter([1.0], [1.0, -rho], rng.normal(size=N))
+
+
+@pytest.mark.parametrize("rho", [0.0, 0.5, 0.9, -0.5])
+def test_variance_of_the_sum_of_a_correlated_series_matches_the_ar1_truth(rho):
+    """AR(1) with unit innovations, 400 records of N = 2000: the mean estimate is the exact
+    variance of the sum, (N + 2 sum_j (N - j) rho^j) / (1 - rho^2), times the Bartlett kernel's
+    leading bias 1 - 2 rho / ((1 - rho^2) S) at Andrews' bandwidth S for the true rho, within 6 %
+    (Monte Carlo and the bandwidth's estimation)."""
+    rng = np.random.default_rng(11)
+    N = 2000
+    exact = (N + 2.0 * sum((N - j) * rho ** j for j in range(1, N))) / (1.0 - rho ** 2)
+    S = 1.1447 * (4.0 * rho ** 2 / ((1.0 - rho) ** 2 * (1.0 + rho) ** 2) * N) ** (1.0 / 3.0)
+    expected = exact * (1.0 - 2.0 * rho / ((1.0 - rho ** 2) * S)) if rho else exact
+    estimates = [variance_of_sum(_ar1(rho, N, rng)) for _ in range(400)]
+    assert np.mean(estimates) == pytest.approx(expected, rel=0.06)
+
+
+def test_variance_of_the_sum_is_the_bartlett_sum_with_andrews_bandwidth():
+    """Written out: rho by least squares, S = 1.1447 (4 rho^2 / ((1 - rho)^2 (1 + rho)^2) N)^(1/3),
+    N (gamma_0 + 2 sum over 1 <= j < S of (1 - j / S) gamma_j), gamma_j = sum x_t x_(t-j) / N."""
+    d = np.array([0.3, 0.5, 0.2, 0.6, 0.9, 0.4, 0.8, 1.0, 0.7, 0.5, 0.9, 1.2])
+    x = d - d.mean()
+    rho = sum(x[t] * x[t - 1] for t in range(1, 12)) / sum(x[t - 1] ** 2 for t in range(1, 12))
+    S = 1.1447 * (4 * rho ** 2 / ((1 - rho) ** 2 * (1 + rho) ** 2) * 12) ** (1 / 3)
+    gamma = [sum(x[t] * x[t - j] for t in range(j, 12)) / 12 for j in range(12)]
+    expected = 12 * (gamma[0] + 2 * sum((1 - j / S) * gamma[j] for j in range(1, 12) if j < S))
+    assert 1 < S < 11 and variance_of_sum(d) == pytest.approx(expected, rel=1e-9)
+    assert variance_of_sum(np.full(7, 0.2)) == pytest.approx(0.0, abs=1e-24) and variance_of_sum(np.array([1.0])) == 0.0
+
+
+def test_difference_standard_error_pairs_the_folds():
+    """K folds: J_c - J_best is the mean over the folds of the summed loss differences, its
+    standard error sqrt(sum of the folds' variances of those sums) / K."""
+    rng = np.random.default_rng(3)
+    best = _cand(6, "simulation", [rng.uniform(0.0, 0.01, 50), rng.uniform(0.0, 0.02, 60)])
+    c = _cand(5, "prediction", [x + rng.normal(0.001, 0.002, x.size) for x in best.losses])
+    d = [a - b for a, b in zip(c.losses, best.losses)]
+    assert c.score - best.score == pytest.approx((d[0].sum() + d[1].sum()) / 2)
+    assert difference_se(c, best) == pytest.approx(np.sqrt(variance_of_sum(d[0]) + variance_of_sum(d[1])) / 2)
     assert difference_se(best, best) == 0.0
 
 
 def test_choose_takes_the_lowest_plant_order_within_one_standard_error_of_the_difference():
-    best = _cand(6, "simulation", [[0.05, 0.05], [0.05, 0.05]], noise_order=4)  # plant order 6, J 0.1
-    # differences to the best (+0.01, -0.01, +0.03, -0.01): J + 0.01, well within its standard error
-    near_pred = _cand(5, "prediction", [[0.06, 0.04], [0.08, 0.04]])
-    # order 5 (8 states), lower J: differences (0.0, 0.01, 0.0, -0.005)
-    near_sim = _cand(5, "simulation", [[0.05, 0.06], [0.05, 0.045]], noise_order=3)
-    # order 2: worse by 0.02 in every block, a small spread: beyond one standard error
-    far = _cand(2, "prediction", [[0.07, 0.071], [0.07, 0.069]])
+    rng = np.random.default_rng(7)
+    base = [np.full(40, 0.0025), np.full(40, 0.0025)]                      # J 0.1
+    best = _cand(6, "simulation", base, noise_order=4)                      # plant order 6
+    # zero-mean differences of 0.003 per sample in a random order
+    wiggle = lambda: 0.003 * rng.permutation(np.tile([1.0, -1.0], 20))  # noqa: E731
+    # J + 0.004 from differences that spread by 0.003 per sample: well within its standard error
+    near_pred = _cand(5, "prediction", [x + 0.0001 + wiggle() for x in base])
+    # order 5 (8 states), J + 0.002, the same spread
+    near_sim = _cand(5, "simulation", [x + 0.00005 + wiggle() for x in base], noise_order=3)
+    # order 2: worse by 0.0005 in every sample, a small spread: beyond one standard error
+    far = _cand(2, "prediction", [x + 0.0005 + rng.normal(0.0, 0.0001, 40) for x in base])
     rejected = _cand(1, "prediction", [], status="rejected: simulation not finite")
-    chosen, rule = choose([best, near_pred, near_sim, far, rejected])
-    assert far.score - best.score > far.se_difference and near_sim.score - best.score <= near_sim.se_difference
-    assert chosen is near_sim, rule             # lowest plant order within one SE, then the lower J
+    cands = [best, near_pred, near_sim, far, rejected]
+    chosen, rule = choose(cands)
+    assert far.score - best.score > far.se_difference
+    assert all(c.score - best.score <= c.se_difference for c in (near_pred, near_sim))
+    assert chosen is near_sim, rule              # lowest plant order within one SE, then the lower J
     assert "lowest J 0.1 (order 6 simulation)" in rule and "order 5 simulation, 8 states" in rule
     alone, _ = choose([best, far])
     assert alone is best
-    # the same mean difference as `far` but spread between the blocks: within its standard error
-    noisy = _cand(2, "prediction", [[0.121, 0.02], [0.02, 0.119]])
-    assert noisy.score == pytest.approx(far.score) and choose([best, noisy])[0] is noisy
+    # the same mean difference as `far` but spread between the samples: within its standard error
+    noisy = _cand(2, "prediction", [x + 0.0005 + 2.0 * wiggle() for x in base])
+    assert noisy.score == pytest.approx(far.score, rel=0.01) and choose([best, noisy])[0] is noisy
     with pytest.raises(ValueError, match="every candidate was rejected"):
         choose([rejected])
 
 
 def test_a_fold_that_is_hard_for_every_candidate_does_not_widen_the_choice():
     """Held-out parts of very different difficulty (here sevenfold in J for every candidate): a
-    lower order that is 10 % worse in every block stays out. The spread of the two fold scores
+    lower order that is 10 % worse in every sample stays out. The spread of the two fold scores
     (0.06, more than the whole difference) would have let it in."""
-    best = _cand(6, "simulation", [[0.07, 0.07], [0.01, 0.01]])
-    lower = _cand(3, "prediction", [[0.077, 0.077], [0.011, 0.011]])
-    fold_spread = np.std([0.14, 0.02], ddof=1) / np.sqrt(2)
+    rng = np.random.default_rng(2)
+    best = _cand(6, "simulation", [0.0035 * rng.uniform(0.5, 1.5, 40), 0.0005 * rng.uniform(0.5, 1.5, 40)])
+    lower = _cand(3, "prediction", [1.1 * x for x in best.losses])
+    fold_spread = np.std([x.sum() for x in best.losses], ddof=1) / np.sqrt(2)
     assert lower.score - best.score < fold_spread
     chosen, _ = choose([best, lower])
     assert chosen is best and lower.score - best.score > lower.se_difference

@@ -26,13 +26,14 @@ is the plant's: the noise model of the simulation kind is fitted to its simulati
 afterwards (by AIC), leaves the simulation alone, and its one-step and k-step quality is
 already in J. The difference is paired -- every candidate is scored on the same held-out
 samples, so the parts of the record that are hard for every model cancel (Diebold & Mariano
-1995) -- and its standard error comes from batch means: each held-out part's J is the sum of
-its per-sample losses, cut into ``BLOCKS`` contiguous blocks, and the blocks' differences are
-treated as independent (blocks long against the errors' correlation time; the samples
-themselves are not independent, simulation errors are strongly correlated in time). A fold's
-own J alone gives one degree of freedom per fold and measures how hard the fold is, not how
-far two candidates are apart. The chosen order and kind are then estimated again on the whole
-estimation record. The validation data are never looked at.
+1995) -- and its standard error is Diebold and Mariano's: each held-out part's J is the sum of
+its per-sample losses, the difference of two candidates' losses is a time series whose samples
+are correlated (simulation errors strongly so), and the variance of its sum is N times its
+long-run variance, estimated with the Bartlett kernel (Newey & West 1987) and Andrews' (1991)
+automatic bandwidth, which grows with the AR(1) correlation of the differences; the folds are
+independent. A fold's own J alone gives one degree of freedom per fold and measures how
+hard the fold is, not how far two candidates are apart. The chosen order and kind are then
+estimated again on the whole estimation record. The validation data are never looked at.
 """
 from __future__ import annotations
 
@@ -41,6 +42,7 @@ from dataclasses import asdict, dataclass
 from typing import Callable, Collection, Sequence
 
 import numpy as np
+from scipy.signal import correlate
 
 from ..data.dataset import IOData
 from ..linalg import sym
@@ -55,8 +57,6 @@ from .validation import Comparison, compare
 HOLDOUT_FRACTION = 1.0 / 3.0
 #: folds: the tail held out; with 2, also the head (fitted on the rest)
 FOLDS = 2
-#: contiguous blocks of each held-out part whose losses give the standard error (batch means)
-BLOCKS = 5
 #: orders (best subspace scores) at which the PEM kinds are fitted, besides the AIC's order
 SHORTLIST = 3
 #: PEM bounds while scoring (the ranking needs the neighbourhood of the optimum, not its last digit)
@@ -67,9 +67,9 @@ CV_MAX_PASSES = 1
 @dataclass
 class Candidate:
     """One candidate's held-out figures: fits in % per output (p,), J (see module docstring),
-    ``blocks`` the J contributions of ``BLOCKS`` contiguous blocks of each held-out part (one list
-    per fold; a fold's blocks sum to its J), ``se_difference`` the standard error of J minus the
-    lowest J (set by :func:`choose`), largest pole modulus of the discrete model, status "ok" or
+    ``losses`` each held-out sample's contribution to J (one (N_f,) array per fold; a fold's sum
+    to its J; not in :meth:`as_dict`), ``se_difference`` the standard error of J minus the lowest
+    J (set by :func:`choose`), largest pole modulus of the discrete model, status "ok" or
     "rejected: ..."."""
 
     order: int
@@ -78,7 +78,7 @@ class Candidate:
     fit_prediction_k: list[float]
     fit_prediction_1: list[float]
     score: float
-    blocks: list[list[float]]
+    losses: list[np.ndarray]
     max_pole: float
     noise_order: int = 0
     status: str = "ok"
@@ -86,8 +86,10 @@ class Candidate:
     se_difference: float = float("nan")
 
     def as_dict(self) -> dict:
-        """Plain dict (JSON-ready)."""
-        return asdict(self)
+        """Plain dict (JSON-ready), without the per-sample losses."""
+        out = asdict(self)
+        del out["losses"]
+        return out
 
 
 def _folds(data: IOData, count: int) -> list[tuple[IOData, IOData]]:
@@ -101,7 +103,7 @@ def _folds(data: IOData, count: int) -> list[tuple[IOData, IOData]]:
 
 
 def _merge(parts: Sequence[Candidate]) -> Candidate:
-    """One candidate from its folds: fits and J averaged, the folds' blocks kept side by side."""
+    """One candidate from its folds: fits and J averaged, the folds' losses kept side by side."""
     bad = [c for c in parts if c.status != "ok"]
     if bad:
         return bad[0]
@@ -110,16 +112,36 @@ def _merge(parts: Sequence[Candidate]) -> Candidate:
     mean = lambda key: np.mean([getattr(c, key) for c in parts], axis=0).tolist()  # noqa: E731
     c0 = parts[0]
     return Candidate(c0.order, c0.kind, mean("fit_simulation"), mean("fit_prediction_k"), mean("fit_prediction_1"),
-                     float(np.mean([c.score for c in parts])), [b for c in parts for b in c.blocks],
+                     float(np.mean([c.score for c in parts])), [x for c in parts for x in c.losses],
                      max(c.max_pole for c in parts), c0.noise_order)
 
 
-def block_losses(c: Comparison) -> list[float]:
-    """J of one comparison (module docstring) as the sums of its per-sample losses over ``BLOCKS``
-    contiguous blocks (fewer on a record shorter than that); the values sum to J."""
+def sample_losses(c: Comparison) -> np.ndarray:
+    """Each sample's contribution (N,) to J of one comparison (module docstring); they sum to J."""
     scale = np.sum((c.y - c.y.mean(axis=0)) ** 2, axis=0)
-    loss = np.mean(((c.y - c.y_sim) ** 2 + (c.y - c.y_1) ** 2 + (c.y - c.y_k) ** 2) / (3.0 * scale), axis=1)
-    return [float(b.sum()) for b in np.array_split(loss, min(BLOCKS, len(loss)))]
+    return np.mean(((c.y - c.y_sim) ** 2 + (c.y - c.y_1) ** 2 + (c.y - c.y_k) ** 2) / (3.0 * scale), axis=1)
+
+
+def variance_of_sum(d: np.ndarray) -> float:
+    """Variance of sum(d) for a stationary, correlated series d (N,): N times its long-run variance,
+    Bartlett kernel (Newey & West 1987) with Andrews' (1991) automatic bandwidth from an AR(1) fit rho,
+    S = 1.1447 (alpha N)^(1/3), alpha = 4 rho^2 / ((1 - rho)^2 (1 + rho)^2): sum over |j| < S of
+    (1 - |j| / S) gamma_j."""
+    N = d.size
+    if N < 2:
+        return 0.0
+    x = d - d.mean()
+    gamma = correlate(x, x, mode="full", method="fft")[N - 1:] / N
+    lagged = float(np.dot(x[:-1], x[:-1]))
+    if lagged <= 0.0:
+        return 0.0
+    rho = float(np.dot(x[1:], x[:-1]) / lagged)  # least squares
+    # |rho| -> 1 lets the bandwidth grow without bound: every lag of the record then counts
+    spread = (1.0 - rho) ** 2 * (1.0 + rho) ** 2
+    alpha = 4.0 * rho ** 2 / spread if spread > 0.0 else math.inf
+    bandwidth = min(1.1447 * (alpha * N) ** (1.0 / 3.0), N - 1.0)
+    j = np.arange(1, int(math.ceil(bandwidth)))
+    return float(N * max(gamma[0] + 2.0 * np.dot(1.0 - j / bandwidth, gamma[j]), 0.0))
 
 
 def score(fitted: Fitted, tail: IOData, k: int) -> Candidate:
@@ -138,12 +160,12 @@ def score(fitted: Fitted, tail: IOData, k: int) -> Candidate:
     except (ValueError, np.linalg.LinAlgError) as exc:
         rejected.status = f"rejected: {exc}"
         return rejected
-    blocks = block_losses(c)
-    J = float(np.sum(blocks))
+    losses = sample_losses(c)
+    J = float(np.sum(losses))
     if not np.isfinite(J):
         rejected.status = "rejected: simulation not finite"
         return rejected
-    return Candidate(order, fitted.kind, c.fit_sim.tolist(), c.fit_k.tolist(), c.fit_1.tolist(), J, [blocks],
+    return Candidate(order, fitted.kind, c.fit_sim.tolist(), c.fit_k.tolist(), c.fit_1.tolist(), J, [losses],
                      radius, fitted.noise_order)
 
 
@@ -218,11 +240,9 @@ def cross_validate(data: IOData, horizons: tuple[int, int, int], orders: Sequenc
 
 
 def difference_se(c: Candidate, best: Candidate) -> float:
-    """Standard error of c's J minus best's J (module docstring): K folds of B blocks each give
-    M = K B paired block differences d, J_c - J_best = sum(d) / K, standard error
-    sqrt(M) std(d) / K."""
-    d = np.subtract(c.blocks, best.blocks).ravel()
-    return float(math.sqrt(d.size) * np.std(d, ddof=1) / len(c.blocks)) if d.size > 1 else 0.0
+    """Standard error of c's J minus best's J (module docstring): with K independent folds,
+    sqrt(sum over the folds of the variance of the sum of the loss differences) / K."""
+    return float(math.sqrt(sum(variance_of_sum(a - b) for a, b in zip(c.losses, best.losses))) / len(c.losses))
 
 
 def choose(cands: Sequence[Candidate]) -> tuple[Candidate, str]:
@@ -239,7 +259,7 @@ def choose(cands: Sequence[Candidate]) -> tuple[Candidate, str]:
     chosen = min(near, key=lambda c: (c.order, c.score))
     rule = (f"cross-validation on held-out parts of the estimation data: lowest J {best.score:.4g} "
             f"(order {best.order} {best.kind}); lowest order whose J - min is within one standard error of that "
-            f"difference (batch means, {BLOCKS} blocks per held-out part), then the lower J: order {chosen.order} "
+            f"difference (Diebold-Mariano: Bartlett kernel, Andrews bandwidth), then the lower J: order {chosen.order} "
             f"{chosen.kind}, {chosen.order + chosen.noise_order} states (J {chosen.score:.4g})")
     return chosen, rule
 
