@@ -28,7 +28,7 @@ from kf_estimator.identification.candidates import (
 from kf_estimator.identification.errors import IdentificationError
 from kf_estimator.identification.metrics import fit_percent
 from kf_estimator.identification.pem_ss import PemOptions, pem
-from kf_estimator.identification.refine import join_noise_model, noise_model, refine_noise_model
+from kf_estimator.identification.refine import join_noise_model, noise_model, one_step, refine_noise_model
 from kf_estimator.identification.simulate import estimate_initial_state, filter_states, simulate
 from kf_estimator.identification.ssest import SsestOptions, offset_warnings, pem_jacobian_entries, ssest
 from kf_estimator.identification.subspace import Subspace
@@ -117,6 +117,29 @@ def test_outputs_of_very_different_scales_give_the_same_model_in_user_units():
     G2 = frf(M2.A, M2.B, M2.C, M2.D, W)
     assert frf_error(G2, G1) < 0.01
     assert frf_error(G2, frf(A, B, S @ C, np.zeros((2, 1)), W)) < 0.03
+
+
+def test_one_step_initial_state_is_the_same_in_any_output_units():
+    """The one-step errors' least-squares x0 (the final start's criterion, the noise model's and the
+    initial-state choice's) weighs each output by the inverse of its spread: outputs rescaled by
+    1e3 and 1e-3 give the same x0 and the same normalised errors. Unweighted, the larger output
+    alone would set x0."""
+    rng = np.random.default_rng(8)
+    A, B, C = random_stable_system(rng, 3, 1, 2)
+    K = 0.2 * rng.normal(size=(3, 2))
+    u = rng.normal(size=(400, 1))
+    x = np.array([3.0, -2.0, 1.5])
+    y = np.empty((400, 2))
+    for t in range(400):
+        y[t] = C @ x
+        x = A @ x + B @ u[t]
+    y += rng.normal(size=y.shape) * [0.05, 0.5]   # noise levels that pull x0 differently per output
+    D = np.zeros((2, 1))
+    S = np.diag([1e3, 1e-3])
+    E1, x01 = one_step((A, B, C, D, K, np.eye(2)), 1.0, IOData(u=u, y=y, Ts=1.0), True)
+    E2, x02 = one_step((A, B, S @ C, S @ D, K @ np.linalg.inv(S), S @ S), 1.0, IOData(u=u, y=y @ S, Ts=1.0), True)
+    np.testing.assert_allclose(x02, x01, rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(E2 @ np.linalg.inv(S), E1, rtol=1e-6, atol=1e-9)
 
 
 def test_short_record_scans_the_orders_it_supports():

@@ -33,7 +33,7 @@ from . import metrics
 from .errors import IdentificationError
 from .innovations import InnovationsForm
 from .pem_ss import PemFit, PemOptions, d2c, pem
-from .simulate import estimate_initial_state, free_response, predictor_matrices, residuals, simulate
+from .simulate import estimate_initial_state, residuals, simulate
 from .subspace import Subspace, SubspaceModel
 
 KINDS = ("subspace", "prediction", "simulation")
@@ -75,15 +75,14 @@ def _ss(mats: tuple, Ts: float | None) -> StateSpaceModel:
 
 
 def one_step(mats: tuple, Ts_model: float | None, data: IOData, estimate_x0: bool) -> tuple[np.ndarray, np.ndarray]:
-    """(E (N, p), x0 (n,)): one-step prediction errors on data, x0 by least squares when asked."""
+    """(E (N, p), x0 (n,)): one-step prediction errors on data, x0 by least squares when asked
+    (each output weighted by the inverse of its spread, as in ``compare`` and in the PEM's scaled
+    outputs: :func:`~kf_estimator.identification.simulate.estimate_initial_state`)."""
     model = _ss(mats, Ts_model)
     Ts = None if Ts_model is not None else data.Ts
     x0 = np.zeros(model.n)
     if estimate_x0 and model.n:
-        A, B, C, D, K = predictor_matrices(model, Ts)
-        E = residuals(model, data.u, data.y, x0=x0, Ts=Ts)
-        Phi = free_response(A - K @ C, C, data.N).reshape(-1, model.n)
-        x0 = np.linalg.lstsq(Phi, E.ravel(), rcond=None)[0]
+        x0 = estimate_initial_state(model, data.u, data.y, 1, Ts=Ts)
     return residuals(model, data.u, data.y, x0=x0, Ts=Ts), x0
 
 
