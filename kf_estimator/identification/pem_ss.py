@@ -273,6 +273,7 @@ class _Problem:
         self.N, self.m = u.shape
         self.p, self.n = y.shape[1], A.shape[0]
         self.Ts, self.opts = Ts, opts
+        self._last: tuple[bytes, tuple] | None = None
         m = self.m
         self.su = np.where(u.std(axis=0) > 0, u.std(axis=0), 1.0) if m else np.ones(0)
         self.sy = np.where(y.std(axis=0) > 0, y.std(axis=0), 1.0)
@@ -316,7 +317,16 @@ class _Problem:
 
     def _errors(self, mats: Matrices):
         """:meth:`errors` plus the free responses Phi (N p, n) its Jacobian reuses when x0 is
-        estimated (None otherwise)."""
+        estimated (None otherwise). The trust region asks for the Jacobian at the point whose
+        errors it has just evaluated: the last point's results are kept and returned again."""
+        key = b"".join(np.ascontiguousarray(a).tobytes() for a in (*mats, self.Lam_c))
+        if self._last is not None and self._last[0] == key:
+            return self._last[1]
+        out = self._compute_errors(mats)
+        self._last = (key, out)
+        return out
+
+    def _compute_errors(self, mats: Matrices):
         Ad, Bd, Cd, Dd, Kd = self.predictor(mats)
         F = Ad - Kd @ Cd
         n, N, p = self.n, self.N, self.p
