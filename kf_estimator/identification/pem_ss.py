@@ -316,9 +316,10 @@ class _Problem:
         return self._errors(mats)[:4]
 
     def _errors(self, mats: Matrices):
-        """:meth:`errors` plus the free responses Phi (N p, n) its Jacobian reuses when x0 is
-        estimated (None otherwise). The trust region asks for the Jacobian at the point whose
-        errors it has just evaluated: the last point's results are kept and returned again."""
+        """:meth:`errors` plus an orthonormal basis U (N p, r) of the free responses' span, whose
+        complement its Jacobian is projected on when x0 is estimated (None otherwise). The trust
+        region asks for the Jacobian at the point whose errors it has just evaluated: the last
+        point's results are kept and returned again."""
         key = b"".join(np.ascontiguousarray(a).tobytes() for a in (*mats, self.Lam_c))
         if self._last is not None and self._last[0] == key:
             return self._last[1]
@@ -335,12 +336,17 @@ class _Problem:
             return None, None, Ad, rho_F, None
         X = filter_states(F, np.hstack([Bd - Kd @ Dd, Kd]), self.z)
         E = self.ys - X @ Cd.T - self.us @ Dd.T
-        x0, Phi = np.zeros(n), None
+        x0, U = np.zeros(n), None
         if self.opts.initial_state == "estimate" and n:
-            Phi = free_response(F, Cd, N).reshape(N * p, n)
-            x0 = np.linalg.lstsq(Phi, E.ravel(), rcond=None)[0]
-            E = E - (Phi @ x0).reshape(N, p)
-        return E, x0, Ad, rho_F, Phi
+            # least squares by the SVD of the free responses Phi (N p, n), singular values cut as
+            # lstsq's default does; U serves the Jacobian's projection too (one SVD per point)
+            U, sv, Vt = np.linalg.svd(free_response(F, Cd, N).reshape(N * p, n), full_matrices=False)
+            keep = sv > np.finfo(float).eps * N * p * (sv[0] if sv.size else 0.0)
+            U, sv, Vt = U[:, keep], sv[keep], Vt[keep]
+            coef = U.T @ E.ravel()
+            x0 = Vt.T @ (coef / sv)
+            E = E - (U @ coef).reshape(N, p)
+        return E, x0, Ad, rho_F, U
 
     def jacobian(self, mats: Matrices) -> np.ndarray | None:
         """(N p, d) derivative of the errors ``E.ravel()`` of :meth:`errors` with respect to the
@@ -360,7 +366,7 @@ class _Problem:
             return None
         A, B, C, D, K = mats
         F = A - K @ C
-        E, x0, _, _, Phi = self._errors(mats)
+        E, x0, _, _, U = self._errors(mats)
         if E is None:
             return None
         lam, V = np.linalg.eig(F)
@@ -387,8 +393,8 @@ class _Problem:
             if paired and paired in offset:  # dC[a, b] / dD[a, b]: C Z_s K[:, a] - e_a s
                 J[:, :, offset[paired] + np.arange(p) * cols + b] = Z @ K - eye[None] * s_t[:, None, None]
         J = J.reshape(N * p, -1)
-        if Phi is not None:
-            J = J - Phi @ np.linalg.lstsq(Phi, J, rcond=None)[0]
+        if U is not None:
+            J = J - U @ (U.T @ J)
         return J
 
     def to_user_units(self, theta_s: np.ndarray, cov_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
