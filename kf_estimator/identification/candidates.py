@@ -38,7 +38,7 @@ estimated again on the whole estimation record. The validation data are never lo
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Callable, Collection, Sequence
 
 import numpy as np
@@ -87,7 +87,7 @@ class Candidate:
 
     def as_dict(self) -> dict:
         """Plain dict (JSON-ready), without the per-sample losses."""
-        out = asdict(self)
+        out = asdict(replace(self, losses=[]))
         del out["losses"]
         return out
 

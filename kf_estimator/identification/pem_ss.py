@@ -341,7 +341,7 @@ class _Problem:
             # least squares by the SVD of the free responses Phi (N p, n), singular values cut as
             # lstsq's default does; U serves the Jacobian's projection too (one SVD per point)
             U, sv, Vt = np.linalg.svd(free_response(F, Cd, N).reshape(N * p, n), full_matrices=False)
-            keep = sv > np.finfo(float).eps * N * p * (sv[0] if sv.size else 0.0)
+            keep = sv > np.finfo(float).eps * max(N * p, n) * sv[0]
             U, sv, Vt = U[:, keep], sv[keep], Vt[keep]
             coef = U.T @ E.ravel()
             x0 = Vt.T @ (coef / sv)
