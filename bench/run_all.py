@@ -3,12 +3,15 @@
 ``python bench/run_all.py [--only filters,nodes,replay,ident,memory] [--repeats N] [--filter-repeats N]``
 (``bash bench/run.sh`` sets up .venv-bench and calls this). Not part of the test suite: it
 never fails on a missed goal, it reports it (goals table at the top of results.md).
+
+A complete run without errors replaces the generated tables of bench/RESULTS.md and keeps its
+hand-written part, from the heading :data:`NOTES` on, below them (figures there are tied to the
+commit they were measured at, and are updated by hand).
 """
 from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import sys
 import time
 import traceback
@@ -16,6 +19,8 @@ import traceback
 from common import OUT, REPO, fmt, load_average, machine, table
 
 SECTIONS = ("filters", "ident", "replay", "nodes", "memory")
+#: the heading of RESULTS.md's hand-written part, kept by a complete run
+NOTES = "## Notes on the measured figures"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -63,9 +68,20 @@ def main(argv: list[str] | None = None) -> int:
     md = markdown(results)
     (OUT / "results.md").write_text(md)
     if not results["errors"] and set(only) == set(SECTIONS):
-        shutil.copyfile(OUT / "results.md", REPO / "bench" / "RESULTS.md")
+        target = REPO / "bench" / "RESULTS.md"
+        target.write_text(with_notes(md, target.read_text() if target.exists() else ""))
     print(md)
     return 0
+
+
+def with_notes(generated: str, previous: str) -> str:
+    """``generated`` tables followed by ``previous``'s hand-written part (from the line :data:`NOTES`
+    on; nothing when it has none)."""
+    lines = previous.splitlines(keepends=True)
+    start = next((i for i, line in enumerate(lines) if line.rstrip() == NOTES), None)
+    if start is None:
+        return generated
+    return generated.rstrip("\n") + "\n\n" + "".join(lines[start:])
 
 
 def markdown(res: dict) -> str:
