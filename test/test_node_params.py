@@ -234,6 +234,34 @@ def test_R_set_at_runtime_goes_on_from_the_running_state(harness):
     assert h.node.model_swaps == 0
 
 
+def test_R_set_at_runtime_keeps_the_running_model_when_its_file_changed_on_disk(ros_context, executor, tmp_path):
+    from kf_estimator.nodes.kalman_node import KalmanNode
+
+    model_file = tmp_path / "model.yaml"
+    model_file.write_text(LINSYS2.read_text())
+    h = Harness(ros_context, executor, KalmanNode, model_file=str(model_file))
+    try:
+        client = ParamClient(h)
+        u, y, _ = simulate_linsys2(200, seed=4)
+        _feed(h, u[:100], y[:100], t0=100.0)
+        model_file.write_text(BJ.read_text())             # re-identified into the same file: n = 8
+        x, P = h.node.estimator.x.copy(), h.node.estimator.P.copy()
+        result = client.set(R=[0.5])
+        assert result.successful, result.reason
+        assert h.node.model.n == 7 and h.node.estimator.n == 7 and h.node.model_swaps == 0
+        np.testing.assert_array_equal(h.node.estimator.system.R, [[0.5]])
+        np.testing.assert_array_equal(h.node.estimator.x, x)
+        np.testing.assert_array_equal(h.node.estimator.P, P)
+        before = len(h.out["innovation"])
+        _feed(h, u[100:], y[100:], t0=101.0)               # the running model goes on
+        assert len(h.out["innovation"]) - before >= 90
+        result = client.set(model_file=str(model_file))    # the new file is taken when asked for
+        assert result.successful, result.reason
+        assert h.node.model.n == 8 and h.node.model_swaps == 1
+    finally:
+        h.close()
+
+
 def test_the_other_changeable_parameters_are_taken_by_the_next_steps(harness):
     from sensor_msgs.msg import JointState
 

@@ -12,7 +12,8 @@ An accepted change is applied under the node's lock, so between two steps (never
     horizon            taken by the next step (only between values > 0, or 0 to 0: the forecast
                        publishers exist when the node started with a horizon)
     diagnostics_period the /diagnostics timer is remade
-    Q, R               a new estimator of the same model goes on from the running state (x, P)
+    Q, R               a new estimator of the running model (not read from its file again)
+                       goes on from the running state (x, P)
     model_file         the model is loaded, checked against the node's channels and period and
                        the estimator built on it first; then the buffered messages are
                        processed with the old model, the new one takes over and its state
@@ -73,7 +74,7 @@ class RuntimeParameters:
         built = None
         if any(name in changed for name in REBUILD):
             try:
-                built = self._build(values)
+                built = self._rebuild(values, changed)
             except USER_ERRORS as exc:
                 name = "model_file" if "model_file" in changed else next(n for n in REBUILD if n in changed)
                 prefix = f"parameter '{name}': " if not str(exc).startswith(f"parameter '{name}'") else ""
@@ -98,6 +99,15 @@ class RuntimeParameters:
                     self._swap_estimator(built[3])
             self._retune(values, changed)
         return apply
+
+    def _rebuild(self: Any, values: dict[str, Any], changed: dict[str, Any]) -> tuple:
+        """(model, input channels, output channels, estimator) for a change in :data:`REBUILD`: a
+        Q / R change of a running node keeps its model and channels (the file is not read again:
+        it may have changed on disk since the model was loaded); a new ``model_file``, or a node
+        not configured yet, builds everything from the file."""
+        if "model_file" in changed or not self.configured:
+            return self._build(values)
+        return self.model, self.input_channels, self.output_channels, self._make_estimator(values, self.model)
 
     def _retune(self: Any, v: dict[str, Any], changed: dict[str, Any]) -> None:
         """Take the changed values that need no new estimator."""
