@@ -198,9 +198,16 @@ def test_another_node_with_the_same_name_is_warned_about(ros_context, executor):
         assert spin_until(executor, lambda: h.node.name_clash.others >= 1 and twin.name_clash.others >= 1, 10.0)
         h.node.publish_diagnostics()
         assert spin_until(executor, lambda: any("other node(s) named /kalman_node" in s.message for s in statuses), 5.0)
-    finally:
         executor.remove_node(twin)
         twin.destroy_node()
+        twin = None
+        # the twin gone, the standing problem is cleared (two looks in a row without it)
+        assert spin_until(executor, lambda: h.node.name_clash.others == 0, 10.0)
+        assert h.node.name_clash.notes() == []
+    finally:
+        if twin is not None:
+            executor.remove_node(twin)
+            twin.destroy_node()
         h.close()
 
 
@@ -245,7 +252,7 @@ class _GraphStub:
     """A node stand-in whose graph answers are scripted (one list of names per look)."""
 
     def __init__(self, looks: list[list[tuple[str, str]]]) -> None:
-        self.looks, self.warnings, self.timer_cancelled = list(looks), [], False
+        self.looks, self.warnings, self.infos, self.timer_cancelled = list(looks), [], [], False
         stub = self
 
         class _Timer:
@@ -255,6 +262,9 @@ class _GraphStub:
         class _Logger:
             def warning(self, msg: str) -> None:
                 stub.warnings.append(msg)
+
+            def info(self, msg: str) -> None:
+                stub.infos.append(msg)
 
         self._timer, self._logger = _Timer(), _Logger()
 
@@ -292,5 +302,27 @@ def test_name_clash_needs_two_consecutive_looks():
     clash = NameClash(real)
     for _ in range(3):
         clash.check()
-    assert clash.others == 1 and len(real.warnings) == 1 and real.timer_cancelled
+    assert clash.others == 1 and len(real.warnings) == 1
     assert clash.notes() == ["1 other node(s) named /kalman_node in the graph"]
+
+
+def test_a_standing_name_clash_is_cleared_when_two_looks_no_longer_see_it():
+    """The twin seen past the start-up looks keeps the timer going; one look without it (a graph
+    answer in between) clears nothing, two in a row clear it, said once, and the timer stops."""
+    from kf_estimator.nodes.intake import NameClash
+
+    me, twin = ("kalman_node", "/"), ("kalman_node", "/")
+    looks = [[me, twin]] * 10 + [[me], [me, twin], [me], [me]]
+    stub = _GraphStub(looks)
+    clash = NameClash(stub)
+    for _ in range(10):
+        clash.check()
+    assert clash.others == 1 and len(stub.warnings) == 1 and not stub.timer_cancelled   # past CHECK_FOR
+    for _ in range(2):
+        clash.check()
+    assert clash.others == 1 and stub.infos == [] and not stub.timer_cancelled
+    clash.check()
+    assert clash.others == 1 and not stub.timer_cancelled
+    clash.check()
+    assert clash.others == 0 and clash.notes() == [] and stub.timer_cancelled
+    assert stub.infos == ["no other node named /kalman_node in the graph any more"] and len(stub.warnings) == 1

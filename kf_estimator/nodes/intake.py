@@ -320,7 +320,9 @@ class NameClash:
     the same outputs): looked for by a timer at CHECK_EVERY s until CHECK_FOR s after start-up
     (discovery takes a moment; start-up does not wait), warned once and named on /diagnostics.
     A clash counts when two consecutive looks see it: a node that has just stopped (a restart
-    under the same name) stays in the graph until its participant's removal has propagated."""
+    under the same name) stays in the graph until its participant's removal has propagated.
+    Once found, the looks go on until two in a row no longer see it (the other node stopped):
+    then it is cleared, said in one log line, and the timer stops."""
 
     CHECK_EVERY = 0.5
     CHECK_FOR = 3.0
@@ -341,14 +343,23 @@ class NameClash:
         except Exception:   # the context is shutting down
             found = 0
         self._checks -= 1
-        found, self._previous = min(found, self._previous), found
-        if found > 0 and not self.others:
-            node.get_logger().warning(
-                f"{found} other node(s) named {node.get_fully_qualified_name()} in the graph: their outputs and "
-                "this node's go to the same topics; give each node its own name (--ros-args -r __node:=NAME)")
-        self.others = max(self.others, found)
-        if self.others or self._checks <= 0:
-            self._timer.cancel()
+        # a count stands when two looks in a row agree: on a clash to come, the lower of the two;
+        # on one that stands, the higher (it is gone when both see none)
+        if not self.others:
+            self.others = min(found, self._previous)
+            if self.others:
+                node.get_logger().warning(
+                    f"{self.others} other node(s) named {node.get_fully_qualified_name()} in the graph: their "
+                    "outputs and this node's go to the same topics; give each node its own name "
+                    "(--ros-args -r __node:=NAME)")
+            elif self._checks <= 0:
+                self._timer.cancel()
+        else:
+            self.others = max(found, self._previous)
+            if not self.others:
+                node.get_logger().info(f"no other node named {node.get_fully_qualified_name()} in the graph any more")
+                self._timer.cancel()
+        self._previous = found
 
     def stop(self) -> None:
         """Destroy the timer (lifecycle cleanup); a cancelled or already destroyed one is fine."""
