@@ -340,8 +340,8 @@ class NameClash:
         try:
             me = (node.get_name(), node.get_namespace())
             found = sum(1 for entry in node.get_node_names_and_namespaces() if tuple(entry) == me) - 1
-        except Exception:   # the context is shutting down
-            found = 0
+        except Exception:   # the context is shutting down: nothing to say about the graph
+            return
         self._checks -= 1
         # a count stands when two looks in a row agree: on a clash to come, the lower of the two;
         # on one that stands, the higher (it is gone when both see none)
