@@ -198,10 +198,24 @@ def test_another_node_with_the_same_name_is_warned_about(ros_context, executor):
         assert spin_until(executor, lambda: h.node.name_clash.others >= 1 and twin.name_clash.others >= 1, 10.0)
         h.node.publish_diagnostics()
         assert spin_until(executor, lambda: any("other node(s) named /kalman_node" in s.message for s in statuses), 5.0)
+    finally:
+        executor.remove_node(twin)
+        twin.destroy_node()
+        h.close()
+
+
+def test_the_clash_is_cleared_when_the_other_node_stops(ros_context, executor):
+    # a name of its own: earlier tests' /kalman_node can stay in this process's graph
+    name = "kalman_twin_stops"
+    h = Harness(ros_context, executor, KalmanNode, node_name=name)
+    twin = KalmanNode(context=ros_context, node_name=name)
+    executor.add_node(twin)
+    try:
+        assert spin_until(executor, lambda: h.node.name_clash.others == 1, 10.0)
         executor.remove_node(twin)
         twin.destroy_node()
         twin = None
-        # the twin gone, the standing problem is cleared (two looks in a row without it)
+        # two looks in a row without it
         assert spin_until(executor, lambda: h.node.name_clash.others == 0, 10.0)
         assert h.node.name_clash.notes() == []
     finally:
